@@ -1,0 +1,31 @@
+"""Command line: ``python -m model {data-report,train,evaluate,bench}``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from model.data import default_data_root
+
+
+def main(argv: list[str] | None = None) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    parser = argparse.ArgumentParser(prog="python -m model")
+    parser.add_argument("--data", type=Path, default=default_data_root(),
+                        help="the shared data folder (default: ../shared/data)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    rep = sub.add_parser("data-report", help="sequences, body calibration, sanity baselines")
+    rep.add_argument("--out", type=Path, help="also write the report to this file")
+    args = parser.parse_args(argv)
+    if args.command == "data-report":
+        from model.report import data_report
+
+        text = data_report(args.data)
+        print(text)
+        if args.out:
+            args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,263 @@
+"""A license-free body surface built from the 22 joints alone: capsules, markers, SDF.
+
+SMPL meshes are licensed, so the default body is a union of capsules, one per bone of the
+SMPL kinematic tree plus three end segments (both hands past the wrists and the skull above
+the head joint) that close the chain. Radii are per bone, set for an adult of the reference
+size and scaled with the skeleton's own size (trunk plus leg length), so a child-sized
+skeleton gets a thinner body. 67 markers (the paper's count) sit on the capsule surfaces at
+fixed positions along their bones, turned by the body's heading, so they follow the motion.
+
+Shape letters: B batch, J joints (22), K capsules, N query points, M markers (67).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from model.hoi import JOINT, SMPL_PARENTS, heading
+
+# End segments, as (joint, direction joint, length at reference size): the segment starts at
+# the joint and continues the bone from the direction joint to it.
+END_SEGMENTS = {"l_hand": ("l_wrist", "l_elbow", 0.09), "r_hand": ("r_wrist", "r_elbow", 0.09),
+                "skull": ("head", "neck", 0.10)}
+
+# (name, start, end, radius at reference size in m). "end" may name an end segment.
+_BONES: tuple[tuple[str, str, str, float], ...] = (
+    ("l_pelvis", "pelvis", "l_hip", 0.095), ("r_pelvis", "pelvis", "r_hip", 0.095),
+    ("belly", "pelvis", "spine1", 0.11), ("waist", "spine1", "spine2", 0.11),
+    ("chest", "spine2", "spine3", 0.12),
+    ("l_thigh", "l_hip", "l_knee", 0.07), ("r_thigh", "r_hip", "r_knee", 0.07),
+    ("l_shank", "l_knee", "l_ankle", 0.05), ("r_shank", "r_knee", "r_ankle", 0.05),
+    ("l_foot", "l_ankle", "l_foot", 0.04), ("r_foot", "r_ankle", "r_foot", 0.04),
+    ("neck", "spine3", "neck", 0.055), ("head", "neck", "head", 0.05),
+    ("l_collar", "spine3", "l_collar", 0.07), ("r_collar", "spine3", "r_collar", 0.07),
+    ("l_shoulder", "l_collar", "l_shoulder", 0.06), ("r_shoulder", "r_collar", "r_shoulder", 0.06),
+    ("l_upperarm", "l_shoulder", "l_elbow", 0.045), ("r_upperarm", "r_shoulder", "r_elbow", 0.045),
+    ("l_forearm", "l_elbow", "l_wrist", 0.035), ("r_forearm", "r_elbow", "r_wrist", 0.035),
+    ("l_hand", "l_wrist", "l_hand", 0.035), ("r_hand", "r_wrist", "r_hand", 0.035),
+    ("skull", "head", "skull", 0.095),
+)
+BONE_NAMES = tuple(b[0] for b in _BONES)
+BONE = {n: i for i, n in enumerate(BONE_NAMES)}
+DEFAULT_RADII = torch.tensor([b[3] for b in _BONES])
+# The skeleton size of the reference adult, in the units of ``skeleton_size`` (metres); the
+# mean over the OMOMO training sequences (both subjects), see docs/data-report.md.
+REFERENCE_SIZE = 1.52
+
+# Directions in the body frame: forward, left, up (heading-aligned, z up).
+_DIR = {"front": (1, 0, 0), "back": (-1, 0, 0), "left": (0, 1, 0), "right": (0, -1, 0),
+        "up": (0, 0, 1), "down": (0, 0, -1)}
+
+
+def _side(prefix: str, out: str) -> str:
+    """The outward lateral direction of a left or right limb."""
+    return out if prefix == "" else ("left" if prefix == "l_" else "right")
+
+
+def _marker_table() -> tuple[tuple[str, str, float, tuple[float, float, float]], ...]:
+    """(marker name, bone, position along the bone 0..1 (>1: the end cap), direction)."""
+    rows: list[tuple[str, str, float, tuple[float, float, float]]] = []
+
+    def add(name: str, bone: str, s: float, *dirs: str) -> None:
+        v = np.sum([_DIR[d] for d in dirs], axis=0).astype(float)
+        rows.append((name, bone, s, tuple(v / np.linalg.norm(v))))
+
+    add("head_front", "skull", 0.3, "front"), add("head_back", "skull", 0.3, "back")
+    add("head_left", "skull", 0.3, "left"), add("head_right", "skull", 0.3, "right")
+    add("head_top", "skull", 1.01, "up")
+    add("neck_front", "neck", 0.6, "front"), add("neck_back", "neck", 0.6, "back")
+    for part, bone, s in (("chest", "chest", 0.5), ("waist", "waist", 0.5),
+                          ("belly", "belly", 0.5)):
+        add(f"{part}_front", bone, s, "front"), add(f"{part}_back", bone, s, "back")
+    add("chest_left", "chest", 0.6, "left"), add("chest_right", "chest", 0.6, "right")
+    add("sternum", "chest", 1.0, "front"), add("upper_back", "chest", 1.0, "back")
+    add("pelvis_front", "l_pelvis", 0.1, "front"), add("pelvis_back", "l_pelvis", 0.1, "back")
+    for p in ("l_", "r_"):
+        out = _side(p, "")
+        add(f"{p}hip_side", f"{p}pelvis", 1.0, out)
+        add(f"{p}collar_top", f"{p}collar", 0.6, "up")
+        add(f"{p}shoulder_top", f"{p}shoulder", 1.0, "up")
+        add(f"{p}upperarm_front", f"{p}upperarm", 0.5, "front")
+        add(f"{p}upperarm_back", f"{p}upperarm", 0.5, "back")
+        add(f"{p}upperarm_out", f"{p}upperarm", 0.5, out)
+        add(f"{p}elbow", f"{p}forearm", 0.0, "back")
+        add(f"{p}forearm_front", f"{p}forearm", 0.5, "front")
+        add(f"{p}forearm_out", f"{p}forearm", 0.5, out)
+        add(f"{p}wrist_in", f"{p}hand", 0.0, "left" if p == "r_" else "right")
+        add(f"{p}wrist_out", f"{p}hand", 0.0, out)
+        add(f"{p}palm", f"{p}hand", 0.6, "left" if p == "r_" else "right")
+        add(f"{p}hand_back", f"{p}hand", 0.6, out)
+        add(f"{p}hand_front", f"{p}hand", 0.6, "front")
+        add(f"{p}fingertips", f"{p}hand", 1.01, "down")
+        add(f"{p}thigh_front", f"{p}thigh", 0.5, "front")
+        add(f"{p}thigh_out", f"{p}thigh", 0.5, out)
+        add(f"{p}thigh_back", f"{p}thigh", 0.5, "back")
+        add(f"{p}knee", f"{p}shank", 0.0, "front")
+        add(f"{p}shank_front", f"{p}shank", 0.5, "front")
+        add(f"{p}shank_back", f"{p}shank", 0.5, "back")
+        add(f"{p}ankle_out", f"{p}foot", 0.0, out)
+        add(f"{p}heel", f"{p}foot", 0.0, "back")
+        add(f"{p}toe", f"{p}foot", 1.01, "front")
+    return tuple(rows)
+
+
+MARKERS = _marker_table()
+MARKER_NAMES = tuple(m[0] for m in MARKERS)
+NUM_MARKERS = len(MARKERS)
+assert NUM_MARKERS == 67, NUM_MARKERS
+HAND_MARKERS = tuple(i for i, m in enumerate(MARKERS)
+                     if m[1] in ("l_hand", "r_hand", "l_forearm", "r_forearm")
+                     and not m[0].endswith(("_front", "_out", "elbow")))
+
+
+def skeleton_size(joints: torch.Tensor) -> torch.Tensor:
+    """(B, T, J, 3) -> (B,): trunk (pelvis to head) plus mean leg length, mean over frames."""
+    def chain(names: tuple[str, ...]) -> torch.Tensor:
+        idx = [JOINT[n] for n in names]
+        return (joints[..., idx[1:], :] - joints[..., idx[:-1], :]).norm(dim=-1).sum(-1)
+
+    trunk = chain(("pelvis", "spine1", "spine2", "spine3", "neck", "head"))
+    legs = 0.5 * (chain(("l_hip", "l_knee", "l_ankle")) + chain(("r_hip", "r_knee", "r_ankle")))
+    return (trunk + legs).mean(-1)
+
+
+@dataclass(frozen=True)
+class BodyConfig:
+    radii: tuple[float, ...] = tuple(DEFAULT_RADII.tolist())
+    reference_size: float = REFERENCE_SIZE
+    scale_with_size: bool = True
+
+
+@dataclass(frozen=True)
+class Capsules:
+    """K capsules per frame: segment ends a, b (..., K, 3) and radius r (..., K)."""
+
+    a: torch.Tensor
+    b: torch.Tensor
+    r: torch.Tensor
+
+
+class CapsuleBody:
+    """The default body surface. All methods take joints (B, T, J, 3) in metres, z up."""
+
+    def __init__(self, config: BodyConfig | None = None) -> None:
+        self.config = config or BodyConfig()
+        self._radii = torch.tensor(self.config.radii, dtype=torch.float32)
+        assert self._radii.shape == (len(_BONES),)
+        self._start = [JOINT[b[1]] for b in _BONES]
+        self._end = [b[2] for b in _BONES]
+
+    def _points(self, joints: torch.Tensor, scale: torch.Tensor) -> dict[str, torch.Tensor]:
+        pts = {name: joints[..., i, :] for name, i in JOINT.items()}
+        for name, (root, towards, length) in END_SEGMENTS.items():
+            d = pts[root] - pts[towards]
+            d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+            pts[name] = pts[root] + d * length * scale[..., None]
+        return pts
+
+    def _scale(self, joints: torch.Tensor) -> torch.Tensor:
+        b, t = joints.shape[:2]
+        if not self.config.scale_with_size:
+            return joints.new_ones(b, t)
+        s = skeleton_size(joints) / self.config.reference_size  # (B,)
+        return s[:, None].expand(b, t)
+
+    def capsules(self, joints: torch.Tensor) -> Capsules:
+        """(B, T, J, 3) -> capsules with a, b (B, T, K, 3) and r (B, T, K)."""
+        assert joints.ndim == 4 and joints.shape[-2:] == (22, 3), joints.shape
+        scale = self._scale(joints)
+        pts = self._points(joints, scale)
+        a = joints[..., self._start, :]
+        b = torch.stack([pts[n] for n in self._end], dim=-2)
+        r = self._radii.to(joints) * scale[..., None]
+        return Capsules(a, b, r)
+
+    def signed_distance(self, joints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Signed distance of points (B, T, N, 3) to the body of joints (B, T, J, 3) -> (B, T, N).
+
+        Negative inside. The union of capsules: the minimum over capsules of the distance to
+        each capsule's segment minus its radius, exact outside the body; differentiable.
+        """
+        c = self.capsules(joints)
+        return capsule_sdf(c, points)
+
+    def markers(self, joints: torch.Tensor) -> torch.Tensor:
+        """(B, T, J, 3) -> (B, T, M, 3) marker positions on the body surface."""
+        c = self.capsules(joints)
+        yaw = heading(joints)  # (B, T)
+        fwd = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
+        up = torch.zeros_like(fwd)
+        up[..., 2] = 1.0
+        left = torch.linalg.cross(up, fwd)
+        bone = torch.tensor([BONE[m[1]] for m in MARKERS], device=joints.device)
+        s = torch.tensor([m[2] for m in MARKERS], dtype=joints.dtype, device=joints.device)
+        local = torch.tensor([m[3] for m in MARKERS], dtype=joints.dtype, device=joints.device)
+        d = (local[:, 0, None] * fwd[..., None, :] + local[:, 1, None] * left[..., None, :]
+             + local[:, 2, None] * up[..., None, :])  # (B, T, M, 3)
+        a, b, r = c.a[..., bone, :], c.b[..., bone, :], c.r[..., bone]
+        axis = b - a
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        cap = s > 1.0  # end-cap markers sit beyond the segment's end, along the bone
+        perp = d - (d * axis).sum(-1, keepdim=True) * axis
+        perp = perp / perp.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        direction = torch.where(cap[:, None], axis, perp)
+        base = a + s.clamp(max=1.0)[:, None] * (b - a)
+        m = base + r[..., None] * direction
+        # A marker that falls inside a neighbouring capsule moves out along its direction
+        # onto the union's surface (sphere tracing; a few steps converge for these shapes).
+        for _ in range(8):
+            depth = capsule_sdf(c, m).clamp(max=0.0)
+            m = m - depth[..., None] * direction
+        return m
+
+    def surface_samples(self, joints: torch.Tensor, count: int,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """``count`` points on the body surface of one frame (J, 3) -> (count, 3)."""
+        c = self.capsules(joints[None, None])
+        a, b, r = c.a[0, 0], c.b[0, 0], c.r[0, 0]
+        want, count = count, 3 * count  # about half of the raw samples lie inside other capsules
+        length = (b - a).norm(dim=-1)
+        area = 2 * torch.pi * r * length + 4 * torch.pi * r**2
+        k = torch.multinomial(area / area.sum(), count, replacement=True, generator=generator)
+        dirs = torch.randn(count, 3, generator=generator)
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        # A point of the capsule surface: the nearest segment point plus r along the normal.
+        axis = (b - a)[k] / length[k, None].clamp_min(1e-6)
+        along = (dirs * axis).sum(-1, keepdim=True)
+        cyl = torch.rand(count, generator=generator) < (2 * length[k] / (2 * length[k] + 4 * r[k]))
+        normal = torch.where(cyl[:, None], dirs - along * axis, dirs)
+        normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        t = torch.where(cyl, torch.rand(count, generator=generator), (along[:, 0] > 0).float())
+        pts = a[k] + t[:, None] * (b - a)[k] + r[k, None] * normal
+        keep = capsule_sdf(Capsules(a, b, r), pts) > -1e-4
+        return pts[keep][:want]
+
+    def mesh(self, joints: torch.Tensor) -> trimesh.Trimesh:
+        """A triangle mesh of one frame (J, 3), for viewing."""
+        c = self.capsules(joints[None, None].detach().double())
+        parts = []
+        for a, b, r in zip(c.a[0, 0].numpy(), c.b[0, 0].numpy(), c.r[0, 0].numpy(), strict=True):
+            length = float(np.linalg.norm(b - a))
+            cap = trimesh.creation.capsule(height=max(length, 1e-4), radius=float(r), count=[8, 8])
+            transform = trimesh.geometry.align_vectors([0, 0, 1], (b - a) / max(length, 1e-6))
+            transform[:3, 3] = (a + b) / 2
+            parts.append(cap.apply_transform(transform))
+        return trimesh.util.concatenate(parts)
+
+
+def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
+    """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
+    ab = c.b - c.a  # (..., K, 3)
+    ap = points[..., :, None, :] - c.a[..., None, :, :]  # (..., N, K, 3)
+    denom = (ab * ab).sum(-1).clamp_min(1e-12)[..., None, :]
+    t = ((ap * ab[..., None, :, :]).sum(-1) / denom).clamp(0.0, 1.0)  # (..., N, K)
+    closest = c.a[..., None, :, :] + t[..., None] * ab[..., None, :, :]
+    d = (points[..., :, None, :] - closest).norm(dim=-1) - c.r[..., None, :]
+    return d.min(dim=-1).values
+
+
+PARENTS = SMPL_PARENTS  # re-exported for viewers that draw the skeleton

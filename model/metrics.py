@@ -1,0 +1,65 @@
+"""Forecast metrics over the future frames, in the paper's units, and Best-of-Many.
+
+Every metric maps (prediction, truth) of shapes (B, S, F, ...) with S samples to (B, S): one
+value per window and sample; ``best_of_many`` takes the minimum over samples per window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from model import rotations
+from model.body import CapsuleBody
+from model.geometry import CONTACT_THRESHOLD, marker_object_distance, object_points_world
+from model.hoi import Motion
+
+NAMES = ("mpjpe_h", "trans_err", "rot_err", "mpjpe_o", "pene", "contact_floating")
+UNITS = {"mpjpe_h": "mm", "trans_err": "mm", "rot_err": "1e-3", "mpjpe_o": "mm",
+         "pene": "%", "contact_floating": "%"}
+FLOAT_THRESHOLD = 0.02  # m: truth touches, prediction farther than this from the object
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """S samples of future motion per window: each field is (B*S, F, ...), element-major."""
+
+    motion: Motion
+    samples: int
+
+
+def window_metrics(pred: Forecast, truth: Motion, object_points: torch.Tensor,
+                   body: CapsuleBody) -> dict[str, torch.Tensor]:
+    """All metrics per window and sample, (B, S) each.
+
+    Args:
+        pred: S samples of the F future frames of B windows.
+        truth: (B, F) true future frames.
+        object_points: (B, P, 3) object-frame surface points of each window's object.
+    """
+    s = pred.samples
+    t = truth.repeat(s)
+    p = pred.motion
+    b = truth.joints.shape[0]
+    pts = object_points.repeat_interleave(s, 0)
+    shape = (b, s)
+    mpjpe = (p.joints - t.joints).norm(dim=-1).mean((-1, -2)) * 1000
+    trans = (p.object_translation - t.object_translation).norm(dim=-1).mean(-1) * 1000
+    rot = rotations.quat_l1(p.object_quat(), t.object_quat()).mean(-1) * 1000
+    wp, wt = object_points_world(p, pts), object_points_world(t, pts)
+    mpjpe_o = (wp - wt).norm(dim=-1).mean((-1, -2)) * 1000
+    pene = (body.signed_distance(p.joints, wp) < 0).float().mean((-1, -2)) * 100
+    d_true = marker_object_distance(body.markers(t.joints), wt).min(-1).values  # (BS, F)
+    d_pred = marker_object_distance(body.markers(p.joints), wp).min(-1).values
+    touching = d_true < CONTACT_THRESHOLD
+    floating = touching & (d_pred > FLOAT_THRESHOLD)
+    floating_share = floating.float().sum(-1) / touching.float().sum(-1).clamp_min(1) * 100
+    out = {"mpjpe_h": mpjpe, "trans_err": trans, "rot_err": rot, "mpjpe_o": mpjpe_o,
+           "pene": pene, "contact_floating": floating_share}
+    return {k: v.reshape(shape) for k, v in out.items()}
+
+
+def best_of_many(per_sample: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """(B, S) per metric -> (B,): each metric's best sample per window."""
+    return {k: v.min(dim=1).values for k, v in per_sample.items()}
