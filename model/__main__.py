@@ -10,7 +10,8 @@ from model.data import default_data_root
 
 
 def main(argv: list[str] | None = None) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m model")
     parser.add_argument("--data", type=Path, default=default_data_root(),
                         help="the shared data folder (default: ../shared/data)")

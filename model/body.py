@@ -79,7 +79,7 @@ def _marker_table() -> tuple[tuple[str, str, float, tuple[float, float, float]],
     for p in ("l_", "r_"):
         out = _side(p, "")
         add(f"{p}hip_side", f"{p}pelvis", 1.0, out)
-        add(f"{p}collar_top", f"{p}collar", 0.6, "up")
+        add(f"{p}collar_back", f"{p}collar", 0.8, "back")
         add(f"{p}shoulder_top", f"{p}shoulder", 1.0, "up")
         add(f"{p}upperarm_front", f"{p}upperarm", 0.5, "front")
         add(f"{p}upperarm_back", f"{p}upperarm", 0.5, "back")
@@ -207,11 +207,11 @@ class CapsuleBody:
         direction = torch.where(cap[:, None], axis, perp)
         base = a + s.clamp(max=1.0)[:, None] * (b - a)
         m = base + r[..., None] * direction
-        # A marker that falls inside a neighbouring capsule moves out along its direction
-        # onto the union's surface (sphere tracing; a few steps converge for these shapes).
-        for _ in range(8):
-            depth = capsule_sdf(c, m).clamp(max=0.0)
-            m = m - depth[..., None] * direction
+        # A marker that falls inside a neighbouring capsule moves onto that capsule's surface
+        # along its normal, repeated until it lies on the union's surface.
+        for _ in range(6):
+            depth, normal = _deepest(c, m)
+            m = m - depth.clamp(max=0.0)[..., None] * normal
         return m
 
     def surface_samples(self, joints: torch.Tensor, count: int,
@@ -247,6 +247,21 @@ class CapsuleBody:
             transform[:3, 3] = (a + b) / 2
             parts.append(cap.apply_transform(transform))
         return trimesh.util.concatenate(parts)
+
+
+def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Union SDF at points (..., N, 3) and the outward normal of the capsule that decides it."""
+    ab = c.b - c.a
+    ap = points[..., :, None, :] - c.a[..., None, :, :]  # (..., N, K, 3)
+    denom = (ab * ab).sum(-1).clamp_min(1e-12)[..., None, :]
+    t = ((ap * ab[..., None, :, :]).sum(-1) / denom).clamp(0.0, 1.0)
+    offset = ap - t[..., None] * ab[..., None, :, :]  # from the segment to the point
+    length = offset.norm(dim=-1)
+    d = length - c.r[..., None, :]
+    k = d.argmin(dim=-1, keepdim=True)  # (..., N, 1)
+    off = offset.gather(-2, k[..., None].expand(*k.shape, 3)).squeeze(-2)
+    normal = off / off.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return d.gather(-1, k).squeeze(-1), normal
 
 
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:

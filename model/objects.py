@@ -16,8 +16,8 @@ grid cells within about one cell of the surface form a shell; cells that the she
 the fill leak: such an open object has no enclosed interior and counts as a thin shell. On
 the shell itself, a mesh decides the sign by the face normal of the nearest surface sample;
 a point cloud has no normals, so its shell cells are outside (distance >= 0) and only the
-enclosed interior is negative. Point clouds close their shell with a dilation of the mean
-point spacing, so that a sparse but complete scan still encloses its interior.
+enclosed interior is negative. The shell is widened by the mean spacing of the surface
+samples, so that a sparse but complete scan still encloses its interior.
 """
 
 from __future__ import annotations
@@ -261,11 +261,11 @@ def sdf_grid(asset: ObjectAsset, resolution: int = DEFAULT_SDF_RESOLUTION,
             mesh, dense_samples, seed=_seed_of(asset.object_id))
         samples = np.concatenate([samples, mesh.vertices])
         normals = np.concatenate([mesh.face_normals[face_idx], mesh.vertex_normals])
-        shell_width = 0.9 * cell
     else:
         samples, normals = asset.vertices.astype(np.float64), None
-        spacing = float(np.mean(cKDTree(samples).query(samples, k=2)[0][:, 1]))
-        shell_width = max(0.9 * cell, 0.75 * spacing)
+    # The shell must close between grid nodes and between surface samples alike.
+    spacing = float(np.mean(cKDTree(samples).query(samples, k=2)[0][:, 1]))
+    shell_width = 0.9 * cell + spacing
     dist, nearest = _surface_distance(samples, nodes, resolution, lo, hi, cell)
     shell = (dist < shell_width).reshape((resolution,) * 3)
     interior = ndimage.binary_fill_holes(shell) & ~shell

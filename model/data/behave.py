@@ -73,8 +73,12 @@ def load_sequence(
                         f"{obj['angles'].shape[0]} object frames")
     path = Path(smplh_model_path)
     ext = "npz" if path.suffix == ".npz" or any(path.glob("*.npz")) else "pkl"
+    # Only the 22 body joints are used: skip smplx's vertex-picked extra keypoints (face,
+    # feet, fingertips), whose vertex ids assume the full 6890-vertex template.
+    no_extras = {"vertex_ids": {k: 0 for k in ("nose", "reye", "leye", "rear", "lear")},
+                 "use_hands": False, "use_feet_keypoints": False}
     body = smplx.create(str(path), model_type="smplh", gender=gender, use_pca=False,
-                        num_betas=10, batch_size=t, ext=ext)
+                        num_betas=10, batch_size=t, ext=ext, **no_extras)
     as_t = lambda a: torch.from_numpy(a).float()  # noqa: E731
     poses = human["poses"]
     with torch.no_grad():

@@ -1,0 +1,98 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from model import rotations
+from model.body import MARKER_NAMES, NUM_MARKERS, CapsuleBody, skeleton_size
+from model.data import procedural
+from model.hoi import Motion
+
+
+@pytest.fixture
+def joints():
+    return Motion.from_sequences([procedural.untouched(frames=20)]).joints  # (1, 20, 22, 3)
+
+
+def _dense_capsule_surface(a, b, r, n=20000, seed=0):
+    """Brute force: many points on each capsule's surface, kept if on the union's surface."""
+    g = np.random.default_rng(seed)
+    pts = []
+    for ai, bi, ri in zip(a, b, r, strict=True):
+        t = g.uniform(0, 1, n)
+        d = g.normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        axis = (bi - ai) / np.linalg.norm(bi - ai)
+        d_perp = d - (d @ axis)[:, None] * axis
+        d_perp /= np.linalg.norm(d_perp, axis=1, keepdims=True)
+        pts.append(ai + t[:, None] * (bi - ai) + ri * d_perp)  # cylinder part
+        pts.append(ai + ri * d)
+        pts.append(bi + ri * d)  # end spheres
+    return np.concatenate(pts)
+
+
+def test_capsule_sdf_matches_brute_force(joints):
+    body = CapsuleBody()
+    j = joints[:, :1]
+    c = body.capsules(j)
+    a, b, r = (x[0, 0].double().numpy() for x in (c.a, c.b, c.r))
+    surf = _dense_capsule_surface(a, b, r)
+    q = np.random.default_rng(1).uniform([-0.6, -0.6, 0], [0.6, 0.6, 1.9], (2000, 3))
+    sdf = body.signed_distance(j.double(), torch.from_numpy(q)[None, None])[0, 0].numpy()
+    outside = sdf > 0.01
+    union_surface = surf[body.signed_distance(j.double(), torch.from_numpy(surf)[None, None])
+                         [0, 0].numpy() > -1e-6]
+    brute = cKDTree(union_surface).query(q[outside])[0]
+    assert np.abs(brute - sdf[outside]).max() < 0.006
+
+
+def test_sdf_gradient_flows_to_joints(joints):
+    j = joints[:, :2].clone().requires_grad_(True)
+    p = torch.tensor([[[[0.3, 0.0, 1.0]]]]).expand(1, 2, 1, 3)
+    CapsuleBody().signed_distance(j, p).sum().backward()
+    assert torch.isfinite(j.grad).all() and j.grad.abs().sum() > 0
+
+
+def test_markers_on_surface_and_rigid(joints):
+    body = CapsuleBody()
+    assert NUM_MARKERS == 67 and len(set(MARKER_NAMES)) == 67
+    m = body.markers(joints)
+    assert m.shape == (1, 20, 67, 3)
+    # On the body's surface; where two capsules meet in a crevice, a marker may stay up to
+    # 1.5 cm inside the neighbour (its own capsule's surface), never outside the body.
+    sd = body.signed_distance(joints, m)
+    assert sd.max() < 1e-4 and sd.min() > -0.015
+    assert (sd.abs() < 1e-3).float().mean() > 0.95
+    # Stable under motion: a rigidly moved body carries its markers rigidly.
+    r = rotations.rot_z(torch.tensor(1.1))
+    moved = joints @ r.T + torch.tensor([2.0, -1.0, 0.0])
+    torch.testing.assert_close(body.markers(moved), m @ r.T + torch.tensor([2.0, -1.0, 0.0]),
+                               atol=1e-5, rtol=0)
+
+
+def test_hand_markers_are_at_the_hands(joints):
+    body = CapsuleBody()
+    m = body.markers(joints)[0, 0]
+    j = joints[0, 0]
+    palm = MARKER_NAMES.index("l_palm")
+    assert (m[palm] - j[20]).norm() < 0.1  # l_wrist
+    assert m[MARKER_NAMES.index("head_top"), 2] > j[15, 2]
+
+
+def test_radii_scale_with_skeleton(joints):
+    body = CapsuleBody()
+    small = joints * 0.6
+    assert math.isclose(float(skeleton_size(small)), 0.6 * float(skeleton_size(joints)),
+                        rel_tol=1e-5)
+    torch.testing.assert_close(body.capsules(small).r, 0.6 * body.capsules(joints).r)
+
+
+def test_surface_samples_and_mesh(joints):
+    body = CapsuleBody()
+    pts = body.surface_samples(joints[0, 0], 1000, torch.Generator().manual_seed(0))
+    assert pts.shape == (1000, 3)
+    assert body.signed_distance(joints[:, :1], pts[None, None]).abs().max() < 1e-4
+    mesh = body.mesh(joints[0, 0])
+    assert len(mesh.faces) > 1000 and mesh.bounds[1][2] > 1.6
