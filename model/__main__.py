@@ -18,7 +18,18 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser("data-report", help="sequences, body calibration, sanity baselines")
     rep.add_argument("--out", type=Path, help="also write the report to this file")
+    tr = sub.add_parser("train", help="train a model")
+    tr.add_argument("what", choices=["diffusion"])
+    tr.add_argument("--config", default="default", help="named network config")
+    tr.add_argument("--run", type=Path, default=None, help="run folder (resumes if present)")
+    tr.add_argument("--ship", type=Path, default=Path("checkpoints/diffusion.pt"))
+    tr.add_argument("overrides", nargs="*", help="KEY=VALUE for the network or training config")
     args = parser.parse_args(argv)
+    if args.command == "train":
+        from model.train import run_training
+
+        run_training(args)
+        return
     if args.command == "data-report":
         from model.report import data_report
 

@@ -1,0 +1,1 @@
+"""DDPM noise schedules (plain, immutable data) and the sampler (a pure function)."""
