@@ -24,7 +24,24 @@ def main(argv: list[str] | None = None) -> None:
     tr.add_argument("--run", type=Path, default=None, help="run folder (resumes if present)")
     tr.add_argument("--ship", type=Path, default=Path("checkpoints/diffusion.pt"))
     tr.add_argument("overrides", nargs="*", help="KEY=VALUE for the network or training config")
+    ev = sub.add_parser("evaluate", help="the forecast table on the val split")
+    from model.evaluate import add_arguments
+
+    add_arguments(ev)
+    be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
+    be.add_argument("--configs", nargs="+", default=["default", "paper"])
+    be.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
+    if args.command == "evaluate":
+        from model.evaluate import main as evaluate_main
+
+        evaluate_main(args)
+        return
+    if args.command == "bench":
+        from model.bench import main as bench_main
+
+        bench_main(args)
+        return
     if args.command == "train":
         from model.train import run_training
 

@@ -95,6 +95,7 @@ class Predictor:
         ddim: bool = False,
         x0_hook: CorrectionHook | None = None,
         on_step: Callable[[int], None] | None = None,
+        sampler: sampling.Sampler | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
 
@@ -114,8 +115,9 @@ class Predictor:
         pts = subsample_points(points, SHAPE_POINTS, generator).repeat_interleave(samples, 0)
         schedule = respace(self.base_schedule, steps)
         shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
-        out = sampling.sample(self.net, schedule, Condition(feats, pts), shape, generator,
-                              x0_hook=x0_hook, ddim=ddim, on_step=on_step)
+        out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts), shape,
+                                           generator, x0_hook=x0_hook, ddim=ddim,
+                                           on_step=on_step)
         m = Motion.from_features(self.normalizer.denormalize(out.x0)).frame_slice(PAST)
         rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                           frame.yaw.repeat_interleave(samples, 0))
@@ -133,6 +135,7 @@ class Predictor:
         ddim: bool = False,
         hook_factory: Callable[[Motion, torch.Tensor], CorrectionHook | None] | None = None,
         on_step: Callable[[int], None] | None = None,
+        sampler: sampling.Sampler | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
 
@@ -151,7 +154,7 @@ class Predictor:
             start = time.perf_counter()
             hook = hook_factory(history, pts) if hook_factory else None
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
-                                    ddim=ddim, x0_hook=hook, on_step=on_step)
+                                    ddim=ddim, x0_hook=hook, on_step=on_step, sampler=sampler)
             take = min(FUTURE, horizon - produced)
             fut = r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,

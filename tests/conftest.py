@@ -12,3 +12,8 @@ def data_root() -> Path:
     if not (DATA / "omomo" / "sequences").exists():
         pytest.skip(f"shared data folder not found at {DATA}")
     return DATA
+
+import torch  # noqa: E402
+
+# Tests are small; one thread avoids oversubscribing the 2 cores with server subprocesses.
+torch.set_num_threads(1)

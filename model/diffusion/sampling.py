@@ -10,7 +10,7 @@ benchmarks).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -43,6 +43,51 @@ class SampleOutput:
     hook_steps: list[int] = field(default_factory=list)  # original t at which the hook ran
 
 
+def reverse_process(
+    schedule: Schedule,
+    shape: tuple[int, ...],
+    generator: torch.Generator | None = None,
+    *,
+    x0_hook: X0Hook | None = None,
+    ddim: bool = False,
+    on_step: Callable[[int], None] | None = None,
+) -> Generator[tuple[torch.Tensor, torch.Tensor], torch.Tensor, SampleOutput]:
+    """The reverse process as a coroutine: yields (x_t, t) and is sent back the x0 estimate.
+
+    This is ``sample`` without the network, so a batcher can run the steps of many calls
+    through one network call. Returns (StopIteration.value) the SampleOutput.
+    """
+    device = schedule.alpha_bar.device
+    x = torch.randn(shape, generator=generator, device=device)
+    out = SampleOutput(x0=x)
+    ab, ab_prev = schedule.alpha_bar, schedule.alpha_bar_prev
+    for i in reversed(range(len(schedule))):
+        if on_step is not None:
+            on_step(i)
+        t = int(schedule.timesteps[i])
+        x0 = yield x, torch.full((shape[0],), t, dtype=torch.long)
+        if x0_hook is not None:
+            new = x0_hook(x0, StepInfo(i, t, schedule.num_train_timesteps))
+            if new is not x0:
+                out.hook_steps.append(t)
+            x0 = new
+        if i == 0:
+            x = x0
+            break
+        a, a_prev = float(ab[i]), float(ab_prev[i])
+        if ddim:
+            eps = (x - a**0.5 * x0) / (1 - a) ** 0.5
+            x = a_prev**0.5 * x0 + (1 - a_prev) ** 0.5 * eps
+        else:
+            beta = 1 - a / a_prev
+            mean = (a_prev**0.5 * beta / (1 - a)) * x0 + ((1 - beta) ** 0.5 * (1 - a_prev)
+                                                          / (1 - a)) * x
+            var = beta * (1 - a_prev) / (1 - a)
+            x = mean + var**0.5 * torch.randn(shape, generator=generator, device=device)
+    out.x0 = x
+    return out
+
+
 def sample(
     denoiser: Denoiser,
     schedule: Schedule,
@@ -68,35 +113,17 @@ def sample(
     Returns:
         SampleOutput with x0 and the original timesteps at which the hook was applied.
     """
-    device = schedule.alpha_bar.device
-    x = torch.randn(shape, generator=generator, device=device)
     memory = denoiser.encode(condition) if cache_encoder else None
-    out = SampleOutput(x0=x)
-    ab = schedule.alpha_bar
-    ab_prev = schedule.alpha_bar_prev
-    for i in reversed(range(len(schedule))):
-        if on_step is not None:
-            on_step(i)
-        t = int(schedule.timesteps[i])
+    steps = reverse_process(schedule, shape, generator, x0_hook=x0_hook, ddim=ddim,
+                            on_step=on_step)
+    x_t, t = next(steps)
+    while True:
         mem = memory if cache_encoder else denoiser.encode(condition)
-        x0 = denoiser.decode(x, torch.full((shape[0],), t, dtype=torch.long), mem)
-        if x0_hook is not None:
-            new = x0_hook(x0, StepInfo(i, t, schedule.num_train_timesteps))
-            if new is not x0:
-                out.hook_steps.append(t)
-            x0 = new
-        if i == 0:
-            x = x0
-            break
-        a, a_prev = float(ab[i]), float(ab_prev[i])
-        if ddim:
-            eps = (x - a**0.5 * x0) / (1 - a) ** 0.5
-            x = a_prev**0.5 * x0 + (1 - a_prev) ** 0.5 * eps
-        else:
-            beta = 1 - a / a_prev
-            mean = (a_prev**0.5 * beta / (1 - a)) * x0 + ((1 - beta) ** 0.5 * (1 - a_prev)
-                                                          / (1 - a)) * x
-            var = beta * (1 - a_prev) / (1 - a)
-            x = mean + var**0.5 * torch.randn(shape, generator=generator, device=device)
-    out.x0 = x
-    return out
+        try:
+            x_t, t = steps.send(denoiser.decode(x_t, t, mem))
+        except StopIteration as done:
+            return done.value
+
+
+# The signature of ``sample``, which a batcher may replace.
+Sampler = Callable[..., SampleOutput]

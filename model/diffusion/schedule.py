@@ -67,5 +67,6 @@ def respace(base: Schedule, steps: int) -> Schedule:
         raise ValueError(f"steps must be in [1, {n}], got {steps}")
     if steps == n:
         return base
-    kept = torch.unique(torch.round(torch.linspace(0, n - 1, steps)).long())
+    kept = torch.unique(torch.round(torch.linspace(0, n - 1, steps)).long()) if steps > 1 \
+        else torch.tensor([n - 1])
     return Schedule(base.timesteps[kept], base.alpha_bar[kept], base.num_train_timesteps)

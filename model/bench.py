@@ -1,0 +1,112 @@
+"""``python -m model bench``: the cost of one 25-frame window.
+
+For each network config (untrained weights: the cost does not depend on their values) and
+each step count: seconds per window at batch 1 and 8, the share of time in the encoder, the
+decoder and the rest of the sampler, the same window with the encoder recomputed at every
+step (as a ratio), and the peak resident memory of a fresh process running that config.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+
+import torch
+
+from model.diffusion import sampling
+from model.diffusion.schedule import cosine, respace
+from model.hoi import FEATURE_DIMS, FUTURE, PAST
+from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+
+STEPS = (1000, 100, 50, 20)
+BATCHES = (1, 8)
+
+
+class _Timed:
+    """Wraps a denoiser and adds up the time spent in encode and in decode."""
+
+    def __init__(self, net: InteractionDenoiser) -> None:
+        self.net, self.enc, self.dec = net, 0.0, 0.0
+
+    def encode(self, cond):
+        t = time.perf_counter()
+        out = self.net.encode(cond)
+        self.enc += time.perf_counter() - t
+        return out
+
+    def decode(self, x, t, memory):
+        s = time.perf_counter()
+        out = self.net.decode(x, t, memory)
+        self.dec += time.perf_counter() - s
+        return out
+
+
+@torch.no_grad()
+def time_window(net: InteractionDenoiser, steps: int, batch: int, repeats: int,
+                cache_encoder: bool = True) -> dict[str, float]:
+    cond = Condition(torch.randn(batch, PAST, FEATURE_DIMS), torch.randn(batch, 256, 3))
+    schedule = respace(cosine(), steps)
+    timed = _Timed(net)
+    sampling.sample(timed, schedule, cond, (batch, PAST + FUTURE, FEATURE_DIMS),
+                    torch.Generator().manual_seed(0), cache_encoder=cache_encoder)  # warm-up
+    timed.enc = timed.dec = 0.0
+    t0 = time.perf_counter()
+    for r in range(repeats):
+        sampling.sample(timed, schedule, cond, (batch, PAST + FUTURE, FEATURE_DIMS),
+                        torch.Generator().manual_seed(r), cache_encoder=cache_encoder)
+    total = (time.perf_counter() - t0) / repeats
+    return {"seconds": total, "encoder": timed.enc / repeats / total,
+            "decoder": timed.dec / repeats / total}
+
+
+def _peak_rss_mb(config: str) -> float:
+    """Peak RSS of a fresh process that builds the config and samples one 50-step window."""
+    code = (
+        "import resource, torch\n"
+        "from model.bench import time_window\n"
+        "from model.nets.denoiser import CONFIGS, InteractionDenoiser\n"
+        f"net = InteractionDenoiser(CONFIGS[{config!r}]).eval()\n"
+        "time_window(net, 50, 8, 1)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def run(configs: list[str], repeats: int) -> list[dict]:
+    rows = []
+    for name in configs:
+        net = InteractionDenoiser(CONFIGS[name]).eval()
+        params = sum(p.numel() for p in net.parameters()) / 1e6
+        peak = _peak_rss_mb(name)
+        for steps in STEPS:
+            reps = 1 if steps >= 1000 and name == "paper" else repeats
+            for batch in BATCHES:
+                r = time_window(net, steps, batch, reps)
+                no_cache = time_window(net, steps, batch, 1, cache_encoder=False) \
+                    if steps <= 100 else None
+                rows.append({"config": name, "params_m": params, "steps": steps, "batch": batch,
+                             **r, "recompute_ratio": (no_cache["seconds"] / r["seconds"])
+                             if no_cache else float("nan"), "peak_rss_mb": peak})
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    lines = ["| config | params (M) | steps | batch | s / window | encoder | decoder | rest | "
+             "encoder every step (x) | peak RSS (MB) |", "|---" * 10 + "|"]
+    for r in rows:
+        rest = 1 - r["encoder"] - r["decoder"]
+        lines.append(f"| {r['config']} | {r['params_m']:.2f} | {r['steps']} | {r['batch']} | "
+                     f"{r['seconds']:.3f} | {r['encoder']:.1%} | {r['decoder']:.1%} | "
+                     f"{rest:.1%} | {r['recompute_ratio']:.2f} | {r['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
+
+
+def main(args) -> None:
+    rows = run(args.configs, args.repeats)
+    print(f"machine: {platform.processor() or platform.machine()}, "
+          f"{torch.get_num_threads()} torch threads, torch {torch.__version__}")
+    print(format_rows(rows))
+    print(json.dumps(rows), file=sys.stderr)

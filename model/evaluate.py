@@ -1,0 +1,96 @@
+"""``python -m model evaluate``: the forecast table on the val split.
+
+Rows: zero velocity, constant velocity, diffusion without correction; at 25 future frames
+(one window) and 100 (autoregressive rollout); Best-of-Many at 1, 5 and 10 samples (the first
+k of the same 10 samples). Windows start every ``stride`` frames of the val sequences.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import torch
+
+from model import baselines, metrics
+from model.body import CapsuleBody
+from model.data import omomo
+from model.data.windows import make_windows, split_by_sequence
+from model.hoi import PAST, Motion
+from model.predictor import DEFAULT_STEPS, Predictor
+from model.report import format_table
+
+log = logging.getLogger(__name__)
+
+
+def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
+                       samples: int, steps: int, seed: int, batch: int = 64) -> Motion:
+    """(B, H) pasts -> (B*S, horizon) futures, in chunks of ``batch`` windows."""
+    outs = []
+    for s in range(0, past.joints.shape[0], batch):
+        chunk = Motion(past.joints[s:s + batch], past.object_rotation[s:s + batch],
+                       past.object_translation[s:s + batch])
+        windows = list(pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
+                                    steps=steps, seed=seed + s))
+        m = windows[0].future
+        for w in windows[1:]:
+            m = m.cat(w.future)
+        outs.append(m)
+    return Motion(torch.cat([o.joints for o in outs]), torch.cat([o.object_rotation for o in outs]),
+                  torch.cat([o.object_translation for o in outs]))
+
+
+def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
+             samples: list[int], steps: int, seed: int = 0) -> dict[str, dict[str, float]]:
+    body = CapsuleBody()
+    pred = Predictor.load(checkpoint)
+    seqs = omomo.load_all(data_root / "omomo")
+    names = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])[split]
+    chosen = [s for s in seqs if s.name in names]
+    points = {n: torch.from_numpy(omomo.load_object_points(data_root / "omomo", n))
+              for n in {s.object_name for s in chosen}}
+    rows: dict[str, dict[str, float]] = {}
+    max_s = max(samples)
+    for h in horizons:
+        w = make_windows(chosen, stride=10 if h <= 25 else 30, length=PAST + h)
+        past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
+        pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
+        log.info("horizon %d: %d windows", h, len(w))
+        for name, fn in (("zero velocity", baselines.zero_velocity),
+                         ("constant velocity", baselines.constant_velocity)):
+            m = metrics.window_metrics(metrics.Forecast(fn(past, h), 1), fut, pts, body)
+            rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
+        t0 = time.perf_counter()
+        f = forecast_diffusion(pred, past, pts, h, max_s, steps, seed)
+        secs = time.perf_counter() - t0
+        per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body)  # (B, S)
+        for k in samples:
+            bom = metrics.best_of_many({n: v[:, :k] for n, v in per.items()})
+            rows[f"diffusion, {h} frames, {k} sample{'s' if k > 1 else ''}"] = {
+                n: float(v.mean()) for n, v in bom.items()}
+        rows[f"_cost, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
+    return rows
+
+
+def main(args) -> None:
+    rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
+                    args.steps, args.seed)
+    cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
+           f"--horizon {' '.join(map(str, args.horizon))} "
+           f"--samples {' '.join(map(str, args.samples))} --steps {args.steps}")
+    print(f"`{cmd}`\n")
+    print(format_table(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"command": cmd, "rows": rows}, indent=2))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--checkpoint", type=Path, default=Path("checkpoints/diffusion.pt"))
+    p.add_argument("--split", default="val", choices=["train", "val"])
+    p.add_argument("--horizon", type=int, nargs="+", default=[25, 100])
+    p.add_argument("--samples", type=int, nargs="+", default=[1, 5, 10])
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path)

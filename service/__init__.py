@@ -1,0 +1,1 @@
+"""The InterDiff prediction service: HTTP (FastAPI) and gRPC in one process."""

@@ -1,0 +1,72 @@
+"""``python -m service``: HTTP and gRPC in one process, one model instance.
+
+Start-up: both servers listen at once (liveness answers), the model loads and is warmed by
+one real prediction in the background, and only then readiness turns true (HTTP
+/v2/health/ready, gRPC health SERVING). SIGTERM: readiness turns false, new predictions get
+503 / UNAVAILABLE, in-flight work finishes within ``INTERDIFF_SHUTDOWN_GRACE_S``, then exit.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import uvicorn
+
+from service.engine import Engine
+from service.grpc_api import build_server, set_serving
+from service.http_app import create_app
+from service.settings import Settings
+
+log = logging.getLogger("service")
+
+
+class DrainingServer(uvicorn.Server):
+    """A uvicorn server that first marks the engine draining when told to exit."""
+
+    def __init__(self, config: uvicorn.Config, on_exit) -> None:
+        super().__init__(config)
+        self._on_exit = on_exit
+
+    def handle_exit(self, sig, frame) -> None:
+        self._on_exit()
+        super().handle_exit(sig, frame)
+
+
+def main() -> None:
+    settings = Settings()
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    engine = Engine(settings)
+    grpc_server, health_servicer, grpc_port = build_server(settings, engine)
+    grpc_server.start()
+    log.info("gRPC listening on %s:%d", settings.host, grpc_port)
+
+    def load() -> None:
+        engine.load_and_warm()
+        if engine.ready.is_set() and not engine.draining.is_set():
+            set_serving(health_servicer, True)
+            log.info("ready")
+
+    def drain() -> None:
+        if not engine.draining.is_set():
+            log.info("draining: refusing new work, finishing in-flight requests (grace %.0f s)",
+                     settings.shutdown_grace_s)
+            engine.draining.set()
+            set_serving(health_servicer, False)
+
+    threading.Thread(target=load, name="load", daemon=True).start()
+    config = uvicorn.Config(create_app(settings, engine), host=settings.host,
+                            port=settings.http_port, log_level=settings.log_level.lower(),
+                            timeout_graceful_shutdown=int(settings.shutdown_grace_s),
+                            access_log=False)
+    log.info("HTTP listening on %s:%d", settings.host, settings.http_port)
+    DrainingServer(config, drain).run()
+    drain()
+    grpc_server.stop(settings.shutdown_grace_s).wait()
+    engine.close()
+    log.info("stopped")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Runs the diffusion steps of concurrent requests through one network call.
+
+Each window a request samples becomes a job: the reverse process as a coroutine
+(``model.diffusion.sampling.reverse_process``) plus the encoder output of its condition. One
+worker thread owns the network: at each tick it takes the waiting jobs' x_t (up to
+``max_rows`` sample rows, rotating so every job progresses), runs ``decode`` once on their
+concatenation, and sends each job its slice of x0. A new job joins at the next tick; when the
+worker is idle it waits up to ``max_wait_s`` for company before the first step. A cancelled
+job, or one past its deadline, leaves at the next step.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from model.diffusion import sampling
+from model.diffusion.schedule import Schedule
+from service import metrics
+
+log = logging.getLogger(__name__)
+
+
+class Cancelled(Exception):
+    """The client went away or cancelled."""
+
+
+class DeadlineExceeded(Exception):
+    """The client's deadline passed before the work was done."""
+
+
+@dataclass
+class _Job:
+    condition: Any
+    steps: Generator
+    rows: int
+    cancel: threading.Event | None
+    deadline: float | None
+    enqueued: float = field(default_factory=time.monotonic)
+    memory: torch.Tensor | None = None
+    pending: tuple[torch.Tensor, torch.Tensor] | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+    result: sampling.SampleOutput | None = None
+    error: BaseException | None = None
+
+    def finish(self, result: sampling.SampleOutput | None = None,
+               error: BaseException | None = None) -> None:
+        self.result, self.error = result, error
+        self.done.set()
+
+
+class Batcher:
+    def __init__(self, net: torch.nn.Module, max_rows: int, max_wait_s: float) -> None:
+        self.net, self.max_rows, self.max_wait_s = net, max_rows, max_wait_s
+        self._incoming: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="batcher", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def sampler(self, cancel: threading.Event | None = None,
+                deadline: float | None = None) -> sampling.Sampler:
+        """A function with ``sampling.sample``'s signature that runs through this batcher."""
+
+        def run(denoiser, schedule: Schedule, condition, shape, generator=None, *,
+                x0_hook=None, ddim=False, cache_encoder=True,
+                on_step: Callable[[int], None] | None = None) -> sampling.SampleOutput:
+            assert denoiser is self.net, "the batcher serves one network"
+            steps = sampling.reverse_process(schedule, shape, generator, x0_hook=x0_hook,
+                                             ddim=ddim, on_step=on_step)
+            job = _Job(condition, steps, shape[0], cancel, deadline)
+            self._incoming.put(job)
+            job.done.wait()
+            if job.error is not None:
+                raise job.error
+            assert job.result is not None
+            return job.result
+
+        return run
+
+    # The worker thread.
+
+    def _start(self, job: _Job, active: list[_Job]) -> None:
+        metrics.QUEUE_WAIT.observe(time.monotonic() - job.enqueued)
+        try:
+            with torch.no_grad():
+                job.memory = self.net.encode(job.condition)
+                job.pending = next(job.steps)
+            active.append(job)
+        except BaseException as e:  # noqa: BLE001 - handed to the waiting request
+            job.finish(error=e)
+
+    def _expired(self, job: _Job, now: float) -> BaseException | None:
+        if job.cancel is not None and job.cancel.is_set():
+            return Cancelled("cancelled")
+        if job.deadline is not None and now > job.deadline:
+            return DeadlineExceeded("deadline exceeded")
+        return None
+
+    def _loop(self) -> None:
+        active: list[_Job] = []
+        while not self._stop.is_set():
+            if not active:
+                try:
+                    self._start(self._incoming.get(timeout=0.1), active)
+                except queue.Empty:
+                    continue
+                until = time.monotonic() + self.max_wait_s
+                while time.monotonic() < until:
+                    try:
+                        self._start(self._incoming.get(timeout=max(0.0, until - time.monotonic())),
+                                    active)
+                    except queue.Empty:
+                        break
+            while True:
+                try:
+                    self._start(self._incoming.get_nowait(), active)
+                except queue.Empty:
+                    break
+            now = time.monotonic()
+            for job in list(active):
+                err = self._expired(job, now)
+                if err is not None:
+                    active.remove(job)
+                    job.finish(error=err)
+            if not active:
+                continue
+            chosen, rows = [], 0
+            for job in active:
+                if chosen and rows + job.rows > self.max_rows:
+                    continue
+                chosen.append(job)
+                rows += job.rows
+            self._tick(chosen, rows)
+            for job in chosen:  # rotate so that jobs left out this tick go first next time
+                if job in active:
+                    active.remove(job)
+                    if not job.done.is_set():
+                        active.append(job)
+
+    def _tick(self, jobs: list[_Job], rows: int) -> None:
+        t0 = time.perf_counter()
+        try:
+            with torch.no_grad():
+                x = torch.cat([j.pending[0] for j in jobs])
+                t = torch.cat([j.pending[1] for j in jobs])
+                mem = torch.cat([j.memory for j in jobs])
+                x0 = self.net.decode(x, t, mem)
+        except BaseException as e:  # noqa: BLE001
+            log.exception("batched network call failed")
+            for j in jobs:
+                j.finish(error=e)
+            return
+        metrics.BATCH_ROWS.observe(rows)
+        metrics.STEPS.inc(len(jobs))
+        metrics.STEP_SECONDS.inc(time.perf_counter() - t0)
+        offset = 0
+        for j in jobs:
+            part = x0[offset:offset + j.rows]
+            offset += j.rows
+            try:
+                with torch.no_grad():
+                    j.pending = j.steps.send(part)
+            except StopIteration as done:
+                j.finish(result=done.value)
+            except BaseException as e:  # noqa: BLE001 - e.g. the correction hook failed
+                j.finish(error=e)

@@ -1,0 +1,279 @@
+"""The prediction engine: the one model instance, request validation, admission, rollout.
+
+Transport-neutral: the HTTP app and the gRPC servicer turn their requests into
+``PredictParams`` and the engine's exceptions into status codes.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from model.data import procedural
+from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
+from model.objects import ObjectAsset, surface_points
+from model.predictor import Predictor
+from model.rotations import matrix_to_quat, quat_to_matrix
+from service import metrics
+from service.batcher import Batcher
+from service.registry import DirectoryStore, RedisStore, Registry, StoreUnavailable
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+class InvalidArgument(ValueError):
+    def __init__(self, field_name: str, message: str) -> None:
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+
+
+class NotReady(RuntimeError):
+    """The model is not loaded and warm yet, or the service is draining."""
+
+
+class QueueFull(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class PredictParams:
+    object_id: str
+    joints: np.ndarray  # (H, 22, 3)
+    object_rotation: np.ndarray  # (H, 4) x y z w
+    object_translation: np.ndarray  # (H, 3)
+    horizon: int | None = None
+    samples: int | None = None
+    steps: int | None = None
+    correction: bool | None = None
+    seed: int | None = None
+
+
+@dataclass
+class WindowOut:
+    index: int
+    first_frame: int
+    frames: list[list[dict]]  # [sample][frame] -> {joints, object_rotation, object_translation}
+    diagnostics: dict
+
+
+@dataclass
+class RolloutSummary:
+    object_id: str
+    horizon: int
+    samples: int
+    steps: int
+    correction: bool
+    seed: int
+    windows: int = 0
+    compute_seconds: float = 0.0
+    model: str = "interdiff"
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"object_id": self.object_id, "horizon": self.horizon, "samples": self.samples,
+                "steps": self.steps, "correction": self.correction, "seed": self.seed,
+                "windows": self.windows, "compute_seconds": self.compute_seconds,
+                "model": self.model}
+
+
+def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InvalidArgument(name, f"not a numeric array ({e})") from None
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape,
+                                                                           strict=True)):
+        want = " x ".join("H" if s is None else str(s) for s in shape)
+        raise InvalidArgument(name, f"expected shape {want}, got {' x '.join(map(str, a.shape))}")
+    if not np.isfinite(a).all():
+        raise InvalidArgument(name, "contains NaN or infinite values")
+    return a
+
+
+class Engine:
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        if settings.redis_url:
+            self.store: RedisStore | DirectoryStore = RedisStore(settings.redis_url,
+                                                                 settings.redis_timeout_s)
+        else:
+            self.store = DirectoryStore(settings.object_dir)
+        log.info("object store: %s", self.store.name if settings.redis_url is None
+                 else f"redis ({settings.redis_url})")
+        self.registry = Registry(self.store, points=settings.surface_points,
+                                 sdf_resolution=settings.sdf_resolution,
+                                 ttl_s=settings.derived_ttl_s,
+                                 local_capacity=settings.local_cache_objects)
+        self.predictor: Predictor | None = None
+        self.batcher: Batcher | None = None
+        self.ready = threading.Event()
+        self.draining = threading.Event()
+        self._admitted = 0
+        self._admit_lock = threading.Lock()
+        self.load_error: str | None = None
+
+    # Life cycle.
+
+    def load_and_warm(self) -> None:
+        """Load the checkpoint once, run one real prediction, then report ready."""
+        try:
+            s = self.settings
+            if s.torch_threads:
+                torch.set_num_threads(s.torch_threads)
+            t0 = time.perf_counter()
+            self.predictor = Predictor.load(s.diffusion_checkpoint)
+            self.batcher = Batcher(self.predictor.net, s.max_batch, s.max_wait_ms / 1000)
+            self._warm()
+            log.info("model %s loaded and warm in %.1f s", s.diffusion_checkpoint,
+                     time.perf_counter() - t0)
+            self.ready.set()
+        except Exception as e:
+            self.load_error = f"{type(e).__name__}: {e}"
+            log.exception("model failed to load")
+
+    def _warm(self) -> None:
+        assert self.predictor is not None and self.batcher is not None
+        seq = procedural.carry(frames=PAST)
+        box = ObjectAsset.from_points(procedural.box_points((0.3, 0.33, 0.3)))
+        pts = torch.from_numpy(surface_points(box, self.settings.surface_points).points)[None]
+        past = Motion.from_sequences([seq])
+        list(self.predictor.rollout(past, pts, FUTURE, steps=self.settings.default_steps,
+                                    sampler=self.batcher.sampler()))
+
+    def close(self) -> None:
+        if self.batcher is not None:
+            self.batcher.close()
+
+    @property
+    def in_flight(self) -> int:
+        return self._admitted
+
+    def metadata(self) -> dict:
+        meta = self.predictor.meta if self.predictor else {}
+        return {
+            "name": "interdiff", "ready": self.ready.is_set(), "load_error": self.load_error,
+            "object_store": self.store.name,
+            "checkpoint": str(self.settings.diffusion_checkpoint),
+            "diffusion": {"config": meta.get("config"), "config_name": meta.get("config_name"),
+                          "step": meta.get("step"), "git_commit": meta.get("git_commit"),
+                          "seed": meta.get("seed"), "val_figures": meta.get("val_figures"),
+                          "data": meta.get("data"), "split": meta.get("split")},
+            "corrector": None,
+            "limits": {"max_horizon": self.settings.max_horizon,
+                       "max_samples": self.settings.max_samples,
+                       "max_steps": self.settings.max_steps, "past_frames": PAST,
+                       "window_frames": FUTURE},
+            "defaults": {"horizon": self.settings.default_horizon,
+                         "samples": self.settings.default_samples,
+                         "steps": self.settings.default_steps},
+        }
+
+    # Objects.
+
+    def register(self, asset: ObjectAsset) -> dict:
+        return self.registry.register(asset)
+
+    def object_summary(self, object_id: str) -> dict:
+        return self.registry.summary(object_id)
+
+    # Prediction.
+
+    def validate(self, p: PredictParams) -> PredictParams:
+        s = self.settings
+        joints = _array("past.joints", p.joints, (None, NUM_JOINTS, 3))
+        h = joints.shape[0]
+        rot = _array("past.object_rotation", p.object_rotation, (h, 4))
+        trans = _array("past.object_translation", p.object_translation, (h, 3))
+        if h < PAST:
+            raise InvalidArgument("past", f"need at least {PAST} frames, got {h}")
+        if h > s.max_past_frames:
+            raise InvalidArgument("past", f"at most {s.max_past_frames} frames, got {h}")
+        norms = np.linalg.norm(rot, axis=-1)
+        if (norms < 1e-6).any():
+            raise InvalidArgument("past.object_rotation", "zero quaternion")
+
+        def bounded(name: str, value: int | None, default: int, top: int) -> int:
+            v = default if value is None or value == 0 else int(value)
+            if not 1 <= v <= top:
+                raise InvalidArgument(name, f"must be between 1 and {top}, got {v}")
+            return v
+
+        horizon = bounded("horizon", p.horizon, s.default_horizon, s.max_horizon)
+        samples = bounded("samples", p.samples, s.default_samples, s.max_samples)
+        steps = bounded("steps", p.steps, s.default_steps, min(s.max_steps, 1000))
+        if p.correction:
+            raise InvalidArgument("correction", "no interaction corrector is loaded")
+        if not isinstance(p.object_id, str) or not p.object_id:
+            raise InvalidArgument("object_id", "required")
+        seed = secrets.randbits(63) if p.seed is None else int(p.seed)
+        if not 0 <= seed < 2**63:
+            raise InvalidArgument("seed", "must be in [0, 2^63)")
+        return PredictParams(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
+                             trans[-PAST:], horizon, samples, steps, False, seed)
+
+    def _admit(self) -> None:
+        if self.draining.is_set():
+            raise NotReady("draining: the service is shutting down")
+        if not self.ready.is_set():
+            raise NotReady("the model is not loaded yet" if self.load_error is None
+                           else f"the model failed to load: {self.load_error}")
+        with self._admit_lock:
+            if self._admitted >= self.settings.queue_size:
+                raise QueueFull(f"{self._admitted} requests in flight, the limit is "
+                                f"{self.settings.queue_size}; retry later")
+            self._admitted += 1
+            metrics.IN_FLIGHT.set(self._admitted)
+
+    def _release(self) -> None:
+        with self._admit_lock:
+            self._admitted -= 1
+            metrics.IN_FLIGHT.set(self._admitted)
+
+    def rollout(self, params: PredictParams, cancel: threading.Event | None = None,
+                deadline: float | None = None) -> Iterator[WindowOut | RolloutSummary]:
+        """Validate, admit, and yield each window, then the summary. Raises before the first
+        window for bad input (InvalidArgument), unknown objects (UnknownObject), a full queue
+        (QueueFull), not ready (NotReady) or a store outage (StoreUnavailable)."""
+        p = self.validate(params)
+        self._admit()
+        try:
+            geo = self.registry.geometry(p.object_id)
+            assert self.predictor is not None and self.batcher is not None
+            as_t = lambda a: torch.tensor(a, dtype=torch.float32)[None]  # noqa: E731
+            past = Motion(as_t(p.joints), quat_to_matrix(as_t(p.object_rotation)),
+                          as_t(p.object_translation))
+            pts = torch.from_numpy(geo.points.points)[None]
+            summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps, False, p.seed)
+            t0 = time.perf_counter()
+            for w in self.predictor.rollout(past, pts, p.horizon, samples=p.samples,
+                                            steps=p.steps, seed=p.seed,
+                                            sampler=self.batcher.sampler(cancel, deadline)):
+                summary.windows += 1
+                yield WindowOut(w.index, w.first_frame, frames_of(w.future),
+                                {"index": w.index, "first_frame": w.first_frame,
+                                 "frames": w.future.frames, "corrected_steps": w.corrections,
+                                 "reference": None, "compute_seconds": w.seconds})
+            summary.compute_seconds = time.perf_counter() - t0
+            yield summary
+        finally:
+            self._release()
+
+
+def frames_of(m: Motion) -> list[list[dict]]:
+    """(S, F) motion -> [sample][frame] -> {joints, object_rotation, object_translation}."""
+    q = matrix_to_quat(m.object_rotation).tolist()
+    j, t = m.joints.tolist(), m.object_translation.tolist()
+    return [[{"joints": j[s][f], "object_rotation": q[s][f], "object_translation": t[s][f]}
+             for f in range(m.frames)] for s in range(len(j))]
+
+
+__all__ = ["Engine", "InvalidArgument", "NotReady", "QueueFull", "StoreUnavailable",
+           "PredictParams", "WindowOut", "RolloutSummary"]

@@ -1,0 +1,228 @@
+"""The gRPC API: ``interdiff.v1.InterDiff``, the standard health service and reflection."""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from concurrent import futures
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from model.objects import ObjectAsset, ObjectError
+from service import metrics
+from service.batcher import Cancelled, DeadlineExceeded
+from service.engine import (
+    Engine,
+    InvalidArgument,
+    NotReady,
+    PredictParams,
+    QueueFull,
+    RolloutSummary,
+    WindowOut,
+)
+from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
+from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
+from service.registry import StoreUnavailable, UnknownObject
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+SERVICE = pb.DESCRIPTOR.services_by_name["InterDiff"].full_name
+OPEN_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+
+
+def status_of(e: BaseException) -> tuple[grpc.StatusCode, str]:
+    if isinstance(e, InvalidArgument | ObjectError):
+        return grpc.StatusCode.INVALID_ARGUMENT, str(e)
+    if isinstance(e, UnknownObject):
+        return grpc.StatusCode.NOT_FOUND, f"object_id: unknown object {e.args[0]!r}"
+    if isinstance(e, QueueFull):
+        return grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)
+    if isinstance(e, NotReady):
+        return grpc.StatusCode.UNAVAILABLE, str(e)
+    if isinstance(e, StoreUnavailable):
+        return grpc.StatusCode.UNAVAILABLE, f"object store unavailable: {e}"
+    if isinstance(e, DeadlineExceeded):
+        return grpc.StatusCode.DEADLINE_EXCEEDED, str(e)
+    if isinstance(e, Cancelled):
+        return grpc.StatusCode.CANCELLED, str(e)
+    log.exception("unexpected error", exc_info=e)
+    return grpc.StatusCode.INTERNAL, f"internal error: {type(e).__name__}"
+
+
+def _frames(frames: list[dict]) -> list[pb.Frame]:
+    return [pb.Frame(joints=np.ravel(f["joints"]).tolist(), object_rotation=f["object_rotation"],
+                     object_translation=f["object_translation"]) for f in frames]
+
+
+def _diagnostics(d: dict) -> pb.WindowDiagnostics:
+    return pb.WindowDiagnostics(index=d["index"], first_frame=d["first_frame"],
+                                frames=d["frames"], corrected_steps=d["corrected_steps"],
+                                reference=d["reference"] or "",
+                                compute_seconds=d["compute_seconds"])
+
+
+def _summary(s: RolloutSummary) -> pb.Summary:
+    return pb.Summary(**s.to_dict())
+
+
+def _params(req: pb.PredictRequest) -> PredictParams:
+    for i, f in enumerate(req.past):
+        for name, n in (("joints", 66), ("object_rotation", 4), ("object_translation", 3)):
+            if len(getattr(f, name)) != n:
+                raise InvalidArgument(f"past[{i}].{name}",
+                                      f"expected {n} values, got {len(getattr(f, name))}")
+    h = len(req.past)
+    return PredictParams(
+        req.object_id,
+        np.array([list(f.joints) for f in req.past], dtype=np.float64).reshape(h, 22, 3),
+        np.array([list(f.object_rotation) for f in req.past]).reshape(h, 4),
+        np.array([list(f.object_translation) for f in req.past]).reshape(h, 3),
+        req.horizon, req.samples, req.steps,
+        req.correction if req.HasField("correction") else None,
+        req.seed if req.HasField("seed") else None)
+
+
+class InterDiffServicer(pb_grpc.InterDiffServicer):
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+
+    def _run(self, request, context):
+        cancel = threading.Event()
+        context.add_callback(cancel.set)
+        remaining = context.time_remaining()
+        deadline = time.monotonic() + remaining if remaining is not None else None
+        return self.engine.rollout(_params(request), cancel, deadline)
+
+    def _observe(self, route: str, t0: float, code: grpc.StatusCode) -> None:
+        metrics.REQUESTS.labels("grpc", route, code.name).inc()
+        metrics.LATENCY.labels("grpc", route).observe(time.perf_counter() - t0)
+
+    def Predict(self, request, context):
+        t0 = time.perf_counter()
+        try:
+            items = list(self._run(request, context))
+        except Exception as e:  # noqa: BLE001 - mapped to a status code
+            code, msg = status_of(e)
+            self._observe("Predict", t0, code)
+            context.abort(code, msg)
+        windows = [w for w in items if isinstance(w, WindowOut)]
+        summary = next(w for w in items if isinstance(w, RolloutSummary))
+        samples = [pb.Sample(frames=_frames(sum((w.frames[s] for w in windows), [])))
+                   for s in range(summary.samples)]
+        self._observe("Predict", t0, grpc.StatusCode.OK)
+        return pb.PredictResponse(samples=samples,
+                                  windows=[_diagnostics(w.diagnostics) for w in windows],
+                                  summary=_summary(summary))
+
+    def PredictStream(self, request, context):
+        t0 = time.perf_counter()
+        code = grpc.StatusCode.OK
+        try:
+            for i, item in enumerate(self._run(request, context)):
+                if i == 0:
+                    metrics.FIRST_WINDOW.observe(time.perf_counter() - t0)
+                if isinstance(item, WindowOut):
+                    yield pb.PredictStreamResponse(window=pb.Window(
+                        diagnostics=_diagnostics(item.diagnostics),
+                        samples=[pb.Sample(frames=_frames(s)) for s in item.frames]))
+                else:
+                    yield pb.PredictStreamResponse(summary=_summary(item))
+        except Exception as e:  # noqa: BLE001
+            code, msg = status_of(e)
+            if code != grpc.StatusCode.CANCELLED:
+                context.abort(code, msg)
+        finally:
+            self._observe("PredictStream", t0, code)
+
+    def RegisterObject(self, request, context):
+        t0 = time.perf_counter()
+        try:
+            s = self.engine.settings
+            which = request.WhichOneof("source")
+            if which == "mesh":
+                if len(request.mesh.data) > s.max_mesh_bytes:
+                    raise InvalidArgument("mesh.data", f"{len(request.mesh.data)} bytes, "
+                                          f"limit {s.max_mesh_bytes}")
+                asset = ObjectAsset.from_mesh_bytes(request.mesh.data, request.mesh.format,
+                                                    request.name, s.max_mesh_vertices)
+            elif which == "points":
+                xyz = np.asarray(request.points.xyz, dtype=np.float64)
+                if xyz.size % 3 or xyz.size // 3 > s.max_points:
+                    raise InvalidArgument("points.xyz", f"expected P x 3 values with P <= "
+                                          f"{s.max_points}, got {xyz.size} values")
+                asset = ObjectAsset.from_points(xyz.reshape(-1, 3), request.name)
+            else:
+                raise InvalidArgument("source", "give a mesh or points")
+            summary = self.engine.register(asset)
+        except Exception as e:  # noqa: BLE001
+            code, msg = status_of(e)
+            self._observe("RegisterObject", t0, code)
+            context.abort(code, msg)
+        self._observe("RegisterObject", t0, grpc.StatusCode.OK)
+        return pb.ObjectSummary(**summary)
+
+    def GetObject(self, request, context):
+        t0 = time.perf_counter()
+        try:
+            summary = self.engine.object_summary(request.object_id)
+        except Exception as e:  # noqa: BLE001
+            code, msg = status_of(e)
+            self._observe("GetObject", t0, code)
+            context.abort(code, msg)
+        self._observe("GetObject", t0, grpc.StatusCode.OK)
+        return pb.ObjectSummary(**summary)
+
+
+class AuthInterceptor(grpc.ServerInterceptor):
+    """When API keys are set, every method except health and reflection needs one."""
+
+    def __init__(self, keys: list[str]) -> None:
+        self.keys = keys
+
+        def deny(request, context):
+            context.abort(grpc.StatusCode.UNAUTHENTICATED,
+                          "missing or wrong API key (authorization: Bearer <key>)")
+
+        self._deny = deny
+
+    def intercept_service(self, continuation, details):
+        if not self.keys or details.method.startswith(OPEN_METHODS):
+            return continuation(details)
+        meta = dict(details.invocation_metadata or ())
+        value = meta.get("authorization", "")
+        token = value[7:] if value.lower().startswith("bearer ") else value
+        if any(secrets.compare_digest(token, k) for k in self.keys):
+            return continuation(details)
+        handler = continuation(details)
+        if handler is not None and handler.response_streaming:
+            return grpc.unary_stream_rpc_method_handler(self._deny)
+        return grpc.unary_unary_rpc_method_handler(self._deny)
+
+
+def build_server(settings: Settings, engine: Engine) -> tuple[grpc.Server, health.HealthServicer,
+                                                             int]:
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max(8, settings.queue_size)),
+                         interceptors=[AuthInterceptor(settings.api_keys)],
+                         options=[("grpc.max_receive_message_length", settings.max_mesh_bytes
+                                   + 1024 * 1024)])
+    pb_grpc.add_InterDiffServicer_to_server(InterDiffServicer(engine), server)
+    health_servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    for name in ("", SERVICE):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    reflection.enable_server_reflection(
+        (SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    port = server.add_insecure_port(f"{settings.host}:{settings.grpc_port}")
+    return server, health_servicer, port
+
+
+def set_serving(health_servicer: health.HealthServicer, serving: bool) -> None:
+    status = (health_pb2.HealthCheckResponse.SERVING if serving
+              else health_pb2.HealthCheckResponse.NOT_SERVING)
+    for name in ("", SERVICE):
+        health_servicer.set(name, status)

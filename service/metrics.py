@@ -1,0 +1,19 @@
+"""Prometheus metrics of the service (one registry per process)."""
+
+from prometheus_client import Counter, Gauge, Histogram
+
+REQUESTS = Counter("interdiff_requests_total", "Requests by API, route and status",
+                   ["api", "route", "status"])
+LATENCY = Histogram("interdiff_request_seconds", "Request latency by API and route",
+                    ["api", "route"], buckets=(0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60))
+FIRST_WINDOW = Histogram("interdiff_first_window_seconds", "Time to the first streamed window",
+                         buckets=(0.01, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5))
+QUEUE_WAIT = Histogram("interdiff_queue_wait_seconds", "Wait of a window before its first step",
+                       buckets=(0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1, 5))
+BATCH_ROWS = Histogram("interdiff_batch_rows", "Sample rows per batched network call",
+                       buckets=(1, 2, 4, 8, 16, 32, 64, 128))
+STEPS = Counter("interdiff_diffusion_steps_total", "Diffusion steps run (per window)")
+STEP_SECONDS = Counter("interdiff_diffusion_step_seconds_total", "Time in network calls")
+IN_FLIGHT = Gauge("interdiff_requests_in_flight", "Prediction requests admitted")
+CACHE = Counter("interdiff_cache_total", "Object geometry cache lookups", ["cache", "result"])
+REDIS_ERRORS = Counter("interdiff_redis_errors_total", "Failed Redis calls")

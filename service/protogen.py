@@ -1,0 +1,38 @@
+"""Generate the gRPC Python code from ``proto/``: ``python -m service.protogen``.
+
+The generated modules are committed under ``service/grpc_gen``; a test regenerates them into
+a temporary folder and fails when the committed ones are stale.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PROTO = Path("interdiff/v1/interdiff.proto")
+
+
+def generate(out: Path) -> None:
+    from grpc_tools import protoc
+
+    out.mkdir(parents=True, exist_ok=True)
+    import grpc_tools
+
+    include = Path(grpc_tools.__file__).parent / "_proto"
+    code = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"-I{include}",
+                        f"--python_out={out}", f"--pyi_out={out}", f"--grpc_python_out={out}",
+                        str(PROTO)])
+    if code != 0:
+        raise RuntimeError(f"protoc failed with {code}")
+    # Generated imports are absolute ("from interdiff.v1 import ..."); make them package-local.
+    grpc_file = out / "interdiff/v1/interdiff_pb2_grpc.py"
+    text = grpc_file.read_text().replace("from interdiff.v1 import interdiff_pb2",
+                                         "from service.grpc_gen.interdiff.v1 import interdiff_pb2")
+    grpc_file.write_text(text)
+    for d in (out / "interdiff", out / "interdiff/v1"):
+        (d / "__init__.py").touch()
+
+
+if __name__ == "__main__":
+    generate(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "service" / "grpc_gen")

@@ -1,0 +1,61 @@
+"""All settings, from environment variables with the ``INTERDIFF_`` prefix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Settings(BaseSettings):
+    """Service settings. Each field is read from ``INTERDIFF_<FIELD NAME IN CAPITALS>``."""
+
+    model_config = SettingsConfigDict(env_prefix="INTERDIFF_", extra="ignore")
+
+    host: str = Field("0.0.0.0", description="address both servers bind")
+    http_port: int = Field(8000, description="HTTP port (0: pick a free one)")
+    grpc_port: int = Field(50051, description="gRPC port (0: pick a free one)")
+    diffusion_checkpoint: Path = Field(ROOT / "checkpoints" / "diffusion.pt",
+                                       description="the diffusion model's weights")
+    corrector_checkpoint: Path | None = Field(
+        None, description="the interaction corrector's weights (none: correction off)")
+    redis_url: str | None = Field(None, description="Redis for objects and derived geometry; "
+                                  "unset: a local directory store")
+    object_dir: Path = Field(Path("var/objects"), description="the local store's directory")
+    redis_timeout_s: float = Field(0.5, description="Redis connect and command timeout")
+    derived_ttl_s: int = Field(7 * 24 * 3600, description="TTL of cached point clouds and SDFs")
+    local_cache_objects: int = Field(64, description="objects kept in the in-process cache")
+    surface_points: int = Field(2048, description="surface points derived per object")
+    sdf_resolution: int = Field(64, description="SDF grid resolution per axis")
+    default_steps: int = Field(50, description="reverse diffusion steps when not given")
+    max_steps: int = Field(1000, description="most steps a request may ask for")
+    default_horizon: int = Field(25, description="future frames when not given")
+    max_horizon: int = Field(300, description="most future frames a request may ask for")
+    default_samples: int = Field(1, description="samples when not given")
+    max_samples: int = Field(10, description="most samples a request may ask for")
+    default_correction: bool = Field(True, description="correction when not given "
+                                     "(applies only when a corrector is loaded)")
+    max_past_frames: int = Field(300, description="most past frames a request may send")
+    max_batch: int = Field(32, description="most sample rows in one batched network call")
+    max_wait_ms: float = Field(5.0, description="how long the batcher waits to fill a batch")
+    queue_size: int = Field(64, description="requests admitted at once; more get 429")
+    max_request_bytes: int = Field(4 * 1024 * 1024, description="largest JSON request body")
+    max_mesh_bytes: int = Field(20 * 1024 * 1024, description="largest mesh upload")
+    max_mesh_vertices: int = Field(200_000, description="most vertices of a mesh upload")
+    max_points: int = Field(100_000, description="most points of a point-cloud upload")
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="comma-separated API keys; empty: no auth")
+    shutdown_grace_s: float = Field(20.0, description="SIGTERM: time for in-flight work")
+    torch_threads: int = Field(0, description="torch CPU threads (0: torch's default)")
+    log_level: str = Field("INFO", description="logging level")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v: object) -> object:
+        if isinstance(v, str):
+            return [k.strip() for k in v.split(",") if k.strip()]
+        return v

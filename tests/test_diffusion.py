@@ -1,0 +1,188 @@
+import math
+
+import pytest
+import torch
+
+from model.data import procedural
+from model.diffusion import sampling
+from model.diffusion.schedule import cosine, respace
+from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
+from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+from model.predictor import Normalizer, Predictor
+from model.train import TrainConfig, canonical_features, diffusion_loss
+
+STEP_COUNTS = [1000, 250, 100, 50, 20, 7, 1]
+
+
+@pytest.mark.parametrize("steps", STEP_COUNTS)
+def test_schedule_invariants(steps):
+    full = cosine(1000)
+    s = respace(full, steps)
+    assert len(s) == steps
+    assert (s.alpha_bar[1:] < s.alpha_bar[:-1]).all()
+    assert 0 < float(s.alpha_bar[-1]) and float(s.alpha_bar[0]) <= 1
+    assert int(s.timesteps[-1]) == 999
+    torch.testing.assert_close(s.alpha_bar, full.alpha_bar[s.timesteps])
+    assert ((s.betas > 0) & (s.betas < 1)).all()
+    # The respaced chain's products of (1 - beta) reproduce alpha_bar at the kept steps.
+    torch.testing.assert_close(torch.cumprod(1 - s.betas, 0), s.alpha_bar)
+
+
+def test_cosine_matches_its_formula():
+    s = cosine(1000)
+    f = lambda t: math.cos((t / 1000 + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    for t in (0, 10, 500, 900):
+        assert math.isclose(float(s.alpha_bar[t]), f(t + 1) / f(0), rel_tol=1e-6)
+    assert respace(s, 50) is respace(s, 50)  # immutable and cached; the base is untouched
+    assert len(s) == 1000
+
+
+def test_respace_rejects_bad_counts():
+    with pytest.raises(ValueError):
+        respace(cosine(), 0)
+    with pytest.raises(ValueError):
+        respace(cosine(), 1001)
+
+
+def _tiny():
+    torch.manual_seed(0)
+    return InteractionDenoiser(CONFIGS["tiny"]).eval()
+
+
+def _cond(b=2):
+    g = torch.Generator().manual_seed(1)
+    return Condition(torch.randn(b, PAST, FEATURE_DIMS, generator=g),
+                     torch.randn(b, 64, 3, generator=g))
+
+
+@pytest.mark.parametrize("ddim", [False, True])
+@pytest.mark.parametrize("steps", [1000, 50, 20, 1])
+def test_sampler_contract(steps, ddim):
+    net, cond = _tiny(), _cond()
+    shape = (2, PAST + FUTURE, FEATURE_DIMS)
+    calls = []
+
+    def hook(x0, info):
+        calls.append(info.t)
+        return x0 + 0.0  # a new tensor: counts as applied
+
+    with torch.no_grad():
+        a = sampling.sample(net, respace(cosine(), steps), cond, shape,
+                            torch.Generator().manual_seed(7), ddim=ddim, x0_hook=hook)
+        b = sampling.sample(net, respace(cosine(), steps), cond, shape,
+                            torch.Generator().manual_seed(7), ddim=ddim)
+        c = sampling.sample(net, respace(cosine(), steps), cond, shape,
+                            torch.Generator().manual_seed(8), ddim=ddim)
+    assert a.x0.shape == shape and torch.isfinite(a.x0).all()
+    torch.testing.assert_close(a.x0, b.x0)  # deterministic under a seed
+    assert not torch.allclose(a.x0, c.x0)
+    assert calls == respace(cosine(), steps).timesteps.flip(0).tolist()
+    assert a.hook_steps == calls
+
+
+def test_hook_at_selected_steps_only():
+    net, cond = _tiny(), _cond()
+    sched = respace(cosine(), 50)
+
+    def hook(x0, info):
+        return x0 * 1.0 if info.t < 500 else x0  # unchanged object: not applied
+
+    with torch.no_grad():
+        out = sampling.sample(net, sched, cond, (2, PAST + FUTURE, FEATURE_DIMS),
+                              torch.Generator().manual_seed(0), x0_hook=hook)
+    assert out.hook_steps and all(t < 500 for t in out.hook_steps)
+    assert len(out.hook_steps) == int((sched.timesteps < 500).sum())
+
+
+def test_encoder_computed_once_per_window():
+    net, cond = _tiny(), _cond()
+    count = {"encode": 0}
+    original = net.encode
+
+    def counting(c):
+        count["encode"] += 1
+        return original(c)
+
+    net.encode = counting
+    with torch.no_grad():
+        sampling.sample(net, respace(cosine(), 20), cond, (2, PAST + FUTURE, FEATURE_DIMS))
+    assert count["encode"] == 1
+
+
+def _procedural_windows(n=4):
+    seqs = [procedural.carry(frames=PAST + FUTURE, heading=0.3 * k, start=(k, -k))
+            for k in range(n)]
+    return Motion.from_sequences(seqs)
+
+
+def test_tiny_model_overfits_a_handful_of_windows():
+    torch.manual_seed(0)
+    m = _procedural_windows()
+    feats = canonical_features(m)
+    norm = Normalizer.fit(feats)
+    x0 = norm.normalize(feats)
+    pts = torch.randn(1, 64, 3).expand(x0.shape[0], -1, -1)
+    net = InteractionDenoiser(CONFIGS["tiny"])
+    sched = cosine()
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    cfg = TrainConfig()
+    g = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(300):
+        i = torch.randint(0, 1000, (x0.shape[0],), generator=g)
+        x_t = sched.q_sample(x0, i, torch.randn(x0.shape, generator=g)).float()
+        loss = diffusion_loss(net(x_t, i, Condition(x0[:, :PAST], pts)), x0, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
+    assert last < 0.25 * first and last < 0.5, (first, last)
+
+
+def _predictor():
+    torch.manual_seed(0)
+    feats = canonical_features(_procedural_windows())
+    return Predictor(InteractionDenoiser(CONFIGS["tiny"]), Normalizer.fit(feats))
+
+
+def test_rollout_horizon_and_joins():
+    pred = _predictor()
+    m = _procedural_windows(2)
+    pts = torch.randn(2, 64, 3)
+    pasts = []
+
+    def factory(past, points):
+        pasts.append(past)
+        return None
+
+    windows = list(pred.rollout(m.frame_slice(0, PAST), pts, 60, samples=3, steps=5,
+                                hook_factory=factory))
+    assert [w.future.frames for w in windows] == [25, 25, 10]
+    assert [w.first_frame for w in windows] == [0, 25, 50]
+    assert all(w.future.joints.shape[0] == 6 for w in windows)  # B * S, element-major
+    # Each window's past is the last 10 frames generated before it: the joins are seamless.
+    torch.testing.assert_close(pasts[0].joints, m.frame_slice(0, PAST).joints)
+    torch.testing.assert_close(pasts[1].joints, windows[0].future.joints[:, -PAST:])
+    torch.testing.assert_close(pasts[2].joints, windows[1].future.joints[:, -PAST:])
+
+
+def test_canonical_frame_invisible_to_callers():
+    pred = _predictor()
+    m = _procedural_windows(1)
+    pts = torch.randn(1, 64, 3)
+    past = m.frame_slice(0, PAST)
+    angle = torch.tensor(1.3)
+    r = torch.tensor([[angle.cos(), -angle.sin(), 0.0], [angle.sin(), angle.cos(), 0.0],
+                      [0.0, 0.0, 1.0]])
+    shift = torch.tensor([4.0, -2.0, 0.0])
+    moved = Motion(past.joints @ r.T + shift, r @ past.object_rotation,
+                   past.object_translation @ r.T + shift)
+    a = pred.predict_window(past, pts, steps=5, generator=torch.Generator().manual_seed(3))
+    b = pred.predict_window(moved, pts, steps=5, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(b.future.joints, a.future.joints @ r.T + shift, atol=1e-4,
+                               rtol=0)
+    torch.testing.assert_close(b.future.object_rotation, r @ a.future.object_rotation,
+                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(b.future.object_translation,
+                               a.future.object_translation @ r.T + shift, atol=1e-4, rtol=0)
