@@ -9,6 +9,7 @@ one real prediction in the background, and only then readiness turns true (HTTP
 from __future__ import annotations
 
 import logging
+import signal
 import threading
 
 import uvicorn
@@ -56,6 +57,10 @@ def main() -> None:
             set_serving(health_servicer, False)
 
     threading.Thread(target=load, name="load", daemon=True).start()
+    # uvicorn re-raises the exit signal once HTTP is down; absorb it so that gRPC too gets its
+    # grace period and the process exits 0 after a clean drain.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: None)
     config = uvicorn.Config(create_app(settings, engine), host=settings.host,
                             port=settings.http_port, log_level=settings.log_level.lower(),
                             timeout_graceful_shutdown=int(settings.shutdown_grace_s),

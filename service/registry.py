@@ -74,9 +74,9 @@ class RedisStore:
                                            retry_on_timeout=False, health_check_interval=10)
         self.url = url
 
-    def _call(self, fn, *args):
+    def _call(self, fn, *args, **kwargs):
         try:
-            return fn(*args)
+            return fn(*args, **kwargs)
         except (redis.RedisError, OSError) as e:
             metrics.REDIS_ERRORS.inc()
             raise StoreUnavailable(f"Redis at {self.url} unavailable: {e}") from e

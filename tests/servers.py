@@ -1,0 +1,116 @@
+"""Helpers that start real processes for end-to-end tests: the service and Redis servers."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import torch
+
+from model.nets.denoiser import CONFIGS, InteractionDenoiser
+from model.predictor import Normalizer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tiny_checkpoint(path: Path) -> Path:
+    """A tiny untrained diffusion checkpoint in the shipped format (fast to serve)."""
+    torch.manual_seed(0)
+    net = InteractionDenoiser(CONFIGS["tiny"])
+    norm = Normalizer(torch.zeros(net.config.features), torch.ones(net.config.features))
+    torch.save({"config": net.config.to_dict(), "config_name": "tiny", "model": net.state_dict(),
+                "normalizer": {"mean": norm.mean, "std": norm.std}, "step": 0,
+                "git_commit": "test", "seed": 0}, path)
+    return path
+
+
+class Service:
+    def __init__(self, tmp: Path, **env: str) -> None:
+        self.http_port, self.grpc_port = free_port(), free_port()
+        self.env = {**os.environ, "INTERDIFF_HOST": "127.0.0.1",
+                    "INTERDIFF_HTTP_PORT": str(self.http_port),
+                    "INTERDIFF_GRPC_PORT": str(self.grpc_port),
+                    "INTERDIFF_OBJECT_DIR": str(tmp / "objects"),
+                    "INTERDIFF_TORCH_THREADS": "1",
+                    "INTERDIFF_DIFFUSION_CHECKPOINT": str(tiny_checkpoint(tmp / "tiny.pt")),
+                    "INTERDIFF_SDF_RESOLUTION": "24", "INTERDIFF_SURFACE_POINTS": "512",
+                    **env}
+        self.log = open(tmp / f"service-{self.http_port}.log", "w")  # noqa: SIM115
+        self.proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=self.env,
+                                     stdout=self.log, stderr=subprocess.STDOUT)
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
+
+    def wait_ready(self, timeout: float = 60) -> Service:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"service exited with {self.proc.returncode}: "
+                                   f"{Path(self.log.name).read_text()[-3000:]}")
+            try:
+                if httpx.get(f"{self.url}/v2/health/ready", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise TimeoutError(Path(self.log.name).read_text()[-3000:])
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+        return self.proc.returncode
+
+
+class RedisServer:
+    """A throwaway redis-server on its own port (no persistence)."""
+
+    def __init__(self, port: int | None = None) -> None:
+        self.port = port or free_port()
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> RedisServer:
+        exe = shutil.which("redis-server")
+        if exe is None:
+            raise RuntimeError("redis-server is not installed")
+        self.proc = subprocess.Popen([exe, "--port", str(self.port), "--bind", "127.0.0.1",
+                                      "--save", "", "--appendonly", "no"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        import redis
+
+        client = redis.Redis(port=self.port)
+        for _ in range(100):
+            try:
+                client.ping()
+                return self
+            except redis.ConnectionError:
+                time.sleep(0.05)
+        raise RuntimeError("redis-server did not start")
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(10)
+            self.proc = None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"

@@ -1,0 +1,421 @@
+"""End-to-end: the real service as a subprocess, real Redis, real HTTP and gRPC clients."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+import redis
+import trimesh
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from model.data import procedural
+from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
+from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
+from tests.servers import RedisServer, Service
+
+SHARED_REDIS = "redis://127.0.0.1:6379/7"
+KEY = "test-key-123"
+
+
+def _redis_up() -> bool:
+    try:
+        return bool(redis.Redis.from_url(SHARED_REDIS, socket_timeout=1).ping())
+    except redis.RedisError:
+        return False
+
+
+@pytest.fixture(scope="module", params=["redis", "directory"])
+def service(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(request.param)
+    env = {}
+    if request.param == "redis":
+        if not _redis_up():
+            pytest.fail("Redis must answer on 127.0.0.1:6379 (.ci/run starts it)")
+        redis.Redis.from_url(SHARED_REDIS).flushdb()
+        env["INTERDIFF_REDIS_URL"] = SHARED_REDIS
+    s = Service(tmp, INTERDIFF_MAX_HORIZON="200", **env).wait_ready()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def keyed(tmp_path_factory):
+    """API keys on, one request admitted at a time."""
+    s = Service(tmp_path_factory.mktemp("keyed"), INTERDIFF_API_KEYS=f"{KEY},other",
+                INTERDIFF_QUEUE_SIZE="1").wait_ready()
+    yield s
+    s.stop()
+
+
+def _past(frames=12, heading=0.3):
+    seq = procedural.carry(frames=frames, heading=heading, start=(1.0, 2.0))
+    return {"joints": seq.joints.tolist(), "object_rotation": seq.object_rotation.tolist(),
+            "object_translation": seq.object_translation.tolist()}
+
+
+BOX_POINTS = procedural.box_points((0.3, 0.33, 0.3), count=300).tolist()
+
+
+def _register_points(client: httpx.Client, headers=None) -> str:
+    r = client.post("/v1/objects", json={"points": BOX_POINTS, "name": "box"}, headers=headers)
+    assert r.status_code == 201, r.text
+    return r.json()["object_id"]
+
+
+def _frame_shapes_ok(frame: dict) -> bool:
+    return (np.shape(frame["joints"]) == (22, 3) and len(frame["object_rotation"]) == 4
+            and len(frame["object_translation"]) == 3
+            and math.isclose(np.linalg.norm(frame["object_rotation"]), 1.0, rel_tol=1e-4))
+
+
+def test_register_and_lookup(service):
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    assert oid == _register_points(c)  # the same content, the same id
+    mesh = trimesh.creation.box((0.4, 0.3, 0.2)).export(file_type="ply")
+    r = c.post("/v1/objects", files={"file": ("crate.ply", mesh)})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["kind"] == "mesh" and body["faces"] == 12 and body["name"] == "crate"
+    assert body["bounds_min"] == pytest.approx([-0.2, -0.15, -0.1])
+    got = c.get(f"/v1/objects/{body['object_id']}")
+    assert got.status_code == 200 and got.json()["object_id"] == body["object_id"]
+    assert c.get("/v1/objects/obj_000000000000000000000000").status_code == 404
+
+
+def test_registered_objects_survive_a_restart(service, tmp_path):
+    if "INTERDIFF_REDIS_URL" not in service.env:
+        pytest.skip("checked for the Redis store; the directory store is checked by path")
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    other = Service(tmp_path, INTERDIFF_REDIS_URL=service.env["INTERDIFF_REDIS_URL"]).wait_ready()
+    try:  # a second replica sharing the Redis knows the object
+        r = httpx.get(f"{other.url}/v1/objects/{oid}", timeout=30)
+        assert r.status_code == 200
+    finally:
+        other.stop()
+
+
+def test_predict_http(service):
+    c = httpx.Client(base_url=service.url, timeout=120)
+    oid = _register_points(c)
+    r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
+                                    "samples": 3, "steps": 10, "seed": 5})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert len(out["frames"]) == 3 and all(len(s) == 60 for s in out["frames"])
+    assert all(_frame_shapes_ok(f) for f in out["frames"][0])
+    assert [w["first_frame"] for w in out["windows"]] == [0, 25, 50]
+    assert out["summary"]["seed"] == 5 and out["summary"]["steps"] == 10
+    again = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
+                                        "samples": 3, "steps": 10, "seed": 5}).json()
+    assert again["frames"] == out["frames"]  # reproducible under a seed
+
+
+def test_stream_ndjson_first_window_before_the_last(service):
+    c = httpx.Client(base_url=service.url, timeout=120)
+    oid = _register_points(c)
+    arrivals, messages = [], []
+    t0 = time.perf_counter()
+    with c.stream("POST", "/v1/predict/stream",
+                  json={"object_id": oid, "past": _past(), "horizon": 100, "steps": 200}) as r:
+        assert r.headers["content-type"].startswith("application/x-ndjson")
+        for line in r.iter_lines():
+            messages.append(json.loads(line))
+            arrivals.append(time.perf_counter() - t0)
+    assert [m["type"] for m in messages] == ["window"] * 4 + ["summary"]
+    assert [m["first_frame"] for m in messages[:4]] == [0, 25, 50, 75]
+    last_compute = messages[3]["diagnostics"]["compute_seconds"]
+    # The first window was delivered while the later windows were still being computed.
+    assert arrivals[0] + 0.5 * last_compute < arrivals[3]
+    assert messages[-1]["windows"] == 4
+
+
+def test_stream_sse(service):
+    c = httpx.Client(base_url=service.url, timeout=120)
+    oid = _register_points(c)
+    with c.stream("POST", "/v1/predict/stream", headers={"Accept": "text/event-stream"},
+                  json={"object_id": oid, "past": _past(), "horizon": 30, "steps": 5}) as r:
+        assert r.headers["content-type"].startswith("text/event-stream")
+        text = r.read().decode()
+    events = [b.split("\n") for b in text.strip().split("\n\n")]
+    assert [e[0] for e in events] == ["event: window", "event: window", "event: summary"]
+    assert json.loads(events[1][1][len("data: "):])["first_frame"] == 25
+
+
+def _bad(past=None, **kw):
+    return {"object_id": kw.pop("object_id", "obj_x"), "past": past or _past(), **kw}
+
+
+@pytest.mark.parametrize("body,field", [
+    (lambda oid: _bad({**_past(), "joints": _past(frames=12)["joints"][:5]}, object_id=oid),
+     "past.object_rotation"),
+    (lambda oid: _bad(_past(frames=6), object_id=oid), "past"),
+    (lambda oid: _bad({**_past(), "joints": [[[float("nan")] * 3] * 22] * 12}, object_id=oid),
+     "past.joints"),
+    (lambda oid: _bad({**_past(), "joints": [[[0.0] * 2] * 22] * 12}, object_id=oid),
+     "past.joints"),
+    (lambda oid: _bad(object_id=oid, horizon=100000), "horizon"),
+    (lambda oid: _bad(object_id=oid, samples=1000), "samples"),
+    (lambda oid: _bad(object_id=oid, steps=5000), "steps"),
+    (lambda oid: _bad(object_id=oid, horizon=-3), "horizon"),
+    (lambda oid: {"object_id": oid}, "past"),
+])
+def test_bad_requests_name_the_field(service, body, field):
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    payload = body(oid)
+    raw = json.dumps(payload, allow_nan=True)
+    for route in ("/v1/predict", "/v1/predict/stream"):
+        r = c.post(route, content=raw, headers={"content-type": "application/json"})
+        assert r.status_code == 422, (route, r.text)
+        assert r.json()["field"] == field, r.json()
+
+
+def test_unknown_object_and_limits(service):
+    c = httpx.Client(base_url=service.url, timeout=60)
+    r = c.post("/v1/predict", json=_bad(object_id="obj_nope"))
+    assert r.status_code == 404 and r.json()["field"] == "object_id"
+    big = b"x" * (4 * 1024 * 1024 + 10)
+    r = c.post("/v1/predict", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    r = c.post("/v1/objects", files={"file": ("a.ply", b"garbage bytes")})
+    assert r.status_code == 422 and r.json()["field"] == "file"
+    r = c.post("/v1/objects", files={"file": ("a.fbx", b"garbage bytes")})
+    assert r.status_code == 422 and "not one of" in r.json()["error"]
+    r = c.post("/v1/objects", json={"points": [[0.0, float("inf"), 0.0]] * 5}.__repr__()
+               .replace("'", '"').replace("inf", "1e999"),
+               headers={"content-type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_health_metadata_metrics(service):
+    c = httpx.Client(base_url=service.url, timeout=30)
+    assert c.get("/v2/health/live").status_code == 200
+    assert c.get("/v2/health/ready").json()["ready"] is True
+    meta = c.get("/v2/models/interdiff").json()
+    assert meta["diffusion"]["config_name"] == "tiny"
+    assert meta["object_store"] == ("redis" if "INTERDIFF_REDIS_URL" in service.env
+                                    else "directory")
+    assert c.get("/docs").status_code == 200
+    assert "/v1/predict/stream" in c.get("/openapi.json").json()["paths"]
+    text = c.get("/metrics").text
+    for name in ("interdiff_requests_total", "interdiff_batch_rows", "interdiff_queue_wait",
+                 "interdiff_diffusion_steps_total", "interdiff_cache_total",
+                 "interdiff_redis_errors_total", "interdiff_request_seconds"):
+        assert name in text
+    assert 'route="/v1/predict"' in text
+
+
+def _grpc_frames(past: dict) -> list[pb.Frame]:
+    return [pb.Frame(joints=np.ravel(j).tolist(), object_rotation=q, object_translation=t)
+            for j, q, t in zip(past["joints"], past["object_rotation"],
+                               past["object_translation"], strict=True)]
+
+
+def test_grpc_end_to_end(service):
+    ch = grpc.insecure_channel(service.grpc_target)
+    stub = pb_grpc.InterDiffStub(ch)
+    h = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""))
+    assert h.status == health_pb2.HealthCheckResponse.SERVING
+    mesh = trimesh.creation.icosphere(2, 0.2).export(file_type="stl")
+    summary = stub.RegisterObject(pb.RegisterObjectRequest(
+        mesh=pb.MeshFile(data=mesh, format="stl"), name="ball"))
+    assert summary.kind == "mesh" and summary.object_id.startswith("obj_")
+    assert stub.GetObject(pb.GetObjectRequest(object_id=summary.object_id)).name == "ball"
+    pts = stub.RegisterObject(pb.RegisterObjectRequest(
+        points=pb.PointCloud(xyz=np.ravel(BOX_POINTS).tolist())))
+    req = pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()), horizon=40,
+                            samples=2, steps=8, seed=3)
+    resp = stub.Predict(req)
+    assert len(resp.samples) == 2 and len(resp.samples[0].frames) == 40
+    assert len(resp.samples[0].frames[0].joints) == 66 and resp.summary.windows == 2
+    stream = list(stub.PredictStream(req))
+    assert [m.WhichOneof("message") for m in stream] == ["window", "window", "summary"]
+    assert stream[1].window.diagnostics.first_frame == 25
+    # The same seed gives the same numbers over both APIs' unary and streaming forms.
+    assert list(stream[0].window.samples[0].frames[3].joints) == \
+        list(resp.samples[0].frames[3].joints)
+    with pytest.raises(grpc.RpcError) as e:
+        stub.GetObject(pb.GetObjectRequest(object_id="obj_missing"))
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND
+    bad = pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past())[:4])
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Predict(bad)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "past" in e.value.details()
+    with pytest.raises(grpc.RpcError) as e:
+        list(stub.PredictStream(pb.PredictRequest(object_id=pts.object_id,
+                                                  past=_grpc_frames(_past()), samples=99)))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "samples" in e.value.details()
+    frames = _grpc_frames(_past())
+    frames[2].joints[5] = float("nan")
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Predict(pb.PredictRequest(object_id=pts.object_id, past=frames))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "NaN" in e.value.details()
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Predict(pb.PredictRequest(object_id=pts.object_id, past=frames[:1] + [
+            pb.Frame(joints=[0.0] * 10, object_rotation=[0, 0, 0, 1],
+                     object_translation=[0, 0, 0])] * 11))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "joints" in e.value.details()
+
+
+def test_grpc_deadline(service):
+    stub = pb_grpc.InterDiffStub(grpc.insecure_channel(service.grpc_target))
+    pts = stub.RegisterObject(pb.RegisterObjectRequest(
+        points=pb.PointCloud(xyz=np.ravel(BOX_POINTS).tolist())))
+    req = pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()), horizon=200,
+                            steps=1000, samples=4)
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Predict(req, timeout=0.5)
+    assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+
+
+def test_grpc_reflection_lists_the_service(service):
+    stub = reflection_pb2_grpc.ServerReflectionStub(grpc.insecure_channel(service.grpc_target))
+    resp = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(
+        list_services="")])))
+    names = {s.name for s in resp.list_services_response.service}
+    assert {"interdiff.v1.InterDiff", "grpc.health.v1.Health"} <= names
+
+
+def test_api_keys(keyed):
+    c = httpx.Client(base_url=keyed.url, timeout=60)
+    assert c.get("/v2/health/ready").status_code == 200  # health needs no key
+    assert c.post("/v1/objects", json={"points": BOX_POINTS}).status_code == 401
+    bad = {"Authorization": "Bearer wrong"}
+    assert c.get("/v1/objects/obj_x", headers=bad).status_code == 401
+    ok = {"Authorization": f"Bearer {KEY}"}
+    oid = _register_points(c, headers=ok)
+    assert c.get(f"/v1/objects/{oid}", headers={"Authorization": "Bearer other"}).status_code \
+        == 200
+    ch = grpc.insecure_channel(keyed.grpc_target)
+    stub = pb_grpc.InterDiffStub(ch)
+    with pytest.raises(grpc.RpcError) as e:
+        stub.GetObject(pb.GetObjectRequest(object_id=oid))
+    assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    with pytest.raises(grpc.RpcError) as e:
+        list(stub.PredictStream(pb.PredictRequest(object_id=oid), metadata=[
+            ("authorization", "Bearer nope")]))
+    assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    got = stub.GetObject(pb.GetObjectRequest(object_id=oid),
+                         metadata=[("authorization", f"Bearer {KEY}")])
+    assert got.object_id == oid
+    h = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""))
+    assert h.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def _long_stream(url: str, oid: str, started: threading.Event, stop: threading.Event):
+    with httpx.Client(base_url=url, timeout=120) as c, c.stream(
+            "POST", "/v1/predict/stream", headers={"Authorization": f"Bearer {KEY}"},
+            json={"object_id": oid, "past": _past(), "horizon": 300, "steps": 1000,
+                  "samples": 8}) as r:
+        for _ in r.iter_lines():
+            started.set()
+            if stop.is_set():
+                break  # leaving the block closes the connection mid-stream
+
+
+def test_queue_full_then_cancellation_frees_the_slot(keyed):
+    ok = {"Authorization": f"Bearer {KEY}"}
+    c = httpx.Client(base_url=keyed.url, timeout=120)
+    oid = _register_points(c, headers=ok)
+    started, stop = threading.Event(), threading.Event()
+    t = threading.Thread(target=_long_stream, args=(keyed.url, oid, started, stop))
+    t.start()
+    assert started.wait(60)
+    r = c.post("/v1/predict", headers=ok, json={"object_id": oid, "past": _past(), "steps": 2})
+    assert r.status_code == 429, r.text
+    stub = pb_grpc.InterDiffStub(grpc.insecure_channel(keyed.grpc_target))
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(_past()), steps=2),
+                     metadata=[("authorization", f"Bearer {KEY}")])
+    assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    stop.set()  # the client disconnects: its batch slot must free at the next step
+    t.join(60)
+    deadline = time.monotonic() + 15
+    while True:
+        r = c.post("/v1/predict", headers=ok, json={"object_id": oid, "past": _past(),
+                                                   "steps": 2})
+        if r.status_code == 200 or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert r.status_code == 200, r.text
+    # The same through gRPC: cancel a stream after its first window.
+    call = stub.PredictStream(pb.PredictRequest(
+        object_id=oid, past=_grpc_frames(_past()), horizon=300, steps=1000, samples=8),
+        metadata=[("authorization", f"Bearer {KEY}")])
+    next(call)
+    call.cancel()
+    deadline = time.monotonic() + 15
+    while True:
+        r = c.post("/v1/predict", headers=ok, json={"object_id": oid, "past": _past(),
+                                                   "steps": 2})
+        if r.status_code == 200 or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert r.status_code == 200, r.text
+
+
+def test_redis_outage_and_recovery(tmp_path):
+    rs = RedisServer().start()
+    s = Service(tmp_path, INTERDIFF_REDIS_URL=rs.url, INTERDIFF_REDIS_TIMEOUT_S="0.3").wait_ready()
+    try:
+        c = httpx.Client(base_url=s.url, timeout=60)
+        oid = _register_points(c)
+        rs.stop()  # Redis goes down
+        t0 = time.perf_counter()
+        r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "steps": 3})
+        assert r.status_code == 200, r.text  # known to the process: still served
+        r = c.post("/v1/objects", json={"points": (np.array(BOX_POINTS) * 2).tolist()})
+        assert r.status_code == 503 and "cannot persist" in r.json()["error"]
+        stub = pb_grpc.InterDiffStub(grpc.insecure_channel(s.grpc_target))
+        with pytest.raises(grpc.RpcError) as e:
+            stub.RegisterObject(pb.RegisterObjectRequest(points=pb.PointCloud(
+                xyz=(np.ravel(BOX_POINTS) * 3).tolist())))
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert time.perf_counter() - t0 < 20  # short timeouts: nothing hangs
+        assert "interdiff_redis_errors_total" in c.get("/metrics").text
+        RedisServer(rs.port).start()  # Redis returns (empty: it kept nothing on disk)
+        try:
+            r = c.post("/v1/objects", json={"points": (np.array(BOX_POINTS) * 2).tolist()})
+            assert r.status_code == 201, r.text
+        finally:
+            RedisServer(rs.port).proc = None
+    finally:
+        s.stop()
+        import subprocess
+
+        subprocess.run(["redis-cli", "-p", str(rs.port), "shutdown", "nosave"],
+                       capture_output=True)
+
+
+def test_graceful_shutdown_finishes_streams(tmp_path):
+    s = Service(tmp_path, INTERDIFF_SHUTDOWN_GRACE_S="30").wait_ready()
+    c = httpx.Client(base_url=s.url, timeout=120)
+    oid = _register_points(c)
+    messages = []
+    with c.stream("POST", "/v1/predict/stream",
+                  json={"object_id": oid, "past": _past(), "horizon": 100, "steps": 300}) as r:
+        lines = r.iter_lines()
+        messages.append(json.loads(next(lines)))
+        s.proc.send_signal(signal.SIGTERM)
+        time.sleep(0.3)
+        # Draining: readiness is false and new work is refused while the stream goes on.
+        try:
+            ready = httpx.get(f"{s.url}/v2/health/ready", timeout=2)
+            assert ready.status_code == 503
+        except httpx.TransportError:
+            pass  # the listener may already be closed; that is also "not ready"
+        for line in lines:
+            messages.append(json.loads(line))
+    assert [m["type"] for m in messages] == ["window"] * 4 + ["summary"]
+    assert s.proc.wait(30) == 0
