@@ -1,0 +1,37 @@
+# The service and Redis (persistence on). Scale replicas with: docker compose up --scale interdiff=3
+# (then drop the fixed host ports below or put a load balancer in front).
+services:
+  redis:
+    image: redis:7-alpine
+    command: ["redis-server", "/usr/local/etc/redis/redis.conf"]
+    volumes:
+      - ./docker/redis.conf:/usr/local/etc/redis/redis.conf:ro
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+
+  interdiff:
+    build: .
+    environment:
+      INTERDIFF_REDIS_URL: redis://redis:6379/0
+      INTERDIFF_HTTP_PORT: "8000"
+      INTERDIFF_GRPC_PORT: "50051"
+    ports:
+      - "8000:8000"
+      - "50051:50051"
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready', timeout=2).status == 200 else 1)"]
+      interval: 10s
+      timeout: 3s
+      start_period: 60s
+      retries: 3
+    stop_grace_period: 30s
+
+volumes:
+  redis-data:

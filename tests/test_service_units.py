@@ -1,0 +1,129 @@
+"""Unit tests of single service classes: the batcher, the registry, the generated code."""
+
+from __future__ import annotations
+
+import filecmp
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from model.diffusion import sampling
+from model.diffusion.schedule import cosine, respace
+from model.hoi import FEATURE_DIMS, FUTURE, PAST
+from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+from model.objects import ObjectAsset
+from service import protogen
+from service import registry as reg
+from service.batcher import Batcher, Cancelled, DeadlineExceeded
+from service.registry import DirectoryStore, Registry, UnknownObject
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return InteractionDenoiser(CONFIGS["tiny"]).eval()
+
+
+def _cond(seed: int, b: int = 2) -> Condition:
+    g = torch.Generator().manual_seed(seed)
+    return Condition(torch.randn(b, PAST, FEATURE_DIMS, generator=g),
+                     torch.randn(b, 32, 3, generator=g))
+
+
+SHAPE = (2, PAST + FUTURE, FEATURE_DIMS)
+
+
+def test_batched_steps_equal_unbatched(net):
+    """Concurrent requests run through shared network calls and get their own answers."""
+    b = Batcher(net, max_rows=64, max_wait_s=0.05)
+    calls = []
+    original = net.decode
+
+    def counting(x, t, m):
+        calls.append(x.shape[0])
+        return original(x, t, m)
+
+    try:
+        net.decode = counting
+        results = {}
+
+        def run(k: int, steps: int) -> None:
+            results[k] = b.sampler()(net, respace(cosine(), steps), _cond(k), SHAPE,
+                                     torch.Generator().manual_seed(k)).x0
+
+        threads = [threading.Thread(target=run, args=(k, 10 + 5 * k)) for k in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        batched_calls = list(calls)
+    finally:
+        net.decode = original
+        b.close()
+    assert max(batched_calls) > 2  # at least one call carried rows of several requests
+    assert len(batched_calls) < 10 + 15 + 20  # fewer calls than running them one by one
+    with torch.no_grad():
+        for k in range(3):
+            alone = sampling.sample(net, respace(cosine(), 10 + 5 * k), _cond(k), SHAPE,
+                                    torch.Generator().manual_seed(k)).x0
+            torch.testing.assert_close(results[k], alone, atol=1e-4, rtol=1e-4)
+
+
+def test_batcher_cancel_and_deadline(net):
+    import time
+
+    b = Batcher(net, max_rows=8, max_wait_s=0.0)
+    try:
+        cancel = threading.Event()
+        cancel.set()
+        with pytest.raises(Cancelled):
+            b.sampler(cancel)(net, respace(cosine(), 1000), _cond(0), SHAPE)
+        with pytest.raises(DeadlineExceeded):
+            b.sampler(None, time.monotonic() + 0.05)(net, respace(cosine(), 1000), _cond(0),
+                                                     SHAPE)
+        # The worker still serves after dropping jobs.
+        out = b.sampler()(net, respace(cosine(), 3), _cond(1), SHAPE)
+        assert out.x0.shape == SHAPE
+    finally:
+        b.close()
+
+
+def test_registry_single_flight_and_lru(tmp_path, monkeypatch):
+    store = DirectoryStore(tmp_path)
+    r = Registry(store, points=64, sdf_resolution=12, ttl_s=60, local_capacity=1)
+    a = ObjectAsset.from_points(np.random.default_rng(0).normal(size=(50, 3)))
+    b = ObjectAsset.from_points(np.random.default_rng(1).normal(size=(50, 3)))
+    r.register(a)
+    r.register(b)  # capacity 1: a is evicted from the process cache, still in the store
+    computed = []
+    original = reg.sdf_grid
+
+    def slow_sdf(asset, resolution):
+        computed.append(asset.object_id)
+        threading.Event().wait(0.2)
+        return original(asset, resolution)
+
+    monkeypatch.setattr(reg, "sdf_grid", slow_sdf)
+    out = []
+    threads = [threading.Thread(target=lambda: out.append(r.geometry(a.object_id)))
+               for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert computed == [a.object_id]  # six concurrent cold misses, one computation
+    assert len({id(g) for g in out}) == 1
+    assert out[0].points.points.shape == (64, 3)
+    with pytest.raises(UnknownObject):
+        r.geometry("obj_unknown")
+    assert r.summary(a.object_id)["kind"] == "points"
+
+
+def test_generated_grpc_code_is_current(tmp_path):
+    protogen.generate(tmp_path)
+    committed = protogen.ROOT / "service" / "grpc_gen" / "interdiff" / "v1"
+    for name in ("interdiff_pb2.py", "interdiff_pb2_grpc.py", "interdiff_pb2.pyi"):
+        assert filecmp.cmp(tmp_path / "interdiff" / "v1" / name, committed / name,
+                           shallow=False), f"{name} is stale: run python -m service.protogen"
