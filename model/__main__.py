@@ -19,7 +19,7 @@ def main(argv: list[str] | None = None) -> None:
     rep = sub.add_parser("data-report", help="sequences, body calibration, sanity baselines")
     rep.add_argument("--out", type=Path, help="also write the report to this file")
     tr = sub.add_parser("train", help="train a model")
-    tr.add_argument("what", choices=["diffusion"])
+    tr.add_argument("what", choices=["diffusion", "corrector"])
     tr.add_argument("--config", default="default", help="named network config")
     tr.add_argument("--run", type=Path, default=None, help="run folder (resumes if present)")
     tr.add_argument("--ship", type=Path, default=Path("checkpoints/diffusion.pt"))

@@ -209,7 +209,7 @@ class CapsuleBody:
         m = base + r[..., None] * direction
         # A marker that falls inside a neighbouring capsule moves onto that capsule's surface
         # along its normal, repeated until it lies on the union's surface.
-        for _ in range(6):
+        for _ in range(2):
             depth, normal = _deepest(c, m)
             m = m - depth.clamp(max=0.0)[..., None] * normal
         return m

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from model.correction import CorrectionMode
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
@@ -53,6 +54,7 @@ class WindowResult:
     first_frame: int
     corrections: list[int] = field(default_factory=list)
     seconds: float = 0.0
+    reference: str | None = None
 
 
 def subsample_points(points: torch.Tensor, count: int, generator: torch.Generator | None
@@ -96,6 +98,7 @@ class Predictor:
         x0_hook: CorrectionHook | None = None,
         on_step: Callable[[int], None] | None = None,
         sampler: sampling.Sampler | None = None,
+        correction: CorrectionMode | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
 
@@ -110,10 +113,15 @@ class Predictor:
         assert past.frames >= PAST, f"need at least {PAST} past frames, got {past.frames}"
         past = past.frame_slice(past.frames - PAST)
         frame = canonical_frame(past)
-        feats = self.normalizer.normalize(to_canonical(past, frame).to_features())
-        feats = feats.repeat_interleave(samples, 0)
+        past_c = to_canonical(past, frame)
+        feats = self.normalizer.normalize(past_c.to_features()).repeat_interleave(samples, 0)
         pts = subsample_points(points, SHAPE_POINTS, generator).repeat_interleave(samples, 0)
         schedule = respace(self.base_schedule, steps)
+        hook = None
+        if correction is not None:
+            assert x0_hook is None, "one x0 hook at a time"
+            hook = correction.hook(self.normalizer, past_c.repeat(samples), pts, schedule)
+            x0_hook = hook
         shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
         out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts), shape,
                                            generator, x0_hook=x0_hook, ddim=ddim,
@@ -121,7 +129,8 @@ class Predictor:
         m = Motion.from_features(self.normalizer.denormalize(out.x0)).frame_slice(PAST)
         rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                           frame.yaw.repeat_interleave(samples, 0))
-        return WindowResult(from_canonical(m, rep), 0, 0, out.hook_steps)
+        return WindowResult(from_canonical(m, rep), 0, 0, out.hook_steps,
+                            reference=hook.reference_name() if hook else None)
 
     def rollout(
         self,
@@ -136,6 +145,7 @@ class Predictor:
         hook_factory: Callable[[Motion, torch.Tensor], CorrectionHook | None] | None = None,
         on_step: Callable[[int], None] | None = None,
         sampler: sampling.Sampler | None = None,
+        correction: CorrectionMode | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
 
@@ -154,11 +164,12 @@ class Predictor:
             start = time.perf_counter()
             hook = hook_factory(history, pts) if hook_factory else None
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
-                                    ddim=ddim, x0_hook=hook, on_step=on_step, sampler=sampler)
+                                    ddim=ddim, x0_hook=hook, on_step=on_step, sampler=sampler,
+                                    correction=correction)
             take = min(FUTURE, horizon - produced)
             fut = r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,
-                               time.perf_counter() - start)
+                               time.perf_counter() - start, r.reference)
             if per_past > 1:
                 history = history.repeat(per_past)
                 pts = pts.repeat_interleave(per_past, 0)

@@ -84,11 +84,10 @@ def diffusion_loss(pred: torch.Tensor, target: torch.Tensor, cfg: TrainConfig) -
     return pos + cfg.velocity_weight * vel
 
 
-class DiffusionTrainer:
-    def __init__(self, data_root: Path, config_name: str, overrides: dict, cfg: TrainConfig,
-                 run_dir: Path, ship: Path) -> None:
-        self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
-        torch.manual_seed(cfg.seed)
+class TrainingData:
+    """The OMOMO split, its windows and object points, and augmented batches of them."""
+
+    def __init__(self, data_root: Path, seed: int, mirror_prob: float = 0.5) -> None:
         seqs = omomo.load_all(data_root / "omomo")
         self.split = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])
         train = [s for s in seqs if s.name in self.split["train"]]
@@ -98,6 +97,50 @@ class DiffusionTrainer:
         names = sorted({s.object_name for s in seqs})
         self.points = {n: torch.from_numpy(omomo.load_object_points(data_root / "omomo", n))
                        for n in names}
+        self.mirror_prob = mirror_prob
+        self.gen = torch.Generator().manual_seed(seed)
+        log.info("train %d windows (%d sequences), val %d windows (%d sequences)",
+                 len(self.train), len(train), len(self.val), len(val))
+
+    def points_of(self, w: WindowSet, idx: torch.Tensor) -> torch.Tensor:
+        return torch.stack([self.points[w.object_names[int(i)]] for i in w.object_index[idx]])
+
+    def world_batch(self, batch: int) -> tuple[Motion, torch.Tensor]:
+        """Random train windows, rotated about z and mirrored left-right at random."""
+        idx = torch.randint(0, len(self.train), (batch,), generator=self.gen)
+        w = self.train.subset(idx)
+        pts = self.points_of(self.train, idx)
+        m = rotate_z(w.motion, torch.rand(len(idx), generator=self.gen) * 2 * math.pi)
+        flip = torch.rand(len(idx), generator=self.gen) < self.mirror_prob
+        if flip.any():
+            mm, mp = mirror(m, pts)
+            f4, f3 = flip[:, None, None, None], flip[:, None, None]
+            m = Motion(torch.where(f4, mm.joints, m.joints),
+                       torch.where(f4, mm.object_rotation, m.object_rotation),
+                       torch.where(f3, mm.object_translation, m.object_translation))
+            pts = torch.where(f3, mp, pts)
+        return m, pts
+
+    def canonical_batch(self, batch: int, points: int) -> tuple[Motion, torch.Tensor]:
+        m, pts = self.world_batch(batch)
+        return (to_canonical(m, canonical_frame(m.frame_slice(0, PAST))),
+                subsample_points(pts, points, self.gen))
+
+    def canonical_val(self, points: int) -> tuple[Motion, torch.Tensor]:
+        m = self.val.motion
+        idx = torch.arange(len(self.val))
+        pts = subsample_points(self.points_of(self.val, idx), points,
+                               torch.Generator().manual_seed(0))
+        return to_canonical(m, canonical_frame(m.frame_slice(0, PAST))), pts
+
+
+class DiffusionTrainer:
+    def __init__(self, data_root: Path, config_name: str, overrides: dict, cfg: TrainConfig,
+                 run_dir: Path, ship: Path) -> None:
+        self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
+        torch.manual_seed(cfg.seed)
+        self.data = TrainingData(data_root, cfg.seed, cfg.mirror_prob)
+        self.split, self.train, self.val = self.data.split, self.data.train, self.data.val
         self.normalizer = Normalizer.fit(canonical_features(self.train.motion))
         self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
         self.config_name = config_name
@@ -107,27 +150,14 @@ class DiffusionTrainer:
         self.schedule = cosine(self.net_config.num_train_timesteps)
         self.step, self.best, self.history = 0, math.inf, []
         self.seconds = 0.0
-        self.gen = torch.Generator().manual_seed(cfg.seed)
-        log.info("train %d windows (%d sequences), val %d windows (%d sequences), %.2fM params",
-                 len(self.train), len(train), len(self.val), len(val),
-                 sum(p.numel() for p in self.net.parameters()) / 1e6)
+        self.gen = self.data.gen
+        log.info("%.2fM parameters", sum(p.numel() for p in self.net.parameters()) / 1e6)
 
     def points_of(self, w: WindowSet, idx: torch.Tensor) -> torch.Tensor:
-        return torch.stack([self.points[w.object_names[int(i)]] for i in w.object_index[idx]])
+        return self.data.points_of(w, idx)
 
     def batch(self) -> tuple[torch.Tensor, torch.Tensor]:
-        idx = torch.randint(0, len(self.train), (self.cfg.batch,), generator=self.gen)
-        w = self.train.subset(idx)
-        pts = self.points_of(self.train, idx)
-        m = rotate_z(w.motion, torch.rand(len(idx), generator=self.gen) * 2 * math.pi)
-        flip = torch.rand(len(idx), generator=self.gen) < self.cfg.mirror_prob
-        if flip.any():
-            mm, mp = mirror(m, pts)
-            f4, f3 = flip[:, None, None, None], flip[:, None, None]
-            m = Motion(torch.where(f4, mm.joints, m.joints),
-                       torch.where(f4, mm.object_rotation, m.object_rotation),
-                       torch.where(f3, mm.object_translation, m.object_translation))
-            pts = torch.where(f3, mp, pts)
+        m, pts = self.data.world_batch(self.cfg.batch)
         x0 = self.normalizer.normalize(canonical_features(m))
         return x0, subsample_points(pts, SHAPE_POINTS, self.gen)
 
@@ -230,16 +260,33 @@ def _parse(value: str):
 
 def run_training(args) -> None:
     """Split ``KEY=VALUE`` overrides between the network config and the training config."""
-    net_fields = {f.name for f in dataclasses.fields(CONFIGS[args.config])}
-    net_over, train_over = {}, {}
-    for item in args.overrides:
-        key, _, value = item.partition("=")
-        if key in net_fields:
-            net_over[key] = _parse(value)
-        elif key in {f.name for f in dataclasses.fields(TrainConfig)}:
-            train_over[key] = _parse(value)
-        else:
-            raise SystemExit(f"unknown override {key!r}")
+    if args.what == "corrector":
+        from model.nets.stgnn import CorrectorConfig
+        from model.train_corrector import CorrectorTrainConfig, CorrectorTrainer
+
+        net_o, train_o = _split_overrides(args.overrides, CorrectorConfig, CorrectorTrainConfig)
+        ship = args.ship if args.ship != Path("checkpoints/diffusion.pt") else \
+            Path("checkpoints/corrector.pt")
+        CorrectorTrainer(args.data, CorrectorTrainConfig(**train_o), net_o,
+                         args.run or Path("runs") / "corrector", ship).run()
+        return
+    net_over, train_over = _split_overrides(args.overrides, type(CONFIGS[args.config]),
+                                            TrainConfig)
     cfg = TrainConfig(**train_over)
     run_dir = args.run or Path("runs") / f"diffusion-{args.config}"
     DiffusionTrainer(args.data, args.config, net_over, cfg, run_dir, args.ship).run()
+
+
+def _split_overrides(items: list[str], net_cls, train_cls) -> tuple[dict, dict]:
+    net_fields = {f.name for f in dataclasses.fields(net_cls)}
+    train_fields = {f.name for f in dataclasses.fields(train_cls)}
+    net_over, train_over = {}, {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key in net_fields:
+            net_over[key] = _parse(value)
+        elif key in train_fields:
+            train_over[key] = _parse(value)
+        else:
+            raise SystemExit(f"unknown override {key!r}")
+    return net_over, train_over

@@ -1,0 +1,222 @@
+"""Interaction correction: reference systems, the schedule, the gate, the reference choice,
+the blend, and the x0 hook that plugs them into the sampler (paper section 3.2).
+
+Reference systems: node 0 is the ground (the window's canonical frame); node 1 + m is body
+marker m, with its origin on the marker and its axes turned by the body's heading at each
+frame, so an object carried while the person turns keeps a constant pose in it.
+
+Thresholds. The public code uses epsilon1 = 0.002 (penetration) and epsilon2 = 0.02 m
+(contact) for the SMPL surface. Our capsule body with OMOMO's 340-point object clouds puts
+true contacts at a median 22 mm and a 90th percentile of 49 mm from the nearest marker
+(``docs/data-report.md``), so contact here means within ``CONTACT = 0.05`` m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from model import rotations
+from model.body import HAND_MARKERS, MARKER_NAMES, NUM_MARKERS, CapsuleBody
+from model.diffusion.sampling import StepInfo
+from model.diffusion.schedule import Schedule
+from model.geometry import marker_object_distance, object_points_world
+from model.hoi import HUMAN_DIMS, PAST, Motion, heading
+from model.nets.stgnn import CorrectorConfig, InteractionPredictor
+
+EPSILON1 = 0.002  # m: mean penetration depth of object points below which a sample is fine
+CONTACT = 0.05  # m: a marker this close to the object's points is in contact
+NODE_NAMES = ("ground", *MARKER_NAMES)
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Reference systems over a window: origins (B, N, T, 3), rotations (B, N, T, 3, 3)."""
+
+    origin: torch.Tensor
+    rotation: torch.Tensor
+
+
+def reference_frames(joints: torch.Tensor, body: CapsuleBody,
+                     markers: torch.Tensor | None = None) -> Frames:
+    """(B, T, J, 3) canonical joints -> the ground and the 67 marker reference systems.
+
+    ``markers`` (B, T, M, 3), when the caller has them, saves computing them again.
+    """
+    b, t = joints.shape[:2]
+    markers = (body.markers(joints) if markers is None else markers).transpose(1, 2)
+    origin = torch.cat([markers.new_zeros(b, 1, t, 3), markers], 1)
+    turn = rotations.rot_z(heading(joints))  # (B, T, 3, 3)
+    eye = torch.eye(3, dtype=joints.dtype).expand(b, 1, t, 3, 3)
+    rot = torch.cat([eye, turn[:, None].expand(b, NUM_MARKERS, t, 3, 3)], 1)
+    return Frames(origin, rot)
+
+
+def to_reference(rot: torch.Tensor, trans: torch.Tensor, f: Frames
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Object pose (B, T, 3, 3), (B, T, 3) -> in every reference (B, N, T, 3, 3), (B, N, T, 3)."""
+    rt = f.rotation.transpose(-1, -2)
+    rel_rot = rt @ rot[:, None]
+    rel_trans = (rt @ (trans[:, None] - f.origin)[..., None])[..., 0]
+    return rel_rot, rel_trans
+
+
+def from_reference(rel_rot: torch.Tensor, rel_trans: torch.Tensor, f: Frames
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse of ``to_reference``, node by node."""
+    return f.rotation @ rel_rot, (f.rotation @ rel_trans[..., None])[..., 0] + f.origin
+
+
+class Corrector:
+    """The trained interaction predictor with the body it was trained with."""
+
+    def __init__(self, net: InteractionPredictor, body: CapsuleBody | None = None,
+                 meta: dict | None = None) -> None:
+        self.net = net.eval()
+        self.body = body or CapsuleBody()
+        self.meta = meta or {}
+
+    @staticmethod
+    def load(path) -> Corrector:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        net = InteractionPredictor(CorrectorConfig(**ck["config"]))
+        net.load_state_dict(ck["model"])
+        meta = {k: v for k, v in ck.items() if k not in ("model", "optimizer")}
+        return Corrector(net, meta=meta)
+
+    def predict(self, joints: torch.Tensor, past_rot: torch.Tensor, past_trans: torch.Tensor,
+                markers: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every node's forecast of the object, back in the canonical frame.
+
+        Args:
+            joints: (B, T, J, 3) the human over the whole window (past and current estimate).
+            past_rot, past_trans: (B, H, 3, 3), (B, H, 3) the past object motion.
+        Returns:
+            (B, N, T, 3, 3) rotations and (B, N, T, 3) translations.
+        """
+        t = joints.shape[1]
+        f = reference_frames(joints, self.body, markers)
+        h = past_rot.shape[1]
+        past_f = Frames(f.origin[:, :, :h], f.rotation[:, :, :h])
+        rr, rt = to_reference(past_rot, past_trans, past_f)  # (B, N, H, ...)
+        pad = t - h
+        rr = torch.cat([rr, rr[:, :, -1:].expand(-1, -1, pad, -1, -1)], 2)
+        rt = torch.cat([rt, rt[:, :, -1:].expand(-1, -1, pad, -1)], 2)
+        x = torch.cat([rotations.matrix_to_6d(rr), rt], -1)  # (B, N, T, 9)
+        y = self.net(x, f.origin)
+        return from_reference(rotations.sixd_to_matrix(y[..., :6]), y[..., 6:], f)
+
+
+def scheduled_steps(schedule: Schedule, every: int | None = None) -> frozenset[int]:
+    """Schedule step indices at which to correct: the original timesteps 0, T/20, ..., T/2
+    (11 of 1000), each mapped to the step of the nearest noise level of this schedule."""
+    t_max = schedule.num_train_timesteps
+    every = every or t_max // 20
+    targets = range(0, t_max // 2 + 1, every)
+    ts = schedule.timesteps.double()
+    return frozenset(int((ts - tgt).abs().argmin()) for tgt in targets)
+
+
+def second_half_steps(schedule: Schedule) -> frozenset[int]:
+    """Every step of the second half of the process (the ablation without the schedule)."""
+    half = schedule.num_train_timesteps // 2
+    return frozenset(i for i, t in enumerate(schedule.timesteps.tolist()) if t <= half)
+
+
+def contact_counts(body: CapsuleBody, m: Motion, points: torch.Tensor,
+                   markers: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, M): in how many frames of m each marker is within CONTACT of the object."""
+    markers = body.markers(m.joints) if markers is None else markers
+    d = marker_object_distance(markers, object_points_world(m, points))
+    return (d < CONTACT).sum(1)
+
+
+def choose_reference(counts: torch.Tensor) -> torch.Tensor:
+    """(B, M) contact counts -> (B,) node index: the marker most often in contact (hand
+    markers win ties and get half a frame's credit), or 0, the ground, if none touches."""
+    score = counts.float()
+    score[:, list(HAND_MARKERS)] += 0.5 * (counts[:, list(HAND_MARKERS)] > 0)
+    best = score.argmax(1)
+    return torch.where(counts.amax(1) > 0, best + 1, torch.zeros_like(best))
+
+
+def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = EPSILON1,
+              eps2: float = CONTACT, markers: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) bool: penetration below eps1 and, in every frame, some marker within eps2."""
+    wp = object_points_world(m, points)
+    depth = (-body.signed_distance(m.joints, wp)).clamp(min=0).mean((1, 2))
+    markers = body.markers(m.joints) if markers is None else markers
+    near = marker_object_distance(markers, wp).min(-1).values < eps2
+    return (depth < eps1) & near.all(1)
+
+
+def blend(x0: torch.Tensor, corrected: torch.Tensor, t: int, t_max: int) -> torch.Tensor:
+    """x0 <- x0 * t/T + corrected * (1 - t/T)."""
+    w = t / t_max
+    return x0 * w + corrected * (1 - w)
+
+
+@dataclass
+class CorrectionHook:
+    """Maps the sampler's x0 estimate (normalised canonical features) to a corrected one.
+
+    Variants for the ablation: ``relative=False`` uses the ground only; ``gate=False`` with
+    ``steps=second_half_steps(...)`` corrects every step of the second half.
+    """
+
+    corrector: Corrector
+    normalize: object  # model.predictor.Normalizer
+    past: Motion  # (B, H) canonical past, B = windows x samples
+    points: torch.Tensor  # (B, P, 3)
+    steps: frozenset[int]
+    gate: bool = True
+    relative: bool = True
+    applied: list[int] = field(default_factory=list)
+    references: list[int] = field(default_factory=list)
+
+    def __call__(self, x0: torch.Tensor, info: StepInfo) -> torch.Tensor:
+        if info.index not in self.steps:
+            return x0
+        feats = self.normalize.denormalize(x0)
+        m = Motion.from_features(feats)
+        fut = m.frame_slice(PAST)
+        body = self.corrector.body
+        markers = body.markers(m.joints)  # (B, T, M, 3), shared by the gate and the corrector
+        todo = ~plausible(body, fut, self.points, markers=markers[:, PAST:]) if self.gate \
+            else torch.ones(x0.shape[0], dtype=torch.bool)
+        if not todo.any():
+            return x0
+        rot, trans = self.corrector.predict(m.joints, self.past.object_rotation,
+                                            self.past.object_translation, markers)
+        ref = choose_reference(contact_counts(body, fut, self.points, markers[:, PAST:])) \
+            if self.relative else torch.zeros(x0.shape[0], dtype=torch.long)
+        rows = torch.arange(x0.shape[0])
+        corrected = torch.cat([rotations.matrix_to_6d(rot[rows, ref]), trans[rows, ref]], -1)
+        new = feats.clone()
+        obj = slice(HUMAN_DIMS, None)
+        mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], info.t, info.num_train_timesteps)
+        new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
+        self.applied.append(info.t)
+        self.references = ref[todo].tolist()
+        return self.normalize.normalize(new)
+
+    def reference_name(self) -> str | None:
+        if not self.references:
+            return None
+        return NODE_NAMES[max(set(self.references), key=self.references.count)]
+
+
+@dataclass(frozen=True)
+class CorrectionMode:
+    """How to correct: the full method, or an ablation (``relative``/``scheduled`` off)."""
+
+    corrector: Corrector
+    relative: bool = True
+    scheduled: bool = True  # False: every second-half step, and no gate
+
+    def hook(self, normalizer, past: Motion, points: torch.Tensor,
+             schedule: Schedule) -> CorrectionHook:
+        steps = scheduled_steps(schedule) if self.scheduled else second_half_steps(schedule)
+        return CorrectionHook(self.corrector, normalizer, past, points, steps,
+                              gate=self.scheduled, relative=self.relative)
