@@ -28,6 +28,7 @@ from model.nets.stgnn import CorrectorConfig, InteractionPredictor
 EPSILON1 = 0.002  # m: mean penetration depth of object points below which a sample is fine
 CONTACT = 0.05  # m: a marker this close to the object's points is in contact
 NODE_NAMES = ("ground", *MARKER_NAMES)
+HOOK_POINTS = 64
 
 
 @dataclass(frozen=True)
@@ -218,5 +219,7 @@ class CorrectionMode:
     def hook(self, normalizer, past: Motion, points: torch.Tensor,
              schedule: Schedule) -> CorrectionHook:
         steps = scheduled_steps(schedule) if self.scheduled else second_half_steps(schedule)
-        return CorrectionHook(self.corrector, normalizer, past, points, steps,
+        # The points are a random subset already; 64 of them suffice for contact and
+        # penetration tests and keep the hook cheap.
+        return CorrectionHook(self.corrector, normalizer, past, points[:, :HOOK_POINTS], steps,
                               gate=self.scheduled, relative=self.relative)

@@ -16,6 +16,7 @@ import torch
 
 from model import baselines, metrics
 from model.body import CapsuleBody
+from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_by_sequence
 from model.hoi import PAST, Motion
@@ -26,14 +27,15 @@ log = logging.getLogger(__name__)
 
 
 def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
-                       samples: int, steps: int, seed: int, batch: int = 64) -> Motion:
+                       samples: int, steps: int, seed: int, batch: int = 64,
+                       correction: CorrectionMode | None = None) -> Motion:
     """(B, H) pasts -> (B*S, horizon) futures, in chunks of ``batch`` windows."""
     outs = []
     for s in range(0, past.joints.shape[0], batch):
         chunk = Motion(past.joints[s:s + batch], past.object_rotation[s:s + batch],
                        past.object_translation[s:s + batch])
         windows = list(pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
-                                    steps=steps, seed=seed + s))
+                                    steps=steps, seed=seed + s, correction=correction))
         m = windows[0].future
         for w in windows[1:]:
             m = m.cat(w.future)
@@ -42,10 +44,33 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
                   torch.cat([o.object_translation for o in outs]))
 
 
+VARIANTS = ("diffusion", "full", "no-relative", "no-schedule")
+VARIANT_NAMES = {"diffusion": "diffusion without correction", "full": "InterDiff (full)",
+                 "no-relative": "w/o relative reference (ground only)",
+                 "no-schedule": "w/o schedule (every second-half step, no gate)"}
+
+
+def correction_modes(corrector_path: Path | None, variants: list[str]
+                     ) -> dict[str, CorrectionMode | None]:
+    corr = Corrector.load(corrector_path) if corrector_path and corrector_path.exists() else None
+    modes: dict[str, CorrectionMode | None] = {}
+    for v in variants:
+        if v == "diffusion":
+            modes[v] = None
+        elif corr is None:
+            log.warning("no corrector at %s: skipping variant %s", corrector_path, v)
+        else:
+            modes[v] = CorrectionMode(corr, relative=v != "no-relative",
+                                      scheduled=v != "no-schedule")
+    return modes
+
+
 def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
-             samples: list[int], steps: int, seed: int = 0) -> dict[str, dict[str, float]]:
+             samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
+             variants: list[str] = ["diffusion"]) -> dict[str, dict[str, float]]:  # noqa: B006
     body = CapsuleBody()
     pred = Predictor.load(checkpoint)
+    modes = correction_modes(corrector, variants)
     seqs = omomo.load_all(data_root / "omomo")
     names = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])[split]
     chosen = [s for s in seqs if s.name in names]
@@ -62,22 +87,25 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
                          ("constant velocity", baselines.constant_velocity)):
             m = metrics.window_metrics(metrics.Forecast(fn(past, h), 1), fut, pts, body)
             rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
-        t0 = time.perf_counter()
-        f = forecast_diffusion(pred, past, pts, h, max_s, steps, seed)
-        secs = time.perf_counter() - t0
-        per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body)  # (B, S)
-        for k in samples:
-            bom = metrics.best_of_many({n: v[:, :k] for n, v in per.items()})
-            rows[f"diffusion, {h} frames, {k} sample{'s' if k > 1 else ''}"] = {
-                n: float(v.mean()) for n, v in bom.items()}
-        rows[f"_cost, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
+        for variant, mode in modes.items():
+            t0 = time.perf_counter()
+            f = forecast_diffusion(pred, past, pts, h, max_s, steps, seed, correction=mode)
+            secs = time.perf_counter() - t0
+            per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body)  # (B, S)
+            for k in samples:
+                bom = metrics.best_of_many({n: v[:, :k] for n, v in per.items()})
+                name = f"{VARIANT_NAMES[variant]}, {h} frames, {k} sample{'s' if k > 1 else ''}"
+                rows[name] = {n: float(v.mean()) for n, v in bom.items()}
+            rows[f"_cost, {variant}, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
+            log.info("%s at %d frames: %.0f s", variant, h, secs)
     return rows
 
 
 def main(args) -> None:
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
-                    args.steps, args.seed)
+                    args.steps, args.seed, args.corrector, args.variants)
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
+           f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--horizon {' '.join(map(str, args.horizon))} "
            f"--samples {' '.join(map(str, args.samples))} --steps {args.steps}")
     print(f"`{cmd}`\n")
@@ -94,3 +122,5 @@ def add_arguments(p) -> None:
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path)
+    p.add_argument("--corrector", type=Path, default=Path("checkpoints/corrector.pt"))
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)

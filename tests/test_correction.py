@@ -1,0 +1,160 @@
+import torch
+
+from model import rotations
+from model.body import HAND_MARKERS, MARKER_NAMES, CapsuleBody
+from model.correction import (
+    Corrector,
+    CorrectionHook,
+    blend,
+    choose_reference,
+    contact_counts,
+    from_reference,
+    plausible,
+    reference_frames,
+    scheduled_steps,
+    second_half_steps,
+    to_reference,
+)
+from model.data import procedural
+from model.diffusion import sampling
+from model.diffusion.schedule import cosine, respace
+from model.hoi import PAST, Motion, canonical_frame, to_canonical
+from model.nets.dct import dct, dct_matrix, idct
+from model.nets.stgnn import CorrectorConfig, InteractionPredictor
+from model.predictor import Normalizer
+from model.train_corrector import corrector_losses
+
+BODY = CapsuleBody()
+BOX = (0.3, 0.33, 0.3)
+
+
+def test_dct_identity_and_low_pass():
+    x = torch.randn(4, 35, 9)
+    torch.testing.assert_close(idct(dct(x, 35), 35), x, atol=1e-5, rtol=0)
+    basis = dct_matrix(35)
+    smooth = (torch.randn(10, 2).T @ basis[:10]).T  # (35, 2): only the first 10 frequencies
+    torch.testing.assert_close(idct(dct(smooth, 10), 35), smooth, atol=1e-5, rtol=0)
+    rough = basis[20][:, None]  # frequency 20 alone
+    assert idct(dct(rough, 10), 35).abs().max() < 1e-5
+
+
+def _canonical(seq) -> Motion:
+    m = Motion.from_sequences([seq])
+    return to_canonical(m, canonical_frame(m.frame_slice(0, PAST)))
+
+
+def test_world_to_marker_frame_and_back_is_identity():
+    m = _canonical(procedural.carry(frames=35, heading=0.5))
+    f = reference_frames(m.joints, BODY)
+    assert f.origin.shape == (1, 68, 35, 3)
+    rot = rotations.sixd_to_matrix(torch.randn(1, 35, 6))
+    trans = torch.randn(1, 35, 3)
+    rr, rt = to_reference(rot, trans, f)
+    back_r, back_t = from_reference(rr, rt, f)
+    torch.testing.assert_close(back_r, rot[:, None].expand_as(back_r), atol=1e-5, rtol=0)
+    torch.testing.assert_close(back_t, trans[:, None].expand_as(back_t), atol=1e-5, rtol=0)
+    # A carried box is still in its hand's frame.
+    hand = 1 + MARKER_NAMES.index("l_palm")
+    _, rel = to_reference(m.object_rotation, m.object_translation, f)
+    assert (rel[0, hand] - rel[0, hand, :1]).norm(dim=-1).max() < 1e-3
+
+
+def _pts():
+    return torch.from_numpy(procedural.box_points(BOX, 128))[None]
+
+
+def test_reference_choice_on_hand_made_cases():
+    carry = _canonical(procedural.carry(frames=35)).frame_slice(PAST)
+    ref = choose_reference(contact_counts(BODY, carry, _pts()))
+    assert int(ref) - 1 in HAND_MARKERS
+    away = Motion(carry.joints, carry.object_rotation,
+                  carry.object_translation + torch.tensor([3.0, 0.0, 0.0]))  # floating
+    assert int(choose_reference(contact_counts(BODY, away, _pts()))) == 0  # the ground
+    assert bool(plausible(BODY, carry, _pts()))
+    assert not bool(plausible(BODY, away, _pts()))
+    inside = Motion(carry.joints, carry.object_rotation, carry.joints[:, :, 3].clone())
+    assert not bool(plausible(BODY, inside, _pts() * 0.5))  # through the torso
+
+
+def test_blend_weights():
+    a, b = torch.zeros(3), torch.ones(3)
+    torch.testing.assert_close(blend(a, b, 1000, 1000), a)
+    torch.testing.assert_close(blend(a, b, 0, 1000), b)
+    torch.testing.assert_close(blend(a, b, 250, 1000), torch.full((3,), 0.75))
+
+
+def test_schedule_maps_onto_respacings():
+    full = scheduled_steps(cosine())
+    assert sorted(full) == list(range(0, 501, 50))  # 11 of 1000, all in the second half
+    for n in (100, 50, 20):
+        s = respace(cosine(), n)
+        steps = scheduled_steps(s)
+        spacing = 1000 / n
+        ts = sorted(int(s.timesteps[i]) for i in steps)
+        assert len(steps) == 11 and max(ts) <= 500 + spacing
+        for target in range(0, 501, 50):
+            assert min(abs(t - target) for t in ts) <= spacing / 2 + 1
+    half = second_half_steps(respace(cosine(), 50))
+    assert all(int(respace(cosine(), 50).timesteps[i]) <= 500 for i in half)
+
+
+def _hook(gate: bool, steps, relative=True):
+    torch.manual_seed(0)
+    m = _canonical(procedural.carry(frames=35))
+    corr = Corrector(InteractionPredictor(CorrectorConfig()))
+    norm = Normalizer.fit(m.to_features())
+    return CorrectionHook(corr, norm, m.frame_slice(0, PAST), _pts(), steps, gate=gate,
+                          relative=relative), m, norm
+
+
+def test_plausible_sample_left_alone():
+    hook, m, norm = _hook(True, scheduled_steps(cosine()))
+    x0 = norm.normalize(m.to_features())
+    out = hook(x0, sampling.StepInfo(index=0, t=0, num_train_timesteps=1000))
+    assert out is x0 and hook.applied == []
+
+
+def test_hook_fires_only_at_scheduled_steps():
+    for n in (1000, 50, 20):
+        sched = respace(cosine(), n)
+        hook, m, norm = _hook(False, scheduled_steps(sched))
+        seen = []
+
+        class Fixed:  # a denoiser that always answers the true window
+            def encode(self, c):
+                return None
+
+            def decode(self, x, t, mem):
+                seen.append(int(t[0]))
+                return norm.normalize(m.to_features())
+
+        out = sampling.sample(Fixed(), sched, None, (1, 35, m.to_features().shape[-1]),
+                              torch.Generator().manual_seed(0), x0_hook=hook)
+        expected = sorted((int(sched.timesteps[i]) for i in scheduled_steps(sched)),
+                          reverse=True)
+        assert out.hook_steps == expected == hook.applied
+        assert hook.reference_name() in [MARKER_NAMES[i] for i in HAND_MARKERS]
+
+
+def test_trained_corrector_prefers_the_hand_frame():
+    torch.manual_seed(0)
+    seqs = [procedural.carry(frames=35, speed=0.5 + 0.1 * k, heading=0.4 * k) for k in range(8)]
+    m = to_canonical(Motion.from_sequences(seqs),
+                     canonical_frame(Motion.from_sequences(seqs).frame_slice(0, PAST)))
+    pts = _pts().expand(8, -1, -1)
+    corr = Corrector(InteractionPredictor(CorrectorConfig(hidden=32, blocks=1, dropout=0.0)))
+    opt = torch.optim.Adam(corr.net.parameters(), lr=3e-3)
+    for _ in range(60):
+        t = corrector_losses(corr, m, pts)
+        loss = t["translation"] + t["rotation"] + t["velocity"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        rot, trans = corr.predict(m.joints, m.object_rotation[:, :PAST],
+                                  m.object_translation[:, :PAST])
+    truth = m.object_translation[:, PAST:]
+    hand = 1 + MARKER_NAMES.index("l_palm")
+    err_hand = (trans[:, hand, PAST:] - truth).norm(dim=-1).mean()
+    err_ground = (trans[:, 0, PAST:] - truth).norm(dim=-1).mean()
+    assert err_hand < 0.5 * err_ground, (float(err_hand), float(err_ground))
