@@ -3,8 +3,8 @@ import torch
 from model import rotations
 from model.body import HAND_MARKERS, MARKER_NAMES, CapsuleBody
 from model.correction import (
-    Corrector,
     CorrectionHook,
+    Corrector,
     blend,
     choose_reference,
     contact_counts,
@@ -114,21 +114,25 @@ def test_plausible_sample_left_alone():
     assert out is x0 and hook.applied == []
 
 
+class Fixed:
+    """A denoiser that always answers the same window."""
+
+    def __init__(self, x0):
+        self.x0 = x0
+
+    def encode(self, c):
+        return None
+
+    def decode(self, x, t, mem):
+        return self.x0
+
+
 def test_hook_fires_only_at_scheduled_steps():
     for n in (1000, 50, 20):
         sched = respace(cosine(), n)
         hook, m, norm = _hook(False, scheduled_steps(sched))
-        seen = []
-
-        class Fixed:  # a denoiser that always answers the true window
-            def encode(self, c):
-                return None
-
-            def decode(self, x, t, mem):
-                seen.append(int(t[0]))
-                return norm.normalize(m.to_features())
-
-        out = sampling.sample(Fixed(), sched, None, (1, 35, m.to_features().shape[-1]),
+        out = sampling.sample(Fixed(norm.normalize(m.to_features())), sched, None,
+                              (1, 35, m.to_features().shape[-1]),
                               torch.Generator().manual_seed(0), x0_hook=hook)
         expected = sorted((int(sched.timesteps[i]) for i in scheduled_steps(sched)),
                           reverse=True)
