@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from model.correction import CorrectionMode, Corrector
 from model.data import procedural
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
 from model.objects import ObjectAsset, surface_points
@@ -113,6 +114,7 @@ class Engine:
                                  ttl_s=settings.derived_ttl_s,
                                  local_capacity=settings.local_cache_objects)
         self.predictor: Predictor | None = None
+        self.corrector: Corrector | None = None
         self.batcher: Batcher | None = None
         self.ready = threading.Event()
         self.draining = threading.Event()
@@ -130,6 +132,11 @@ class Engine:
                 torch.set_num_threads(s.torch_threads)
             t0 = time.perf_counter()
             self.predictor = Predictor.load(s.diffusion_checkpoint)
+            if s.corrector_checkpoint is not None and s.corrector_checkpoint.exists():
+                self.corrector = Corrector.load(s.corrector_checkpoint)
+                log.info("corrector %s loaded", s.corrector_checkpoint)
+            else:
+                log.warning("no corrector at %s: correction is off", s.corrector_checkpoint)
             self.batcher = Batcher(self.predictor.net, s.max_batch, s.max_wait_ms / 1000)
             self._warm()
             log.info("model %s loaded and warm in %.1f s", s.diffusion_checkpoint,
@@ -145,8 +152,9 @@ class Engine:
         box = ObjectAsset.from_points(procedural.box_points((0.3, 0.33, 0.3)))
         pts = torch.from_numpy(surface_points(box, self.settings.surface_points).points)[None]
         past = Motion.from_sequences([seq])
+        mode = CorrectionMode(self.corrector) if self.corrector else None
         list(self.predictor.rollout(past, pts, FUTURE, steps=self.settings.default_steps,
-                                    sampler=self.batcher.sampler()))
+                                    sampler=self.batcher.sampler(), correction=mode))
 
     def close(self) -> None:
         if self.batcher is not None:
@@ -166,7 +174,12 @@ class Engine:
                           "step": meta.get("step"), "git_commit": meta.get("git_commit"),
                           "seed": meta.get("seed"), "val_figures": meta.get("val_figures"),
                           "data": meta.get("data"), "split": meta.get("split")},
-            "corrector": None,
+            "corrector": None if self.corrector is None else {
+                "checkpoint": str(self.settings.corrector_checkpoint),
+                "config": self.corrector.meta.get("config"),
+                "step": self.corrector.meta.get("step"),
+                "git_commit": self.corrector.meta.get("git_commit"),
+                "val_figures": self.corrector.meta.get("val_figures")},
             "limits": {"max_horizon": self.settings.max_horizon,
                        "max_samples": self.settings.max_samples,
                        "max_steps": self.settings.max_steps, "past_frames": PAST,
@@ -209,15 +222,17 @@ class Engine:
         horizon = bounded("horizon", p.horizon, s.default_horizon, s.max_horizon)
         samples = bounded("samples", p.samples, s.default_samples, s.max_samples)
         steps = bounded("steps", p.steps, s.default_steps, min(s.max_steps, 1000))
-        if p.correction:
+        if p.correction and self.corrector is None:
             raise InvalidArgument("correction", "no interaction corrector is loaded")
+        correction = (s.default_correction if p.correction is None else bool(p.correction)) \
+            and self.corrector is not None
         if not isinstance(p.object_id, str) or not p.object_id:
             raise InvalidArgument("object_id", "required")
         seed = secrets.randbits(63) if p.seed is None else int(p.seed)
         if not 0 <= seed < 2**63:
             raise InvalidArgument("seed", "must be in [0, 2^63)")
         return PredictParams(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
-                             trans[-PAST:], horizon, samples, steps, False, seed)
+                             trans[-PAST:], horizon, samples, steps, correction, seed)
 
     def _admit(self) -> None:
         if self.draining.is_set():
@@ -251,16 +266,19 @@ class Engine:
             past = Motion(as_t(p.joints), quat_to_matrix(as_t(p.object_rotation)),
                           as_t(p.object_translation))
             pts = torch.from_numpy(geo.points.points)[None]
-            summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps, False, p.seed)
+            summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
+                                     bool(p.correction), p.seed)
+            mode = CorrectionMode(self.corrector) if p.correction and self.corrector else None
             t0 = time.perf_counter()
             for w in self.predictor.rollout(past, pts, p.horizon, samples=p.samples,
                                             steps=p.steps, seed=p.seed,
-                                            sampler=self.batcher.sampler(cancel, deadline)):
+                                            sampler=self.batcher.sampler(cancel, deadline),
+                                            correction=mode):
                 summary.windows += 1
                 yield WindowOut(w.index, w.first_frame, frames_of(w.future),
                                 {"index": w.index, "first_frame": w.first_frame,
                                  "frames": w.future.frames, "corrected_steps": w.corrections,
-                                 "reference": None, "compute_seconds": w.seconds})
+                                 "reference": w.reference, "compute_seconds": w.seconds})
             summary.compute_seconds = time.perf_counter() - t0
             yield summary
         finally:

@@ -22,7 +22,8 @@ class Settings(BaseSettings):
     diffusion_checkpoint: Path = Field(ROOT / "checkpoints" / "diffusion.pt",
                                        description="the diffusion model's weights")
     corrector_checkpoint: Path | None = Field(
-        None, description="the interaction corrector's weights (none: correction off)")
+        ROOT / "checkpoints" / "corrector.pt",
+        description="the interaction corrector's weights; a missing file turns correction off")
     redis_url: str | None = Field(None, description="Redis for objects and derived geometry; "
                                   "unset: a local directory store")
     object_dir: Path = Field(Path("var/objects"), description="the local store's directory")

@@ -15,6 +15,7 @@ import httpx
 import torch
 
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
+from model.nets.stgnn import CorrectorConfig, InteractionPredictor
 from model.predictor import Normalizer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +38,15 @@ def tiny_checkpoint(path: Path) -> Path:
     return path
 
 
+def tiny_corrector(path: Path) -> Path:
+    """A tiny untrained corrector checkpoint in the shipped format."""
+    torch.manual_seed(0)
+    net = InteractionPredictor(CorrectorConfig(hidden=16, blocks=1))
+    torch.save({"config": net.config.to_dict(), "model": net.state_dict(), "step": 0,
+                "git_commit": "test", "seed": 0}, path)
+    return path
+
+
 class Service:
     def __init__(self, tmp: Path, **env: str) -> None:
         self.http_port, self.grpc_port = free_port(), free_port()
@@ -46,6 +56,7 @@ class Service:
                     "INTERDIFF_OBJECT_DIR": str(tmp / "objects"),
                     "INTERDIFF_TORCH_THREADS": "1",
                     "INTERDIFF_DIFFUSION_CHECKPOINT": str(tiny_checkpoint(tmp / "tiny.pt")),
+                    "INTERDIFF_CORRECTOR_CHECKPOINT": str(tiny_corrector(tmp / "corr.pt")),
                     "INTERDIFF_SDF_RESOLUTION": "24", "INTERDIFF_SURFACE_POINTS": "512",
                     **env}
         self.log = open(tmp / f"service-{self.http_port}.log", "w")  # noqa: SIM115

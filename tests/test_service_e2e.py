@@ -116,6 +116,15 @@ def test_predict_http(service):
     assert all(_frame_shapes_ok(f) for f in out["frames"][0])
     assert [w["first_frame"] for w in out["windows"]] == [0, 25, 50]
     assert out["summary"]["seed"] == 5 and out["summary"]["steps"] == 10
+    assert out["summary"]["correction"] is True  # the default with a corrector loaded
+    # 10 steps: the 11 scheduled noise levels fall on the 6 steps of the second half.
+    corrected = {t for w in out["windows"] for t in w["corrected_steps"]}
+    assert corrected and all(t <= 560 for t in corrected)
+    assert all(w["reference"] for w in out["windows"] if w["corrected_steps"])
+    off = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 30,
+                                      "steps": 10, "correction": False}).json()
+    assert off["summary"]["correction"] is False
+    assert all(not w["corrected_steps"] and w["reference"] is None for w in off["windows"])
     again = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
                                         "samples": 3, "steps": 10, "seed": 5}).json()
     assert again["frames"] == out["frames"]  # reproducible under a seed
