@@ -93,6 +93,37 @@ def run(configs: list[str], repeats: int) -> list[dict]:
     return rows
 
 
+@torch.no_grad()
+def time_correction(repeats: int) -> list[dict]:
+    """The corrector's cost per 25-frame window: one hook call (markers, gate, predictor,
+    reference, blend) times the 11 scheduled corrections, gate forced open."""
+    from model.correction import CorrectionHook, Corrector, scheduled_steps
+    from model.data import procedural
+    from model.hoi import Motion, canonical_frame, to_canonical
+    from model.nets.stgnn import CorrectorConfig, InteractionPredictor
+    from model.predictor import Normalizer
+
+    m = Motion.from_sequences([procedural.carry(frames=PAST + FUTURE)])
+    m = to_canonical(m, canonical_frame(m.frame_slice(0, PAST)))
+    norm = Normalizer.fit(m.to_features())
+    corr = Corrector(InteractionPredictor(CorrectorConfig()))
+    rows = []
+    for batch in BATCHES:
+        mb = m.repeat(batch)
+        pts = torch.randn(batch, 64, 3) * 0.15
+        steps = scheduled_steps(cosine())
+        hook = CorrectionHook(corr, norm, mb.frame_slice(0, PAST), pts, steps, gate=False)
+        x0 = norm.normalize(mb.to_features())
+        info = sampling.StepInfo(0, 0, 1000)
+        hook(x0, info)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            hook(x0, info)
+        per_call = (time.perf_counter() - t0) / repeats
+        rows.append({"batch": batch, "per_call": per_call, "per_window": per_call * len(steps)})
+    return rows
+
+
 def format_rows(rows: list[dict]) -> str:
     lines = ["| config | params (M) | steps | batch | s / window | encoder | decoder | rest | "
              "encoder every step (x) | peak RSS (MB) |", "|---" * 10 + "|"]
@@ -109,4 +140,9 @@ def main(args) -> None:
     print(f"machine: {platform.processor() or platform.machine()}, "
           f"{torch.get_num_threads()} torch threads, torch {torch.__version__}")
     print(format_rows(rows))
+    corr = time_correction(args.repeats * 3)
+    print("\n| corrector | batch | s / correction | s / window (11 corrections) |")
+    print("|---|---|---|---|")
+    for r in corr:
+        print(f"| default | {r['batch']} | {r['per_call']:.4f} | {r['per_window']:.3f} |")
     print(json.dumps(rows), file=sys.stderr)

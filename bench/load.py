@@ -1,0 +1,136 @@
+"""Load benchmark: N concurrent clients against a real service process.
+
+    python bench/load.py [--clients 1 4 16] [--requests 32] [--horizon 100]
+
+For each batch setting (the batcher with INTERDIFF_MAX_BATCH=32, and without it: 1) the
+script starts ``python -m service`` on free ports, registers an OMOMO object, and for each
+N drives N client threads that together send ``--requests`` streaming predictions over HTTP
+(NDJSON). It prints p50 / p95 latency, time to the first window, throughput and errors.
+Bounded: every request has a timeout and the loop ends after the fixed request count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from model.data import default_data_root, omomo  # noqa: E402
+from tests.servers import Service  # noqa: E402
+
+
+def percentile(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+def run_clients(url: str, body: dict, clients: int, requests: int) -> dict:
+    latencies, firsts, errors = [], [], []
+    lock = threading.Lock()
+    counter = {"left": requests}
+
+    def client() -> None:
+        with httpx.Client(base_url=url, timeout=120) as c:
+            while True:
+                with lock:
+                    if counter["left"] == 0:
+                        return
+                    counter["left"] -= 1
+                t0 = time.perf_counter()
+                first = None
+                try:
+                    with c.stream("POST", "/v1/predict/stream", json=body) as r:
+                        if r.status_code != 200:
+                            raise RuntimeError(f"status {r.status_code}: {r.read()[:200]}")
+                        for line in r.iter_lines():
+                            if first is None:
+                                first = time.perf_counter() - t0
+                            if json.loads(line)["type"] == "error":
+                                raise RuntimeError(line)
+                    with lock:
+                        latencies.append(time.perf_counter() - t0)
+                        firsts.append(first)
+                except Exception as e:  # noqa: BLE001 - counted and reported
+                    with lock:
+                        errors.append(str(e)[:200])
+
+    start = time.perf_counter()
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - start
+    return {"p50": percentile(latencies, 50), "p95": percentile(latencies, 95),
+            "first_p50": percentile(firsts, 50), "first_p95": percentile(firsts, 95),
+            "throughput": len(latencies) / wall, "errors": len(errors),
+            "error_sample": errors[:1]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--requests", type=int, default=32)
+    ap.add_argument("--horizon", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=0, help="0: the server default")
+    ap.add_argument("--batches", type=int, nargs="+", default=[32, 1])
+    ap.add_argument("--correction", default="true")
+    args = ap.parse_args()
+    data = default_data_root() / "omomo"
+    seq = omomo.load_sequence(data / "sequences" / "sub8_largebox_001.pt")
+    past = {"joints": seq.joints[:10].tolist(),
+            "object_rotation": seq.object_rotation[:10].tolist(),
+            "object_translation": seq.object_translation[:10].tolist()}
+    rows = []
+    for batch in args.batches:
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {k: v for k, v in os.environ.items() if k.startswith("INTERDIFF_")}
+            env.update({"INTERDIFF_MAX_BATCH": str(batch), "INTERDIFF_QUEUE_SIZE": "64",
+                        "INTERDIFF_TORCH_THREADS": os.environ.get("INTERDIFF_TORCH_THREADS", "2"),
+                        "INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints/diffusion.pt"),
+                        "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints/corrector.pt"),
+                        "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048"})
+            svc = Service(Path(tmp), **env).wait_ready(180)
+            try:
+                pts = np.load(data / "objects" / "largebox" / "sample_points.npy").tolist()
+                oid = httpx.post(f"{svc.url}/v1/objects", json={"points": pts},
+                                 timeout=60).json()["object_id"]
+                body = {"object_id": oid, "past": past, "horizon": args.horizon, "seed": 0,
+                        "correction": args.correction == "true"}
+                if args.steps:
+                    body["steps"] = args.steps
+                for n in args.clients:
+                    run_clients(svc.url, body, n, n)  # warm-up round
+                    r = run_clients(svc.url, body, n, max(args.requests, n))
+                    rows.append({"batch": batch, "clients": n, **r})
+                    print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+            finally:
+                svc.stop()
+    print(f"horizon {args.horizon}, correction {args.correction}, {args.requests} requests "
+          f"per row, machine: {os.cpu_count()} cores")
+    print("| max batch | clients | p50 (s) | p95 (s) | first window p50 (s) | "
+          "first window p95 (s) | throughput (req/s) | errors |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['batch']} | {r['clients']} | {r['p50']:.2f} | {r['p95']:.2f} | "
+              f"{r['first_p50']:.2f} | {r['first_p95']:.2f} | {r['throughput']:.2f} | "
+              f"{r['errors']} |")
+    base = {r["batch"]: r["throughput"] for r in rows if r["clients"] == 1}
+    for r in rows:
+        if r["clients"] == max(args.clients) and r["batch"] in base:
+            print(f"max batch {r['batch']}: {r['clients']} clients give "
+                  f"{r['throughput'] / base[r['batch']]:.1f}x one client's throughput")
+
+
+if __name__ == "__main__":
+    main()
