@@ -17,8 +17,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="INTERDIFF_", extra="ignore")
 
     host: str = Field("0.0.0.0", description="address both servers bind")
-    http_port: int = Field(8000, description="HTTP port (0: pick a free one)")
-    grpc_port: int = Field(50051, description="gRPC port (0: pick a free one)")
+    http_port: int = Field(8000, description="HTTP port")
+    grpc_port: int = Field(50051, description="gRPC port")
     diffusion_checkpoint: Path = Field(ROOT / "checkpoints" / "diffusion.pt",
                                        description="the diffusion model's weights")
     corrector_checkpoint: Path | None = Field(
