@@ -93,12 +93,12 @@ def test_register_and_lookup(service):
 
 
 def test_registered_objects_survive_a_restart(service, tmp_path):
-    if "INTERDIFF_REDIS_URL" not in service.env:
-        pytest.skip("checked for the Redis store; the directory store is checked by path")
     c = httpx.Client(base_url=service.url, timeout=60)
     oid = _register_points(c)
-    other = Service(tmp_path, INTERDIFF_REDIS_URL=service.env["INTERDIFF_REDIS_URL"]).wait_ready()
-    try:  # a second replica sharing the Redis knows the object
+    store = {k: service.env[k] for k in ("INTERDIFF_REDIS_URL", "INTERDIFF_OBJECT_DIR")
+             if k in service.env}
+    other = Service(tmp_path, **store).wait_ready()
+    try:  # a second process on the same store (a replica, or a restart) knows the object
         r = httpx.get(f"{other.url}/v1/objects/{oid}", timeout=30)
         assert r.status_code == 200
     finally:
