@@ -51,15 +51,15 @@ def unpack(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     if header.get("version") != FORMAT_VERSION:
         raise FormatError(f"format version {header.get('version')}, expected {FORMAT_VERSION}")
     body = memoryview(data)[8 + hlen:]
-    arrays = {}
-    for e in header["arrays"]:
-        if e["dtype"] not in _ALLOWED:
-            raise FormatError(f"{e['name']}: dtype {e['dtype']} not supported")
-        dtype = np.dtype(e["dtype"]).newbyteorder("<")
-        expected = int(np.prod(e["shape"], dtype=np.int64)) * dtype.itemsize
-        if e["nbytes"] != expected or e["offset"] + e["nbytes"] > len(body):
-            raise FormatError(f"{e['name']}: truncated or inconsistent array")
-        raw = body[e["offset"]:e["offset"] + e["nbytes"]]
-        arrays[e["name"]] = np.frombuffer(raw, dtype=dtype).reshape(e["shape"]).astype(
+    arrays: dict[str, np.ndarray] = {}
+    for entry in header["arrays"]:
+        if entry["dtype"] not in _ALLOWED:
+            raise FormatError(f"{entry['name']}: dtype {entry['dtype']} not supported")
+        dtype = np.dtype(entry["dtype"]).newbyteorder("<")
+        expected = int(np.prod(entry["shape"], dtype=np.int64)) * dtype.itemsize
+        if entry["nbytes"] != expected or entry["offset"] + entry["nbytes"] > len(body):
+            raise FormatError(f"{entry['name']}: truncated or inconsistent array")
+        raw = body[entry["offset"]:entry["offset"] + entry["nbytes"]]
+        arrays[entry["name"]] = np.frombuffer(raw, dtype=dtype).reshape(entry["shape"]).astype(
             dtype.newbyteorder("="))
     return arrays, header["meta"]

@@ -66,16 +66,23 @@ def _marker_table() -> tuple[tuple[str, str, float, tuple[float, float, float]],
         v = np.sum([_DIR[d] for d in dirs], axis=0).astype(float)
         rows.append((name, bone, s, tuple(v / np.linalg.norm(v))))
 
-    add("head_front", "skull", 0.3, "front"), add("head_back", "skull", 0.3, "back")
-    add("head_left", "skull", 0.3, "left"), add("head_right", "skull", 0.3, "right")
+    add("head_front", "skull", 0.3, "front")
+    add("head_back", "skull", 0.3, "back")
+    add("head_left", "skull", 0.3, "left")
+    add("head_right", "skull", 0.3, "right")
     add("head_top", "skull", 1.01, "up")
-    add("neck_front", "neck", 0.6, "front"), add("neck_back", "neck", 0.6, "back")
+    add("neck_front", "neck", 0.6, "front")
+    add("neck_back", "neck", 0.6, "back")
     for part, bone, s in (("chest", "chest", 0.5), ("waist", "waist", 0.5),
                           ("belly", "belly", 0.5)):
-        add(f"{part}_front", bone, s, "front"), add(f"{part}_back", bone, s, "back")
-    add("chest_left", "chest", 0.6, "left"), add("chest_right", "chest", 0.6, "right")
-    add("sternum", "chest", 1.0, "front"), add("upper_back", "chest", 1.0, "back")
-    add("pelvis_front", "l_pelvis", 0.1, "front"), add("pelvis_back", "l_pelvis", 0.1, "back")
+        add(f"{part}_front", bone, s, "front")
+        add(f"{part}_back", bone, s, "back")
+    add("chest_left", "chest", 0.6, "left")
+    add("chest_right", "chest", 0.6, "right")
+    add("sternum", "chest", 1.0, "front")
+    add("upper_back", "chest", 1.0, "back")
+    add("pelvis_front", "l_pelvis", 0.1, "front")
+    add("pelvis_back", "l_pelvis", 0.1, "back")
     for p in ("l_", "r_"):
         out = _side(p, "")
         add(f"{p}hip_side", f"{p}pelvis", 1.0, out)
@@ -246,7 +253,9 @@ class CapsuleBody:
             transform = trimesh.geometry.align_vectors([0, 0, 1], (b - a) / max(length, 1e-6))
             transform[:3, 3] = (a + b) / 2
             parts.append(cap.apply_transform(transform))
-        return trimesh.util.concatenate(parts)
+        mesh = trimesh.util.concatenate(parts)
+        assert isinstance(mesh, trimesh.Trimesh)
+        return mesh
 
 
 def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

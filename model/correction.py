@@ -14,6 +14,7 @@ true contacts at a median 22 mm and a 90th percentile of 49 mm from the nearest 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import torch
 
@@ -158,6 +159,12 @@ def blend(x0: torch.Tensor, corrected: torch.Tensor, t: int, t_max: int) -> torc
     return x0 * w + corrected * (1 - w)
 
 
+class _Normalizer(Protocol):
+    def normalize(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
 @dataclass
 class CorrectionHook:
     """Maps the sampler's x0 estimate (normalised canonical features) to a corrected one.
@@ -167,7 +174,7 @@ class CorrectionHook:
     """
 
     corrector: Corrector
-    normalize: object  # model.predictor.Normalizer
+    normalize: _Normalizer
     past: Motion  # (B, H) canonical past, B = windows x samples
     points: torch.Tensor  # (B, P, 3)
     steps: frozenset[int]
@@ -216,7 +223,7 @@ class CorrectionMode:
     relative: bool = True
     scheduled: bool = True  # False: every second-half step, and no gate
 
-    def hook(self, normalizer, past: Motion, points: torch.Tensor,
+    def hook(self, normalizer: _Normalizer, past: Motion, points: torch.Tensor,
              schedule: Schedule) -> CorrectionHook:
         steps = scheduled_steps(schedule) if self.scheduled else second_half_steps(schedule)
         # The points are a random subset already; 64 of them suffice for contact and

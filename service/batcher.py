@@ -23,6 +23,7 @@ import torch
 
 from model.diffusion import sampling
 from model.diffusion.schedule import Schedule
+from model.nets.denoiser import InteractionDenoiser
 from service import metrics
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,7 @@ class DeadlineExceeded(Exception):
 @dataclass
 class _Job:
     condition: Any
-    steps: Generator
+    steps: Generator[tuple[torch.Tensor, torch.Tensor], torch.Tensor, sampling.SampleOutput]
     rows: int
     cancel: threading.Event | None
     deadline: float | None
@@ -57,7 +58,7 @@ class _Job:
 
 
 class Batcher:
-    def __init__(self, net: torch.nn.Module, max_rows: int, max_wait_s: float) -> None:
+    def __init__(self, net: InteractionDenoiser, max_rows: int, max_wait_s: float) -> None:
         self.net, self.max_rows, self.max_wait_s = net, max_rows, max_wait_s
         self._incoming: queue.SimpleQueue[_Job] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -135,7 +136,8 @@ class Batcher:
                     job.finish(error=err)
             if not active:
                 continue
-            chosen, rows = [], 0
+            chosen: list[_Job] = []
+            rows = 0
             for job in active:
                 if chosen and rows + job.rows > self.max_rows:
                     continue
@@ -151,10 +153,13 @@ class Batcher:
     def _tick(self, jobs: list[_Job], rows: int) -> None:
         t0 = time.perf_counter()
         try:
+            pending = [j.pending for j in jobs]
+            memory = [j.memory for j in jobs]
+            assert all(p is not None for p in pending) and all(m is not None for m in memory)
             with torch.no_grad():
-                x = torch.cat([j.pending[0] for j in jobs])
-                t = torch.cat([j.pending[1] for j in jobs])
-                mem = torch.cat([j.memory for j in jobs])
+                x = torch.cat([p[0] for p in pending if p is not None])
+                t = torch.cat([p[1] for p in pending if p is not None])
+                mem = torch.cat([m for m in memory if m is not None])
                 x0 = self.net.decode(x, t, mem)
         except BaseException as e:  # noqa: BLE001
             log.exception("batched network call failed")

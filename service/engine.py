@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from model.correction import CorrectionMode, Corrector
@@ -46,15 +47,32 @@ class QueueFull(RuntimeError):
 
 @dataclass(frozen=True)
 class PredictParams:
+    """A prediction request as a transport delivered it: unchecked, optional fields None."""
+
     object_id: str
-    joints: np.ndarray  # (H, 22, 3)
-    object_rotation: np.ndarray  # (H, 4) x y z w
-    object_translation: np.ndarray  # (H, 3)
+    joints: npt.ArrayLike  # (H, 22, 3)
+    object_rotation: npt.ArrayLike  # (H, 4) x y z w
+    object_translation: npt.ArrayLike  # (H, 3)
     horizon: int | None = None
     samples: int | None = None
     steps: int | None = None
     correction: bool | None = None
     seed: int | None = None
+
+
+@dataclass(frozen=True)
+class ValidRequest:
+    """A checked request: the last H past frames, every default filled in."""
+
+    object_id: str
+    joints: np.ndarray  # (H, 22, 3)
+    object_rotation: np.ndarray  # (H, 4), unit quaternions
+    object_translation: np.ndarray  # (H, 3)
+    horizon: int
+    samples: int
+    steps: int
+    correction: bool
+    seed: int
 
 
 @dataclass
@@ -199,7 +217,7 @@ class Engine:
 
     # Prediction.
 
-    def validate(self, p: PredictParams) -> PredictParams:
+    def validate(self, p: PredictParams) -> ValidRequest:
         s = self.settings
         joints = _array("past.joints", p.joints, (None, NUM_JOINTS, 3))
         h = joints.shape[0]
@@ -231,7 +249,7 @@ class Engine:
         seed = secrets.randbits(63) if p.seed is None else int(p.seed)
         if not 0 <= seed < 2**63:
             raise InvalidArgument("seed", "must be in [0, 2^63)")
-        return PredictParams(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
+        return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
                              trans[-PAST:], horizon, samples, steps, correction, seed)
 
     def _admit(self) -> None:

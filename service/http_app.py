@@ -11,10 +11,12 @@ import time
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, Request, UploadFile
+import numpy as np
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.datastructures import UploadFile as StarletteUpload
 
 from model.objects import ObjectAsset, ObjectError
 from service import metrics
@@ -154,7 +156,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
             if kind.startswith("multipart/form-data"):
                 form = await request.form()
                 upload = form.get("file")
-                if not isinstance(upload, UploadFile) and not hasattr(upload, "read"):
+                if not isinstance(upload, StarletteUpload):
                     return _error(422, "file: a mesh file is required", "file")
                 data = await upload.read()
                 if len(data) > settings.max_mesh_bytes:
@@ -173,7 +175,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                 if len(body.points) > settings.max_points:
                     return _error(422, f"points: {len(body.points)} points, limit "
                                        f"{settings.max_points}", "points")
-                asset = ObjectAsset.from_points(body.points, body.name or "")
+                asset = ObjectAsset.from_points(np.asarray(body.points), body.name or "")
             summary = await asyncio.to_thread(engine.register, asset)
         except (ObjectError, StoreUnavailable) as e:
             return error_response(e)
