@@ -2,7 +2,9 @@
 
 Rows: zero velocity, constant velocity, diffusion without correction; at 25 future frames
 (one window) and 100 (autoregressive rollout); Best-of-Many at 1, 5 and 10 samples (the first
-k of the same 10 samples). Windows start every ``stride`` frames of the val sequences.
+k of the same 10 samples); with a corrector, the ablation variants (full InterDiff, without
+the relative reference, without the schedule). Windows start every ``--stride`` frames of the
+val sequences (``--long-stride`` beyond one window); the table says how many there were.
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def correction_modes(corrector_path: Path | None, variants: list[str]
 
 def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
-             variants: list[str] = ["diffusion"]) -> dict[str, dict[str, float]]:  # noqa: B006
+             variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
+             long_stride: int = 30) -> dict[str, dict[str, float]]:
     body = CapsuleBody()
     pred = Predictor.load(checkpoint)
     modes = correction_modes(corrector, variants)
@@ -79,7 +82,7 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
     for h in horizons:
-        w = make_windows(chosen, stride=10 if h <= 25 else 30, length=PAST + h)
+        w = make_windows(chosen, stride=stride if h <= 25 else long_stride, length=PAST + h)
         past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
         pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
         log.info("horizon %d: %d windows", h, len(w))
@@ -103,13 +106,18 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
 
 def main(args) -> None:
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
-                    args.steps, args.seed, args.corrector, args.variants)
+                    args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
+                    args.long_stride)
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--horizon {' '.join(map(str, args.horizon))} "
-           f"--samples {' '.join(map(str, args.samples))} --steps {args.steps}")
+           f"--samples {' '.join(map(str, args.samples))} --steps {args.steps} "
+           f"--stride {args.stride} --long-stride {args.long_stride}")
     print(f"`{cmd}`\n")
     print(format_table(rows))
+    for name, r in rows.items():
+        if name.startswith("_cost"):
+            print(f"{name[6:]}: {int(r['windows'])} windows, {r['seconds']:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps({"command": cmd, "rows": rows}, indent=2))
 
@@ -122,5 +130,7 @@ def add_arguments(p) -> None:
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path)
+    p.add_argument("--stride", type=int, default=10, help="window start spacing, 25 frames")
+    p.add_argument("--long-stride", type=int, default=30, help="the same beyond one window")
     p.add_argument("--corrector", type=Path, default=Path("checkpoints/corrector.pt"))
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
