@@ -333,6 +333,17 @@ def _long_stream(url: str, oid: str, started: threading.Event, stop: threading.E
                 break  # leaving the block closes the connection mid-stream
 
 
+def _predict_soon(c: httpx.Client, headers: dict, oid: str, within: float = 15.0):
+    """A small prediction, retried while the freed slot is still being released."""
+    deadline = time.monotonic() + within
+    while True:
+        r = c.post("/v1/predict", headers=headers, json={"object_id": oid, "past": _past(),
+                                                         "steps": 2})
+        if r.status_code == 200 or time.monotonic() > deadline:
+            return r
+        time.sleep(0.2)
+
+
 def test_queue_full_then_cancellation_frees_the_slot(keyed):
     ok = {"Authorization": f"Bearer {KEY}"}
     c = httpx.Client(base_url=keyed.url, timeout=120)
@@ -350,13 +361,7 @@ def test_queue_full_then_cancellation_frees_the_slot(keyed):
     assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     stop.set()  # the client disconnects: its batch slot must free at the next step
     t.join(60)
-    deadline = time.monotonic() + 15
-    while True:
-        r = c.post("/v1/predict", headers=ok, json={"object_id": oid, "past": _past(),
-                                                   "steps": 2})
-        if r.status_code == 200 or time.monotonic() > deadline:
-            break
-        time.sleep(0.2)
+    r = _predict_soon(c, ok, oid)
     assert r.status_code == 200, r.text
     # The same through gRPC: cancel a stream after its first window.
     call = stub.PredictStream(pb.PredictRequest(
@@ -364,13 +369,7 @@ def test_queue_full_then_cancellation_frees_the_slot(keyed):
         metadata=[("authorization", f"Bearer {KEY}")])
     next(call)
     call.cancel()
-    deadline = time.monotonic() + 15
-    while True:
-        r = c.post("/v1/predict", headers=ok, json={"object_id": oid, "past": _past(),
-                                                   "steps": 2})
-        if r.status_code == 200 or time.monotonic() > deadline:
-            break
-        time.sleep(0.2)
+    r = _predict_soon(c, ok, oid)
     assert r.status_code == 200, r.text
 
 
