@@ -31,7 +31,13 @@ def main(argv: list[str] | None = None) -> None:
     be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
     be.add_argument("--configs", nargs="+", default=["default", "paper"])
     be.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args(argv)
+    # KEY=VALUE overrides may stand before or after the options.
+    args, extra = parser.parse_known_args(argv)
+    stray = [e for e in extra if e.startswith("-") or "=" not in e]
+    if stray or (extra and args.command != "train"):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if args.command == "train":
+        args.overrides = [*args.overrides, *extra]
     if args.command == "evaluate":
         from model.evaluate import main as evaluate_main
 

@@ -16,6 +16,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from tqdm import tqdm
@@ -134,7 +135,94 @@ class TrainingData:
         return to_canonical(m, canonical_frame(m.frame_slice(0, PAST))), pts
 
 
-class DiffusionTrainer:
+class ResumableTrainer:
+    """The loop both trainings share: seeded steps, evaluation every ``eval_every`` steps,
+    ``run_dir/last.pt`` rewritten for resuming, the best model by ``score_key`` shipped.
+
+    Subclasses set ``net``, ``net_config``, ``opt``, ``data``, ``cfg`` (with ``steps``,
+    ``eval_every``, ``seed``), ``run_dir`` and ``ship``, and implement ``train_step`` and
+    ``evaluate``; ``extra_state`` adds what their checkpoints need beyond the common part.
+    """
+
+    name = "model"
+    score_key = ""
+    net: torch.nn.Module
+    net_config: Any
+    opt: torch.optim.Optimizer
+    data: TrainingData
+    cfg: Any
+    run_dir: Path
+    ship: Path
+    step: int = 0
+    best: float = math.inf
+    seconds: float = 0.0
+
+    def train_step(self) -> float:
+        raise NotImplementedError
+
+    def evaluate(self) -> dict[str, float]:
+        raise NotImplementedError
+
+    def extra_state(self) -> dict:
+        return {}
+
+    def state(self) -> dict:
+        return {"config": self.net_config.to_dict(), "model": self.net.state_dict(),
+                "optimizer": self.opt.state_dict(), "step": self.step, "best": self.best,
+                "history": self.history, "train_config": dataclasses.asdict(self.cfg),
+                "split": self.data.split, "seed": self.cfg.seed, "git_commit": git_commit(),
+                "rng": self.data.gen.get_state(), "train_seconds": self.seconds,
+                "machine": f"{platform.machine()} {torch.get_num_threads()} threads CPU",
+                "data": "OMOMO (InterAct processing), CC BY-NC-SA 4.0: research and "
+                        "non-commercial use only; weights inherit that restriction",
+                **self.extra_state()}
+
+    def resume(self, path: Path) -> None:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        self.net.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.step, self.best, self.history = ck["step"], ck["best"], ck["history"]
+        self.data.gen.set_state(ck["rng"])
+        self.seconds = ck.get("train_seconds", 0.0)
+        log.info("resumed at step %d (best val %s %.1f)", self.step, self.score_key, self.best)
+
+    def run(self) -> None:
+        self.history: list[dict] = getattr(self, "history", [])
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        last = self.run_dir / "last.pt"
+        if last.exists():
+            self.resume(last)
+        bar = tqdm(total=self.cfg.steps, initial=self.step, desc=self.name, mininterval=10)
+        running = None
+        while self.step < self.cfg.steps:
+            t0 = time.perf_counter()
+            loss = self.train_step()
+            self.seconds += time.perf_counter() - t0
+            running = loss if running is None else 0.98 * running + 0.02 * loss
+            self.step += 1
+            bar.update(1)
+            if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
+                figures = self.evaluate()
+                self.history.append({"step": self.step, "loss": running, **figures})
+                log.info("step %d loss %.4f val %s", self.step, running,
+                         {k: round(v, 1) for k, v in figures.items()})
+                if figures[self.score_key] < self.best:
+                    self.best = figures[self.score_key]
+                    self.ship.parent.mkdir(parents=True, exist_ok=True)
+                    ship = self.state()
+                    ship.pop("optimizer")
+                    ship.pop("rng")
+                    ship["val_figures"] = figures
+                    torch.save(ship, self.ship)
+                    log.info("new best, shipped to %s", self.ship)
+                torch.save(self.state(), last)
+        bar.close()
+
+
+class DiffusionTrainer(ResumableTrainer):
+    name = "diffusion"
+    score_key = "mpjpe_h"
+
     def __init__(self, data_root: Path, config_name: str, overrides: dict, cfg: TrainConfig,
                  run_dir: Path, ship: Path) -> None:
         self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
@@ -196,57 +284,9 @@ class DiffusionTrainer:
                                    self.points_of(self.val, idx), CapsuleBody())
         return {k: float(m[k].mean()) for k in ("mpjpe_h", "trans_err", "rot_err")}
 
-    def state(self) -> dict:
-        return {"config": self.net_config.to_dict(), "config_name": self.config_name,
-                "model": self.net.state_dict(), "optimizer": self.opt.state_dict(),
-                "normalizer": {"mean": self.normalizer.mean, "std": self.normalizer.std},
-                "step": self.step, "best": self.best, "history": self.history,
-                "train_config": dataclasses.asdict(self.cfg), "split": self.split,
-                "seed": self.cfg.seed, "git_commit": git_commit(), "rng": self.gen.get_state(),
-                "train_seconds": self.seconds,
-                "machine": f"{platform.machine()} {torch.get_num_threads()} threads CPU",
-                "data": "OMOMO (InterAct processing), CC BY-NC-SA 4.0: research and "
-                        "non-commercial use only; weights inherit that restriction"}
-
-    def resume(self, path: Path) -> None:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-        self.net.load_state_dict(ck["model"])
-        self.opt.load_state_dict(ck["optimizer"])
-        self.step, self.best, self.history = ck["step"], ck["best"], ck["history"]
-        self.gen.set_state(ck["rng"])
-        self.seconds = ck.get("train_seconds", 0.0)
-        log.info("resumed at step %d (best val mpjpe_h %.1f)", self.step, self.best)
-
-    def run(self) -> None:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        last = self.run_dir / "last.pt"
-        if last.exists():
-            self.resume(last)
-        bar = tqdm(total=self.cfg.steps, initial=self.step, desc="diffusion", mininterval=10)
-        running = None
-        while self.step < self.cfg.steps:
-            t0 = time.perf_counter()
-            loss = self.train_step()
-            self.seconds += time.perf_counter() - t0
-            running = loss if running is None else 0.98 * running + 0.02 * loss
-            self.step += 1
-            bar.update(1)
-            if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
-                figures = self.evaluate()
-                self.history.append({"step": self.step, "loss": running, **figures})
-                log.info("step %d loss %.4f val %s", self.step, running,
-                         {k: round(v, 1) for k, v in figures.items()})
-                if figures["mpjpe_h"] < self.best:
-                    self.best = figures["mpjpe_h"]
-                    self.ship.parent.mkdir(parents=True, exist_ok=True)
-                    ship = self.state()
-                    ship.pop("optimizer")
-                    ship.pop("rng")
-                    ship["val_figures"] = figures
-                    torch.save(ship, self.ship)
-                    log.info("new best, shipped to %s", self.ship)
-                torch.save(self.state(), last)
-        bar.close()
+    def extra_state(self) -> dict:
+        return {"config_name": self.config_name,
+                "normalizer": {"mean": self.normalizer.mean, "std": self.normalizer.std}}
 
 
 def _parse(value: str):

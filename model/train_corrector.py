@@ -12,19 +12,16 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import platform
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from model.correction import Corrector, choose_reference, contact_counts
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import PAST, Motion
 from model.nets.stgnn import CorrectorConfig, InteractionPredictor
-from model.train import TrainingData, git_commit
+from model.train import ResumableTrainer, TrainingData
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +69,10 @@ def corrector_losses(corr: Corrector, m: Motion, pts: torch.Tensor) -> dict[str,
     return out
 
 
-class CorrectorTrainer:
+class CorrectorTrainer(ResumableTrainer):
+    name = "corrector"
+    score_key = "trans_err_reference"
+
     def __init__(self, data_root: Path, cfg: CorrectorTrainConfig, overrides: dict,
                  run_dir: Path, ship: Path) -> None:
         self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
@@ -80,7 +80,8 @@ class CorrectorTrainer:
         self.data = TrainingData(data_root, cfg.seed)
         self.net_config = dataclasses.replace(CorrectorConfig(), **overrides)
         self.corr = Corrector(InteractionPredictor(self.net_config))
-        self.opt = torch.optim.AdamW(self.corr.net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+        self.net = self.corr.net
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=1e-4)
         self.step, self.best, self.history, self.seconds = 0, math.inf, [], 0.0
 
     def physics_weight(self) -> float:
@@ -118,48 +119,3 @@ class CorrectorTrainer:
                 "trans_err_ground": err(trans[:, 0]), "trans_err_zero_velocity": err(zero),
                 "penetration_mm": float(terms["penetration"] * 1000),
                 "contact_mm": float(terms["contact"] * 1000)}
-
-    def state(self) -> dict:
-        return {"config": self.net_config.to_dict(), "model": self.corr.net.state_dict(),
-                "optimizer": self.opt.state_dict(), "step": self.step, "best": self.best,
-                "history": self.history, "train_config": dataclasses.asdict(self.cfg),
-                "split": self.data.split, "seed": self.cfg.seed, "git_commit": git_commit(),
-                "rng": self.data.gen.get_state(), "train_seconds": self.seconds,
-                "machine": f"{platform.machine()} {torch.get_num_threads()} threads CPU",
-                "data": "OMOMO (InterAct processing), CC BY-NC-SA 4.0: research and "
-                        "non-commercial use only; weights inherit that restriction"}
-
-    def run(self) -> None:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        last = self.run_dir / "last.pt"
-        if last.exists():
-            ck = torch.load(last, map_location="cpu", weights_only=False)
-            self.corr.net.load_state_dict(ck["model"])
-            self.opt.load_state_dict(ck["optimizer"])
-            self.step, self.best, self.history = ck["step"], ck["best"], ck["history"]
-            self.data.gen.set_state(ck["rng"])
-            self.seconds = ck["train_seconds"]
-            log.info("resumed at step %d", self.step)
-        bar = tqdm(total=self.cfg.steps, initial=self.step, desc="corrector", mininterval=10)
-        while self.step < self.cfg.steps:
-            t0 = time.perf_counter()
-            loss = self.train_step()
-            self.seconds += time.perf_counter() - t0
-            self.step += 1
-            bar.update(1)
-            if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
-                figures = self.evaluate()
-                self.history.append({"step": self.step, "loss": loss, **figures})
-                log.info("step %d loss %.4f val %s", self.step, loss,
-                         {k: round(v, 1) for k, v in figures.items()})
-                if figures["trans_err_reference"] < self.best:
-                    self.best = figures["trans_err_reference"]
-                    ship = self.state()
-                    ship.pop("optimizer")
-                    ship.pop("rng")
-                    ship["val_figures"] = figures
-                    self.ship.parent.mkdir(parents=True, exist_ok=True)
-                    torch.save(ship, self.ship)
-                    log.info("new best, shipped to %s", self.ship)
-                torch.save(self.state(), last)
-        bar.close()

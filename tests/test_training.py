@@ -1,0 +1,48 @@
+"""The training commands: seeded, resumable, and their checkpoints carry what they claim."""
+
+import torch
+
+from model.__main__ import main
+from model.correction import Corrector
+from model.predictor import Predictor
+
+
+def _train(data_root, what, run, ship, steps, extra=()):
+    main(["--data", str(data_root), "train", what, "--run", str(run), "--ship", str(ship),
+          *(["--config", "tiny"] if what == "diffusion" else []),
+          f"steps={steps}", "eval_every=2", "batch=4", *extra])
+
+
+def test_diffusion_training_resumes_exactly(data_root, tmp_path):
+    _train(data_root, "diffusion", tmp_path / "a", tmp_path / "a.pt", 4, ["eval_windows=8"])
+    _train(data_root, "diffusion", tmp_path / "b", tmp_path / "b.pt", 2, ["eval_windows=8"])
+    _train(data_root, "diffusion", tmp_path / "b", tmp_path / "b.pt", 4, ["eval_windows=8"])
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k])
+    shipped = torch.load(tmp_path / "a.pt", weights_only=False)
+    for key in ("config", "split", "seed", "git_commit", "val_figures", "train_seconds", "data"):
+        assert key in shipped, key
+    assert not set(shipped["split"]["train"]) & set(shipped["split"]["val"])
+    assert "CC BY-NC-SA" in shipped["data"]
+    assert Predictor.load(tmp_path / "a.pt").net.config.width == 32
+
+
+def test_corrector_training_ships_a_loadable_checkpoint(data_root, tmp_path):
+    _train(data_root, "corrector", tmp_path / "c", tmp_path / "c.pt", 2,
+           ["hidden=16", "blocks=1"])
+    corr = Corrector.load(tmp_path / "c.pt")
+    assert corr.net.config.hidden == 16 and "trans_err_reference" in corr.meta["val_figures"]
+
+
+def test_shipped_checkpoints_load():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    pred = Predictor.load(root / "diffusion.pt")
+    assert pred.meta["val_figures"]["mpjpe_h"] > 0 and pred.meta["config_name"] == "default"
+    assert Corrector.load(root / "corrector.pt").meta["step"] > 0
+    for f in root.glob("*.pt"):
+        assert f.stat().st_size < 50 * 1024 * 1024
