@@ -105,6 +105,11 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
 
 
 def main(args) -> None:
+    if args.analysis:
+        for k, v in correction_analysis(args.data, args.checkpoint, args.corrector, args.stride,
+                                        args.steps, args.seed).items():
+            print(f"| {k} | {v:.1f} |")
+        return
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
                     args.long_stride)
@@ -130,7 +135,67 @@ def add_arguments(p) -> None:
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path)
+    p.add_argument("--analysis", action="store_true",
+                   help="decompose the full model's object error instead of the table")
     p.add_argument("--stride", type=int, default=10, help="window start spacing, 25 frames")
     p.add_argument("--long-stride", type=int, default=30, help="the same beyond one window")
     p.add_argument("--corrector", type=Path, default=Path("checkpoints/corrector.pt"))
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+
+
+@torch.no_grad()
+def correction_analysis(data_root: Path, checkpoint: Path, corrector_path: Path,
+                        stride: int = 20, steps: int = DEFAULT_STEPS, seed: int = 0
+                        ) -> dict[str, float]:
+    """Why the full model's object error is what it is, at 25 frames on the val split.
+
+    Object translation error (mm) of: constant velocity; the corrector alone given the true
+    future human (the reference chosen from the true contacts, or from the ground only);
+    the corrector applied once to the diffusion's human forecast; the diffusion alone; and
+    the diffusion's wrist error, which bounds a hand-relative object forecast.
+    """
+    from model.correction import choose_reference, contact_counts
+    from model.hoi import JOINT, canonical_frame, to_canonical
+
+    body = CapsuleBody()
+    pred, corr = Predictor.load(checkpoint), Corrector.load(corrector_path)
+    seqs = omomo.load_all(data_root / "omomo")
+    names = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])["val"]
+    chosen = [s for s in seqs if s.name in names]
+    points = {n: torch.from_numpy(omomo.load_object_points(data_root / "omomo", n))
+              for n in {s.object_name for s in chosen}}
+    w = make_windows(chosen, stride=stride, length=PAST + 25)
+    pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
+    m = to_canonical(w.motion, canonical_frame(w.motion.frame_slice(0, PAST)))
+    truth = m.frame_slice(PAST)
+    rows = torch.arange(len(w))
+
+    def err(t: torch.Tensor) -> float:
+        return float((t - truth.object_translation).norm(dim=-1).mean() * 1000)
+
+    out = {"windows": float(len(w))}
+    out["constant velocity"] = err(baselines.constant_velocity(m.frame_slice(0, PAST), 25)
+                                   .object_translation)
+
+    def corrector_on(human: torch.Tensor, ref_from: Motion | None) -> tuple[float, float]:
+        joints = torch.cat([m.joints[:, :PAST], human], 1)
+        rot, trans = corr.predict(joints, m.object_rotation[:, :PAST],
+                                  m.object_translation[:, :PAST])
+        ref = choose_reference(contact_counts(body, ref_from, pts)) if ref_from is not None \
+            else torch.zeros(len(w), dtype=torch.long)
+        return err(trans[rows, ref, PAST:]), float((ref > 0).float().mean() * 100)
+
+    out["corrector, true human, reference from true contacts"], share = corrector_on(
+        truth.joints, truth)
+    out["windows with a marker reference (%)"] = share
+    out["corrector, true human, ground only"], _ = corrector_on(truth.joints, None)
+    r = pred.predict_window(w.motion.frame_slice(0, PAST), pts, steps=steps,
+                            generator=torch.Generator().manual_seed(seed))
+    f = to_canonical(r.future, canonical_frame(w.motion.frame_slice(0, PAST)))
+    out["diffusion alone"] = err(f.object_translation)
+    out["corrector once on the diffusion's human, reference from its contacts"], _ = \
+        corrector_on(f.joints, Motion(f.joints, f.object_rotation, f.object_translation))
+    wrists = [JOINT["l_wrist"], JOINT["r_wrist"]]
+    out["diffusion wrist error (mm)"] = float(
+        (f.joints[:, :, wrists] - truth.joints[:, :, wrists]).norm(dim=-1).mean() * 1000)
+    return out
