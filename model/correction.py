@@ -153,8 +153,9 @@ def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = 
     return (depth < eps1) & near.all(1)
 
 
-def blend(x0: torch.Tensor, corrected: torch.Tensor, t: int, t_max: int) -> torch.Tensor:
-    """x0 <- x0 * t/T + corrected * (1 - t/T)."""
+def blend(x0: torch.Tensor, corrected: torch.Tensor, t: float | torch.Tensor,
+          t_max: int) -> torch.Tensor:
+    """x0 <- x0 * t/T + corrected * (1 - t/T); t a number or a tensor broadcasting to x0."""
     w = t / t_max
     return x0 * w + corrected * (1 - w)
 
@@ -184,35 +185,66 @@ class CorrectionHook:
     references: list[int] = field(default_factory=list)
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> torch.Tensor:
-        if info.index not in self.steps:
-            return x0
-        feats = self.normalize.denormalize(x0)
-        m = Motion.from_features(feats)
-        fut = m.frame_slice(PAST)
-        body = self.corrector.body
-        markers = body.markers(m.joints)  # (B, T, M, 3), shared by the gate and the corrector
-        todo = ~plausible(body, fut, self.points, markers=markers[:, PAST:]) if self.gate \
-            else torch.ones(x0.shape[0], dtype=torch.bool)
-        if not todo.any():
-            return x0
-        rot, trans = self.corrector.predict(m.joints, self.past.object_rotation,
-                                            self.past.object_translation, markers)
-        ref = choose_reference(contact_counts(body, fut, self.points, markers[:, PAST:])) \
-            if self.relative else torch.zeros(x0.shape[0], dtype=torch.long)
-        rows = torch.arange(x0.shape[0])
-        corrected = torch.cat([rotations.matrix_to_6d(rot[rows, ref]), trans[rows, ref]], -1)
-        new = feats.clone()
-        obj = slice(HUMAN_DIMS, None)
-        mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], info.t, info.num_train_timesteps)
-        new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
-        self.applied.append(info.t)
-        self.references = ref[todo].tolist()
-        return self.normalize.normalize(new)
+        return correct_many([(self, x0, info)])[0]
 
     def reference_name(self) -> str | None:
         if not self.references:
             return None
         return NODE_NAMES[max(set(self.references), key=self.references.count)]
+
+
+def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
+                 ) -> list[torch.Tensor]:
+    """Apply several hooks (e.g. of concurrent requests) in one batched computation.
+
+    Each call is (hook, x0 (B_i, T, D), step info); the hooks must share the corrector and
+    the normaliser. Returns each call's x0, the very same tensor where nothing was corrected
+    (not a scheduled step, or every sample already plausible).
+    """
+    due = [(h, x0, info) for h, x0, info in calls if info.index in h.steps]
+    if not due:
+        return [x0 for _, x0, _ in calls]
+    hook0 = due[0][0]
+    assert all(h.corrector is hook0.corrector and h.normalize is hook0.normalize
+               for h, _, _ in due), "batched hooks must share the corrector and normaliser"
+    body = hook0.corrector.body
+    sizes = [x0.shape[0] for _, x0, _ in due]
+    feats = hook0.normalize.denormalize(torch.cat([x0 for _, x0, _ in due]))
+    per_row = lambda values: torch.cat([torch.full((n,), v) for n, v in zip(sizes, values,  # noqa: E731
+                                                                            strict=True)])
+    gate = per_row([h.gate for h, _, _ in due]).bool()
+    relative = per_row([h.relative for h, _, _ in due]).bool()
+    t_rows = per_row([float(info.t) for _, _, info in due])
+    t_max = due[0][2].num_train_timesteps
+    points = torch.cat([h.points for h, _, _ in due])
+    past_rot = torch.cat([h.past.object_rotation for h, _, _ in due])
+    past_trans = torch.cat([h.past.object_translation for h, _, _ in due])
+    m = Motion.from_features(feats)
+    fut = m.frame_slice(PAST)
+    markers = body.markers(m.joints)  # (R, T, M, 3), shared by the gate and the corrector
+    todo = ~gate | ~plausible(body, fut, points, markers=markers[:, PAST:])
+    if not todo.any():
+        return [x0 for _, x0, _ in calls]
+    rot, trans = hook0.corrector.predict(m.joints, past_rot, past_trans, markers)
+    ref = torch.where(relative, choose_reference(contact_counts(body, fut, points,
+                                                                markers[:, PAST:])), 0)
+    rows = torch.arange(feats.shape[0])
+    corrected = torch.cat([rotations.matrix_to_6d(rot[rows, ref]), trans[rows, ref]], -1)
+    obj = slice(HUMAN_DIMS, None)
+    mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], t_rows[:, None, None], t_max)
+    new = feats.clone()
+    new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
+    new = hook0.normalize.normalize(new)
+    results: dict[int, torch.Tensor] = {}
+    start = 0
+    for (h, x0, info), n in zip(due, sizes, strict=True):
+        rows_todo = todo[start:start + n]
+        if rows_todo.any():
+            h.applied.append(info.t)
+            h.references = ref[start:start + n][rows_todo].tolist()
+            results[id(x0)] = new[start:start + n]
+        start += n
+    return [results.get(id(x0), x0) for _, x0, _ in calls]
 
 
 @dataclass(frozen=True)

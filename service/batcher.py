@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from model.correction import CorrectionHook, correct_many
 from model.diffusion import sampling
 from model.diffusion.schedule import Schedule
 from model.nets.denoiser import InteractionDenoiser
@@ -40,13 +41,15 @@ class DeadlineExceeded(Exception):
 @dataclass
 class _Job:
     condition: Any
-    steps: Generator[tuple[torch.Tensor, torch.Tensor], torch.Tensor, sampling.SampleOutput]
+    steps: Generator[sampling.Step, torch.Tensor, sampling.SampleOutput]
+    hook: sampling.X0Hook | None
     rows: int
     cancel: threading.Event | None
     deadline: float | None
     enqueued: float = field(default_factory=time.monotonic)
     memory: torch.Tensor | None = None
-    pending: tuple[torch.Tensor, torch.Tensor] | None = None
+    pending: sampling.Step | None = None
+    hook_steps: list[int] = field(default_factory=list)
     done: threading.Event = field(default_factory=threading.Event)
     result: sampling.SampleOutput | None = None
     error: BaseException | None = None
@@ -77,9 +80,9 @@ class Batcher:
                 x0_hook=None, ddim=False, cache_encoder=True,
                 on_step: Callable[[int], None] | None = None) -> sampling.SampleOutput:
             assert denoiser is self.net, "the batcher serves one network"
-            steps = sampling.reverse_process(schedule, shape, generator, x0_hook=x0_hook,
-                                             ddim=ddim, on_step=on_step)
-            job = _Job(condition, steps, shape[0], cancel, deadline)
+            steps = sampling.reverse_process(schedule, shape, generator, ddim=ddim,
+                                             on_step=on_step)
+            job = _Job(condition, steps, x0_hook, shape[0], cancel, deadline)
             self._incoming.put(job)
             job.done.wait()
             if job.error is not None:
@@ -169,14 +172,44 @@ class Batcher:
         metrics.BATCH_ROWS.observe(rows)
         metrics.STEPS.inc(len(jobs))
         metrics.STEP_SECONDS.inc(time.perf_counter() - t0)
-        offset = 0
-        for j in jobs:
-            part = x0[offset:offset + j.rows]
-            offset += j.rows
+        parts = list(torch.split(x0, [j.rows for j in jobs]))
+        try:
+            with torch.no_grad():
+                parts = self._apply_hooks(jobs, parts)
+        except BaseException as e:  # noqa: BLE001 - e.g. the correction failed
+            log.exception("correction failed")
+            for j in jobs:
+                j.finish(error=e)
+            return
+        for j, part in zip(jobs, parts, strict=True):
             try:
                 with torch.no_grad():
                     j.pending = j.steps.send(part)
             except StopIteration as done:
+                done.value.hook_steps = j.hook_steps
                 j.finish(result=done.value)
-            except BaseException as e:  # noqa: BLE001 - e.g. the correction hook failed
+            except BaseException as e:  # noqa: BLE001
                 j.finish(error=e)
+
+    def _apply_hooks(self, jobs: list[_Job], parts: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Each job's x0 hook; interaction corrections of all jobs in one batched call."""
+        infos = []
+        for j in jobs:
+            assert j.pending is not None
+            infos.append(j.pending[2])
+        out = list(parts)
+        batched: list[int] = []
+        calls: list[tuple[CorrectionHook, torch.Tensor, sampling.StepInfo]] = []
+        for k, j in enumerate(jobs):
+            if isinstance(j.hook, CorrectionHook):
+                batched.append(k)
+                calls.append((j.hook, parts[k], infos[k]))
+            elif j.hook is not None:
+                out[k] = j.hook(parts[k], infos[k])
+        if calls:
+            for k, new in zip(batched, correct_many(calls), strict=True):
+                out[k] = new
+        for k, j in enumerate(jobs):
+            if out[k] is not parts[k]:
+                j.hook_steps.append(infos[k].t)
+        return out

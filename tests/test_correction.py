@@ -162,3 +162,23 @@ def test_trained_corrector_prefers_the_hand_frame():
     err_hand = (trans[:, hand, PAST:] - truth).norm(dim=-1).mean()
     err_ground = (trans[:, 0, PAST:] - truth).norm(dim=-1).mean()
     assert err_hand < 0.5 * err_ground, (float(err_hand), float(err_ground))
+
+
+def test_batched_corrections_equal_one_by_one():
+    from model.correction import correct_many
+
+    hook_a, m, norm = _hook(False, scheduled_steps(cosine()))
+    hook_b = CorrectionHook(hook_a.corrector, norm, hook_a.past, hook_a.points,
+                            hook_a.steps, gate=False, relative=False)
+    x_a = norm.normalize(m.to_features()) + 0.3
+    x_b = norm.normalize(m.to_features()) - 0.2
+    infos = (sampling.StepInfo(0, 0, 1000), sampling.StepInfo(5, 250, 1000))
+    with torch.no_grad():
+        together = correct_many([(hook_a, x_a, infos[0]), (hook_b, x_b, infos[1])])
+        alone = [correct_many([(hook_a, x_a, infos[0])])[0],
+                 correct_many([(hook_b, x_b, infos[1])])[0]]
+    for t, a in zip(together, alone, strict=True):
+        torch.testing.assert_close(t, a, atol=1e-5, rtol=1e-5)
+    assert not torch.equal(together[0], x_a)  # corrected
+    not_due = sampling.StepInfo(1, 7, 1000)  # t = 7 is not a scheduled noise level
+    assert correct_many([(hook_a, x_a, not_due)])[0] is x_a

@@ -43,19 +43,22 @@ class SampleOutput:
     hook_steps: list[int] = field(default_factory=list)  # original t at which the hook ran
 
 
+Step = tuple[torch.Tensor, torch.Tensor, StepInfo]  # x_t (B, T, D), t (B,), the step
+
+
 def reverse_process(
     schedule: Schedule,
     shape: tuple[int, ...],
     generator: torch.Generator | None = None,
     *,
-    x0_hook: X0Hook | None = None,
     ddim: bool = False,
     on_step: Callable[[int], None] | None = None,
-) -> Generator[tuple[torch.Tensor, torch.Tensor], torch.Tensor, SampleOutput]:
-    """The reverse process as a coroutine: yields (x_t, t) and is sent back the x0 estimate.
+) -> Generator[Step, torch.Tensor, SampleOutput]:
+    """The reverse process as a coroutine: yields (x_t, t, step) and is sent back x0.
 
-    This is ``sample`` without the network, so a batcher can run the steps of many calls
-    through one network call. Returns (StopIteration.value) the SampleOutput.
+    This is ``sample`` without the network and the hook, so a batcher can run the steps of
+    many calls through one network call (and their hooks through one correction). The x0
+    sent back is the (corrected) estimate. Returns (StopIteration.value) the SampleOutput.
     """
     device = schedule.alpha_bar.device
     x = torch.randn(shape, generator=generator, device=device)
@@ -65,12 +68,8 @@ def reverse_process(
         if on_step is not None:
             on_step(i)
         t = int(schedule.timesteps[i])
-        x0 = yield x, torch.full((shape[0],), t, dtype=torch.long)
-        if x0_hook is not None:
-            new = x0_hook(x0, StepInfo(i, t, schedule.num_train_timesteps))
-            if new is not x0:
-                out.hook_steps.append(t)
-            x0 = new
+        x0 = yield (x, torch.full((shape[0],), t, dtype=torch.long),
+                    StepInfo(i, t, schedule.num_train_timesteps))
         if i == 0:
             x = x0
             break
@@ -114,15 +113,23 @@ def sample(
         SampleOutput with x0 and the original timesteps at which the hook was applied.
     """
     memory = denoiser.encode(condition) if cache_encoder else None
-    steps = reverse_process(schedule, shape, generator, x0_hook=x0_hook, ddim=ddim,
-                            on_step=on_step)
-    x_t, t = next(steps)
+    steps = reverse_process(schedule, shape, generator, ddim=ddim, on_step=on_step)
+    hook_steps: list[int] = []
+    x_t, t, info = next(steps)
     while True:
         mem = memory if cache_encoder else denoiser.encode(condition)
+        x0 = denoiser.decode(x_t, t, mem)
+        if x0_hook is not None:
+            new = x0_hook(x0, info)
+            if new is not x0:
+                hook_steps.append(info.t)
+            x0 = new
         try:
-            x_t, t = steps.send(denoiser.decode(x_t, t, mem))
+            x_t, t, info = steps.send(x0)
         except StopIteration as done:
-            return done.value
+            out: SampleOutput = done.value
+            out.hook_steps = hook_steps
+            return out
 
 
 # The signature of ``sample``, which a batcher may replace.
