@@ -186,3 +186,24 @@ def test_canonical_frame_invisible_to_callers():
                                atol=1e-4, rtol=0)
     torch.testing.assert_close(b.future.object_translation,
                                a.future.object_translation @ r.T + shift, atol=1e-4, rtol=0)
+
+
+def test_qna_option_is_local_and_trains():
+    import dataclasses
+
+    from model.nets.denoiser import QnABlock
+
+    blk = QnABlock(width=16, heads=2, window=5, feedforward=32, dropout=0.0).eval()
+    x = torch.randn(1, 35, 16)
+    y = blk(x)
+    x2 = x.clone()
+    x2[0, 30] += 10.0  # a change far from frame 5 ...
+    torch.testing.assert_close(blk(x2)[0, :25], y[0, :25])  # ... leaves frames 0-24 alone
+    assert not torch.allclose(blk(x2)[0, 28:33], y[0, 28:33])
+    cfg = dataclasses.replace(CONFIGS["tiny"], decoder_layers=2, qna_layers=1)
+    net = InteractionDenoiser(cfg)
+    cond = _cond()
+    out = net(torch.randn(2, PAST + FUTURE, FEATURE_DIMS), torch.tensor([5, 500]), cond)
+    out.square().mean().backward()
+    assert out.shape == (2, PAST + FUTURE, FEATURE_DIMS)
+    assert net.qna[0].query.grad is not None

@@ -30,6 +30,11 @@ class DenoiserConfig:
     future: int = FUTURE
     features: int = FEATURE_DIMS
     num_train_timesteps: int = 1000
+    # QnA (Arar et al. 2022, used by InterDiff in its middle layers): local attention with
+    # learned queries over windows of ``qna_window`` frames; this many blocks sit between
+    # the first and second half of the decoder. 0: off (the shipped default).
+    qna_layers: int = 0
+    qna_window: int = 5
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,6 +65,40 @@ def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([args.cos(), args.sin()], dim=-1)
 
 
+class QnABlock(nn.Module):
+    """Query-and-attend: each frame aggregates its local window with learned queries.
+
+    Keys and values come from the window of ``window`` frames centred on each frame; the
+    queries are learned parameters shared by all windows (one per head), so the layer is a
+    learned, content-aware local pooling. Pre-norm residual, then a feed-forward layer.
+    """
+
+    def __init__(self, width: int, heads: int, window: int, feedforward: int,
+                 dropout: float) -> None:
+        super().__init__()
+        assert window % 2 == 1 and width % heads == 0
+        self.heads, self.window = heads, window
+        self.query = nn.Parameter(torch.randn(heads, width // heads) * (width // heads) ** -0.5)
+        self.kv = nn.Linear(width, 2 * width)
+        self.proj = nn.Linear(width, width)
+        self.n1, self.n2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.ff = nn.Sequential(nn.Linear(width, feedforward), nn.GELU(), nn.Dropout(dropout),
+                                nn.Linear(feedforward, width))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, w = x.shape
+        h, d, k = self.heads, w // self.heads, self.window
+        kv = self.kv(self.n1(x))  # (B, T, 2W)
+        pad = torch.nn.functional.pad(kv.transpose(1, 2), (k // 2, k // 2), mode="replicate")
+        win = pad.unfold(2, k, 1)  # (B, 2W, T, K)
+        keys, values = win.reshape(b, 2, h, d, t, k).unbind(1)  # (B, H, D, T, K) each
+        att = torch.einsum("hd,bhdtk->bhtk", self.query, keys).softmax(-1)
+        out = torch.einsum("bhtk,bhdtk->bthd", att, values).reshape(b, t, w)
+        x = x + self.drop(self.proj(out))
+        return x + self.drop(self.ff(self.n2(x)))
+
+
 class InteractionDenoiser(nn.Module):
     def __init__(self, config: DenoiserConfig) -> None:
         super().__init__()
@@ -76,7 +115,12 @@ class InteractionDenoiser(nn.Module):
         dec = nn.TransformerDecoderLayer(c.width, c.heads, c.feedforward, c.dropout,
                                          batch_first=True, norm_first=True, activation="gelu")
         self.encoder = nn.TransformerEncoder(enc, c.encoder_layers, enable_nested_tensor=False)
-        self.decoder = nn.TransformerDecoder(dec, c.decoder_layers)
+        first = c.decoder_layers // 2 if c.qna_layers else c.decoder_layers
+        self.decoder = nn.TransformerDecoder(dec, first)
+        if c.qna_layers:
+            self.qna = nn.ModuleList(QnABlock(c.width, c.heads, c.qna_window, c.feedforward,
+                                              c.dropout) for _ in range(c.qna_layers))
+            self.decoder2 = nn.TransformerDecoder(dec, c.decoder_layers - first)
         self.out_norm = nn.LayerNorm(c.width)
         self.out = nn.Linear(c.width, c.features)
 
@@ -95,6 +139,10 @@ class InteractionDenoiser(nn.Module):
         temb = self.t_mlp(timestep_embedding(t, self.config.width))  # (B, W)
         tokens = self.x_in(x_t) + self.x_pos + temb[:, None]
         h = self.decoder(tokens, memory)
+        if self.config.qna_layers:
+            for blk in self.qna:
+                h = blk(h)
+            h = self.decoder2(h, memory)
         return self.out(self.out_norm(h))
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
