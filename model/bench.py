@@ -99,12 +99,12 @@ def time_correction(repeats: int) -> list[dict]:
     reference, blend) times the 11 scheduled corrections, gate forced open."""
     from model.correction import CorrectionHook, Corrector, scheduled_steps
     from model.data import procedural
-    from model.hoi import Motion, canonical_frame, to_canonical
+    from model.hoi import Motion, canonical_window
     from model.nets.stgnn import CorrectorConfig, InteractionPredictor
     from model.predictor import Normalizer
 
     m = Motion.from_sequences([procedural.carry(frames=PAST + FUTURE)])
-    m = to_canonical(m, canonical_frame(m.frame_slice(0, PAST)))
+    m = canonical_window(m)
     norm = Normalizer.fit(m.to_features())
     corr = Corrector(InteractionPredictor(CorrectorConfig()))
     rows = []

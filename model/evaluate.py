@@ -20,7 +20,7 @@ from model import baselines, metrics
 from model.body import CapsuleBody
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
-from model.data.windows import make_windows, split_by_sequence
+from model.data.windows import make_windows, split_of
 from model.hoi import PAST, Motion
 from model.predictor import DEFAULT_STEPS, Predictor
 from model.report import format_table
@@ -75,10 +75,9 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     pred = Predictor.load(checkpoint)
     modes = correction_modes(corrector, variants)
     seqs = omomo.load_all(data_root / "omomo")
-    names = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])[split]
+    names = split_of(seqs)[split]
     chosen = [s for s in seqs if s.name in names]
-    points = {n: torch.from_numpy(omomo.load_object_points(data_root / "omomo", n))
-              for n in {s.object_name for s in chosen}}
+    points = omomo.load_all_object_points(data_root / "omomo")
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
     for h in horizons:
@@ -155,18 +154,17 @@ def correction_analysis(data_root: Path, checkpoint: Path, corrector_path: Path,
     the diffusion's wrist error, which bounds a hand-relative object forecast.
     """
     from model.correction import choose_reference, contact_counts
-    from model.hoi import JOINT, canonical_frame, to_canonical
+    from model.hoi import JOINT, canonical_frame, canonical_window, to_canonical
 
     body = CapsuleBody()
     pred, corr = Predictor.load(checkpoint), Corrector.load(corrector_path)
     seqs = omomo.load_all(data_root / "omomo")
-    names = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])["val"]
+    names = split_of(seqs)["val"]
     chosen = [s for s in seqs if s.name in names]
-    points = {n: torch.from_numpy(omomo.load_object_points(data_root / "omomo", n))
-              for n in {s.object_name for s in chosen}}
+    points = omomo.load_all_object_points(data_root / "omomo")
     w = make_windows(chosen, stride=stride, length=PAST + 25)
     pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
-    m = to_canonical(w.motion, canonical_frame(w.motion.frame_slice(0, PAST)))
+    m = canonical_window(w.motion)
     truth = m.frame_slice(PAST)
     rows = torch.arange(len(w))
 

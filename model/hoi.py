@@ -197,6 +197,11 @@ def to_canonical(m: Motion, frame: CanonicalFrame) -> Motion:
     )
 
 
+def canonical_window(m: Motion) -> Motion:
+    """A window (B, H+F) moved to the canonical frame of its own H past frames."""
+    return to_canonical(m, canonical_frame(m.frame_slice(0, PAST)))
+
+
 def from_canonical(m: Motion, frame: CanonicalFrame) -> Motion:
     """The exact inverse of ``to_canonical``."""
     rt = frame.rotation().transpose(1, 2)

@@ -10,16 +10,11 @@ import torch
 from model import baselines, metrics
 from model.body import CapsuleBody
 from model.data import omomo, skeleton
-from model.data.windows import make_windows, split_by_sequence
+from model.data.windows import make_windows, split_of
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import FUTURE, PAST, Motion
 
 log = logging.getLogger(__name__)
-
-
-def omomo_objects(root: Path) -> dict[str, torch.Tensor]:
-    names = sorted(p.name for p in (root / "objects").iterdir() if p.is_dir())
-    return {n: torch.from_numpy(omomo.load_object_points(root, n)) for n in names}
 
 
 def body_calibration(seqs, points: dict[str, torch.Tensor], body: CapsuleBody) -> dict[str, float]:
@@ -75,8 +70,8 @@ def data_report(root: Path) -> str:
     omomo_root = root / "omomo"
     if (omomo_root / "sequences").exists():
         seqs = omomo.load_all(omomo_root)
-        points = omomo_objects(omomo_root)
-        split = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])
+        points = omomo.load_all_object_points(omomo_root)
+        split = split_of(seqs)
         frames = sum(len(s) for s in seqs)
         contact = sum(int(s.contact.sum()) for s in seqs) / frames
         out += ["## omomo", "",

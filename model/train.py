@@ -24,9 +24,9 @@ from tqdm import tqdm
 from model import metrics
 from model.body import CapsuleBody
 from model.data import omomo
-from model.data.windows import WindowSet, make_windows, mirror, rotate_z, split_by_sequence
+from model.data.windows import WindowSet, make_windows, mirror, rotate_z, split_of
 from model.diffusion.schedule import cosine
-from model.hoi import HUMAN_DIMS, PAST, Motion, canonical_frame, to_canonical
+from model.hoi import HUMAN_DIMS, PAST, Motion, canonical_window
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import SHAPE_POINTS, Normalizer, Predictor, subsample_points
 
@@ -61,7 +61,7 @@ def git_commit() -> str:
 
 def canonical_features(m: Motion) -> torch.Tensor:
     """World windows (B, H+F) -> canonical features (B, H+F, D), framed by their past."""
-    return to_canonical(m, canonical_frame(m.frame_slice(0, PAST))).to_features()
+    return canonical_window(m).to_features()
 
 
 def diffusion_loss(pred: torch.Tensor, target: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -90,14 +90,12 @@ class TrainingData:
 
     def __init__(self, data_root: Path, seed: int, mirror_prob: float = 0.5) -> None:
         seqs = omomo.load_all(data_root / "omomo")
-        self.split = split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])
+        self.split = split_of(seqs)
         train = [s for s in seqs if s.name in self.split["train"]]
         val = [s for s in seqs if s.name in self.split["val"]]
         self.train = make_windows(train, stride=1)
         self.val = make_windows(val, stride=5)
-        names = sorted({s.object_name for s in seqs})
-        self.points = {n: torch.from_numpy(omomo.load_object_points(data_root / "omomo", n))
-                       for n in names}
+        self.points = omomo.load_all_object_points(data_root / "omomo")
         self.mirror_prob = mirror_prob
         self.gen = torch.Generator().manual_seed(seed)
         log.info("train %d windows (%d sequences), val %d windows (%d sequences)",
@@ -124,15 +122,14 @@ class TrainingData:
 
     def canonical_batch(self, batch: int, points: int) -> tuple[Motion, torch.Tensor]:
         m, pts = self.world_batch(batch)
-        return (to_canonical(m, canonical_frame(m.frame_slice(0, PAST))),
-                subsample_points(pts, points, self.gen))
+        return canonical_window(m), subsample_points(pts, points, self.gen)
 
     def canonical_val(self, points: int) -> tuple[Motion, torch.Tensor]:
         m = self.val.motion
         idx = torch.arange(len(self.val))
         pts = subsample_points(self.points_of(self.val, idx), points,
                                torch.Generator().manual_seed(0))
-        return to_canonical(m, canonical_frame(m.frame_slice(0, PAST))), pts
+        return canonical_window(m), pts
 
 
 class ResumableTrainer:

@@ -91,6 +91,12 @@ def load_object_points(root: str | Path, name: str) -> np.ndarray:
     return pts.astype(np.float32)
 
 
+def load_all_object_points(root: str | Path) -> dict[str, torch.Tensor]:
+    """Every object's surface points under ``root/objects``, by name."""
+    names = sorted(p.name for p in (Path(root) / "objects").iterdir() if p.is_dir())
+    return {n: torch.from_numpy(load_object_points(root, n)) for n in names}
+
+
 def object_mesh_path(root: str | Path, name: str) -> Path | None:
     p = Path(root) / "objects" / name / f"{name}.obj"
     return p if p.exists() else None

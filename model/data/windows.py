@@ -32,6 +32,11 @@ def split_by_sequence(names: list[str], objects: list[str]) -> dict[str, list[st
     return {k: sorted(v) for k, v in out.items()}
 
 
+def split_of(seqs: list[Sequence]) -> dict[str, list[str]]:
+    """``split_by_sequence`` of loaded sequences."""
+    return split_by_sequence([s.name for s in seqs], [s.object_name for s in seqs])
+
+
 def rotate_z(m: Motion, angle: torch.Tensor) -> Motion:
     """Rotate every window (B,) about the world z axis through the origin."""
     r = rotations.rot_z(angle)  # (B, 3, 3)
