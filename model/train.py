@@ -225,8 +225,7 @@ class DiffusionTrainer(ResumableTrainer):
         self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
         torch.manual_seed(cfg.seed)
         self.data = TrainingData(data_root, cfg.seed, cfg.mirror_prob)
-        self.split, self.train, self.val = self.data.split, self.data.train, self.data.val
-        self.normalizer = Normalizer.fit(canonical_features(self.train.motion))
+        self.normalizer = Normalizer.fit(canonical_features(self.data.train.motion))
         self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
         self.config_name = config_name
         self.net = InteractionDenoiser(self.net_config)
@@ -235,16 +234,12 @@ class DiffusionTrainer(ResumableTrainer):
         self.schedule = cosine(self.net_config.num_train_timesteps)
         self.step, self.best, self.history = 0, math.inf, []
         self.seconds = 0.0
-        self.gen = self.data.gen
         log.info("%.2fM parameters", sum(p.numel() for p in self.net.parameters()) / 1e6)
-
-    def points_of(self, w: WindowSet, idx: torch.Tensor) -> torch.Tensor:
-        return self.data.points_of(w, idx)
 
     def batch(self) -> tuple[torch.Tensor, torch.Tensor]:
         m, pts = self.data.world_batch(self.cfg.batch)
         x0 = self.normalizer.normalize(canonical_features(m))
-        return x0, subsample_points(pts, SHAPE_POINTS, self.gen)
+        return x0, subsample_points(pts, SHAPE_POINTS, self.data.gen)
 
     def lr_at(self, step: int) -> float:
         if step < self.cfg.warmup:
@@ -255,8 +250,8 @@ class DiffusionTrainer(ResumableTrainer):
     def train_step(self) -> float:
         self.net.train()
         x0, pts = self.batch()
-        i = torch.randint(0, len(self.schedule), (x0.shape[0],), generator=self.gen)
-        noise = torch.randn(x0.shape, generator=self.gen)
+        i = torch.randint(0, len(self.schedule), (x0.shape[0],), generator=self.data.gen)
+        noise = torch.randn(x0.shape, generator=self.data.gen)
         x_t = self.schedule.q_sample(x0, i, noise).float()
         pred = self.net(x_t, self.schedule.timesteps[i], Condition(x0[:, :PAST], pts))
         loss = diffusion_loss(pred, x0, self.cfg)
@@ -270,15 +265,15 @@ class DiffusionTrainer(ResumableTrainer):
 
     @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
-        n = min(self.cfg.eval_windows, len(self.val))
-        idx = torch.linspace(0, len(self.val) - 1, n).long()
-        w = self.val.subset(idx)
+        n = min(self.cfg.eval_windows, len(self.data.val))
+        idx = torch.linspace(0, len(self.data.val) - 1, n).long()
+        w = self.data.val.subset(idx)
+        pts = self.data.points_of(self.data.val, idx)
         pred = Predictor(self.net, self.normalizer)
-        r = pred.predict_window(w.motion.frame_slice(0, PAST), self.points_of(self.val, idx),
-                                steps=self.cfg.eval_steps, ddim=True,
-                                generator=torch.Generator().manual_seed(0))
+        r = pred.predict_window(w.motion.frame_slice(0, PAST), pts, steps=self.cfg.eval_steps,
+                                ddim=True, generator=torch.Generator().manual_seed(0))
         m = metrics.window_metrics(metrics.Forecast(r.future, 1), w.motion.frame_slice(PAST),
-                                   self.points_of(self.val, idx), CapsuleBody())
+                                   pts, CapsuleBody())
         return {k: float(m[k].mean()) for k in ("mpjpe_h", "trans_err", "rot_err")}
 
     def extra_state(self) -> dict:
