@@ -1,4 +1,5 @@
-"""Command line: ``python -m model {data-report,train,evaluate,bench}``."""
+"""Command line: ``python -m model {data-report,train,evaluate,crossval,bench}``; the tasks
+live in ``model/tasks/``."""
 
 from __future__ import annotations
 
@@ -18,43 +19,38 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser("data-report", help="sequences, body calibration, sanity baselines")
     rep.add_argument("--out", type=Path, help="also write the report to this file")
-    tr = sub.add_parser("train", help="train a model")
-    tr.add_argument("what", choices=["diffusion", "corrector"])
-    tr.add_argument("--config", default="default", help="named network config")
-    tr.add_argument("--run", type=Path, default=None, help="run folder (resumes if present)")
-    tr.add_argument("--ship", type=Path, default=Path("checkpoints/diffusion.pt"))
-    tr.add_argument("overrides", nargs="*", help="KEY=VALUE for the network or training config")
-    ev = sub.add_parser("evaluate", help="the forecast table on the val split")
-    from model.evaluate import add_arguments
+    from model.tasks import crossval, evaluate, train
 
-    add_arguments(ev)
+    train.add_arguments(sub.add_parser("train", help="train a model"))
+    evaluate.add_arguments(sub.add_parser("evaluate", help="the forecast table on a split"))
+    crossval.add_arguments(sub.add_parser(
+        "crossval", help="train and evaluate a recipe on blocked folds by whole sequence"))
     be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
     be.add_argument("--configs", nargs="+", default=["default", "paper"])
     be.add_argument("--repeats", type=int, default=3)
     # KEY=VALUE overrides may stand before or after the options.
     args, extra = parser.parse_known_args(argv)
     stray = [e for e in extra if e.startswith("-") or "=" not in e]
-    if stray or (extra and args.command != "train"):
+    if stray or (extra and args.command not in ("train", "crossval")):
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    if args.command == "train":
+    if args.command in ("train", "crossval"):
         args.overrides = [*args.overrides, *extra]
     if args.command == "evaluate":
-        from model.evaluate import main as evaluate_main
-
-        evaluate_main(args)
+        evaluate.main(args)
+        return
+    if args.command == "crossval":
+        crossval.main(args)
         return
     if args.command == "bench":
-        from model.bench import main as bench_main
+        from model.tasks.bench import main as bench_main
 
         bench_main(args)
         return
     if args.command == "train":
-        from model.train import run_training
-
-        run_training(args)
+        train.run_training(args)
         return
     if args.command == "data-report":
-        from model.report import data_report
+        from model.tasks.report import data_report
 
         text = data_report(args.data)
         print(text)

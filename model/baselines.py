@@ -28,3 +28,18 @@ def constant_velocity(past: Motion, future: int) -> Motion:
         r = step @ r
         rots.append(r)
     return Motion(joints, torch.stack(rots, 1), trans)
+
+
+def damped_velocity(past: Motion, future: int, damping: float, object_damping: float
+                    ) -> Motion:
+    """Continue the last velocity of the joints and of the object's position, damped per
+    frame by ``damping`` and ``object_damping`` (close to the reference that the residual
+    target diffuses over); the object keeps its last rotation."""
+    k = torch.arange(1, future + 1, dtype=past.joints.dtype)
+    reach = torch.cumsum(damping ** k, 0)  # (F,)
+    reach_o = torch.cumsum(object_damping ** k, 0)
+    dj = past.joints[:, -1] - past.joints[:, -2]
+    dt = past.object_translation[:, -1] - past.object_translation[:, -2]
+    last = zero_velocity(past, future)
+    return Motion(last.joints + reach[None, :, None, None] * dj[:, None], last.object_rotation,
+                  last.object_translation + reach_o[None, :, None] * dt[:, None])

@@ -205,11 +205,12 @@ def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     if not due:
         return [x0 for _, x0, _ in calls]
     hook0 = due[0][0]
-    assert all(h.corrector is hook0.corrector and h.normalize is hook0.normalize
-               for h, _, _ in due), "batched hooks must share the corrector and normaliser"
+    assert all(h.corrector is hook0.corrector for h, _, _ in due), \
+        "batched hooks must share the corrector"
     body = hook0.corrector.body
     sizes = [x0.shape[0] for _, x0, _ in due]
-    feats = hook0.normalize.denormalize(torch.cat([x0 for _, x0, _ in due]))
+    # Each hook's own map (a residual target is bound to its pasts) to features and back.
+    feats = torch.cat([h.normalize.denormalize(x0) for h, x0, _ in due])
     per_row = lambda values: torch.cat([torch.full((n,), v) for n, v in zip(sizes, values,  # noqa: E731
                                                                             strict=True)])
     gate = per_row([h.gate for h, _, _ in due]).bool()
@@ -234,7 +235,6 @@ def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], t_rows[:, None, None], t_max)
     new = feats.clone()
     new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
-    new = hook0.normalize.normalize(new)
     results: dict[int, torch.Tensor] = {}
     start = 0
     for (h, x0, info), n in zip(due, sizes, strict=True):
@@ -242,7 +242,7 @@ def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
         if rows_todo.any():
             h.applied.append(info.t)
             h.references = ref[start:start + n][rows_todo].tolist()
-            results[id(x0)] = new[start:start + n]
+            results[id(x0)] = h.normalize.normalize(new[start:start + n])
         start += n
     return [results.get(id(x0), x0) for _, x0, _ in calls]
 

@@ -15,6 +15,7 @@ import torch
 from model.correction import CorrectionMode
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
+from model.diffusion.target import Target
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser
 
@@ -67,12 +68,14 @@ def subsample_points(points: torch.Tensor, count: int, generator: torch.Generato
 
 
 class Predictor:
-    """The diffusion model with its normaliser, ready to forecast."""
+    """The diffusion model with its normaliser (of the past condition) and its target (what
+    it diffuses: ``model.diffusion.target``), ready to forecast."""
 
     def __init__(self, net: InteractionDenoiser, normalizer: Normalizer,
-                 meta: dict | None = None) -> None:
+                 meta: dict | None = None, target: Target | None = None) -> None:
         self.net = net.eval()
         self.normalizer = normalizer
+        self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
         self.base_schedule = cosine(net.config.num_train_timesteps)
 
@@ -82,8 +85,10 @@ class Predictor:
         net = InteractionDenoiser(DenoiserConfig(**ckpt["config"]))
         net.load_state_dict(ckpt["model"])
         norm = Normalizer(ckpt["normalizer"]["mean"], ckpt["normalizer"]["std"])
-        meta = {k: v for k, v in ckpt.items() if k not in ("model", "optimizer", "normalizer")}
-        return Predictor(net, norm, meta)
+        target = Target.from_dict(ckpt["target"]) if "target" in ckpt else None
+        meta = {k: v for k, v in ckpt.items()
+                if k not in ("model", "optimizer", "normalizer", "target", "ema")}
+        return Predictor(net, norm, meta, target)
 
     @torch.no_grad()
     def predict_window(
@@ -114,19 +119,21 @@ class Predictor:
         past = past.frame_slice(past.frames - PAST)
         frame = canonical_frame(past)
         past_c = to_canonical(past, frame)
-        feats = self.normalizer.normalize(past_c.to_features()).repeat_interleave(samples, 0)
+        past_x = past_c.to_features().repeat_interleave(samples, 0)  # (B*S, H, D)
+        feats = self.normalizer.normalize(past_x)
+        target = self.target.bind(past_x)
         pts = subsample_points(points, SHAPE_POINTS, generator).repeat_interleave(samples, 0)
         schedule = respace(self.base_schedule, steps)
         hook = None
         if correction is not None:
             assert x0_hook is None, "one x0 hook at a time"
-            hook = correction.hook(self.normalizer, past_c.repeat(samples), pts, schedule)
+            hook = correction.hook(target, past_c.repeat(samples), pts, schedule)
             x0_hook = hook
         shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
         out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts), shape,
                                            generator, x0_hook=x0_hook, ddim=ddim,
                                            on_step=on_step)
-        m = Motion.from_features(self.normalizer.denormalize(out.x0)).frame_slice(PAST)
+        m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
         rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                           frame.yaw.repeat_interleave(samples, 0))
         return WindowResult(from_canonical(m, rep), 0, 0, out.hook_steps,

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from model.consensus import medoid
 from model.correction import CorrectionMode, Corrector
 from model.data import procedural
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
@@ -94,13 +95,14 @@ class RolloutSummary:
     windows: int = 0
     compute_seconds: float = 0.0
     model: str = "interdiff"
+    consensus_sample: int = 0  # the medoid of the samples over the whole forecast
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"object_id": self.object_id, "horizon": self.horizon, "samples": self.samples,
                 "steps": self.steps, "correction": self.correction, "seed": self.seed,
                 "windows": self.windows, "compute_seconds": self.compute_seconds,
-                "model": self.model}
+                "model": self.model, "consensus_sample": self.consensus_sample}
 
 
 def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -288,15 +290,21 @@ class Engine:
                                      bool(p.correction), p.seed)
             mode = CorrectionMode(self.corrector) if p.correction and self.corrector else None
             t0 = time.perf_counter()
+            parts: list[Motion] = []
             for w in self.predictor.rollout(past, pts, p.horizon, samples=p.samples,
                                             steps=p.steps, seed=p.seed,
                                             sampler=self.batcher.sampler(cancel, deadline),
                                             correction=mode):
                 summary.windows += 1
+                parts.append(w.future)
                 yield WindowOut(w.index, w.first_frame, frames_of(w.future),
                                 {"index": w.index, "first_frame": w.first_frame,
                                  "frames": w.future.frames, "corrected_steps": w.corrections,
                                  "reference": w.reference, "compute_seconds": w.seconds})
+            whole = parts[0]
+            for part in parts[1:]:
+                whole = whole.cat(part)
+            summary.consensus_sample = medoid(whole)
             summary.compute_seconds = time.perf_counter() - t0
             yield summary
         finally:

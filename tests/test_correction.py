@@ -22,7 +22,7 @@ from model.hoi import PAST, Motion, canonical_frame, to_canonical
 from model.nets.dct import dct, dct_matrix, idct
 from model.nets.stgnn import CorrectorConfig, InteractionPredictor
 from model.predictor import Normalizer
-from model.train_corrector import corrector_losses
+from model.training.corrector import corrector_losses
 
 BODY = CapsuleBody()
 BOX = (0.3, 0.33, 0.3)

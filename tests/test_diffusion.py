@@ -9,7 +9,7 @@ from model.diffusion.schedule import cosine, respace
 from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import Normalizer, Predictor
-from model.train import TrainConfig, canonical_features, diffusion_loss
+from model.training.diffusion import TrainConfig, canonical_features, diffusion_loss
 
 STEP_COUNTS = [1000, 250, 100, 50, 20, 7, 1]
 

@@ -105,6 +105,14 @@ def test_registered_objects_survive_a_restart(service, tmp_path):
         other.stop()
 
 
+def _medoid(samples: list) -> int:
+    """The sample with the least summed mean point distance to the others (the definition of
+    the consensus forecast), from [sample][frame][point] coordinates."""
+    x = np.asarray(samples, dtype=np.float64)  # (S, F, P, 3)
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1).mean(axis=(2, 3))  # (S, S)
+    return int(d.sum(1).argmin())
+
+
 def test_predict_http(service):
     c = httpx.Client(base_url=service.url, timeout=120)
     oid = _register_points(c)
@@ -117,6 +125,8 @@ def test_predict_http(service):
     assert [w["first_frame"] for w in out["windows"]] == [0, 25, 50]
     assert out["summary"]["seed"] == 5 and out["summary"]["steps"] == 10
     assert out["summary"]["correction"] is True  # the default with a corrector loaded
+    assert out["summary"]["consensus_sample"] == _medoid(
+        [[f["joints"] + [f["object_translation"]] for f in s] for s in out["frames"]])
     # 10 steps: the 11 scheduled noise levels fall on the 6 steps of the second half.
     corrected = {t for w in out["windows"] for t in w["corrected_steps"]}
     assert corrected and all(t <= 560 for t in corrected)
@@ -244,13 +254,17 @@ def test_grpc_end_to_end(service):
     pts = stub.RegisterObject(pb.RegisterObjectRequest(
         points=pb.PointCloud(xyz=np.ravel(BOX_POINTS).tolist())))
     req = pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()), horizon=40,
-                            samples=2, steps=8, seed=3)
+                            samples=3, steps=8, seed=3)
     resp = stub.Predict(req)
-    assert len(resp.samples) == 2 and len(resp.samples[0].frames) == 40
+    assert len(resp.samples) == 3 and len(resp.samples[0].frames) == 40
+    assert resp.summary.consensus_sample == _medoid(
+        [[np.reshape(f.joints, (22, 3)).tolist() + [list(f.object_translation)]
+          for f in s.frames] for s in resp.samples])
     assert len(resp.samples[0].frames[0].joints) == 66 and resp.summary.windows == 2
     stream = list(stub.PredictStream(req))
     assert [m.WhichOneof("message") for m in stream] == ["window", "window", "summary"]
     assert stream[1].window.diagnostics.first_frame == 25
+    assert stream[-1].summary.consensus_sample == resp.summary.consensus_sample
     # The same seed gives the same numbers over both APIs' unary and streaming forms.
     assert list(stream[0].window.samples[0].frames[3].joints) == \
         list(resp.samples[0].frames[3].joints)

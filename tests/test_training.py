@@ -9,6 +9,7 @@ from model.predictor import Predictor
 
 def _train(data_root, what, run, ship, steps, extra=()):
     main(["--data", str(data_root), "train", what, "--run", str(run), "--ship", str(ship),
+          "--folds", "4", "--fold", "0",
           *(["--config", "tiny"] if what == "diffusion" else []),
           f"steps={steps}", "eval_every=2", "batch=4", *extra])
 

@@ -65,7 +65,7 @@ class Window(_message.Message):
     def __init__(self, diagnostics: _Optional[_Union[WindowDiagnostics, _Mapping]] = ..., samples: _Optional[_Iterable[_Union[Sample, _Mapping]]] = ...) -> None: ...
 
 class Summary(_message.Message):
-    __slots__ = ("object_id", "horizon", "samples", "steps", "correction", "seed", "windows", "compute_seconds", "model")
+    __slots__ = ("object_id", "horizon", "samples", "steps", "correction", "seed", "windows", "compute_seconds", "model", "consensus_sample")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_FIELD_NUMBER: _ClassVar[int]
@@ -75,6 +75,7 @@ class Summary(_message.Message):
     WINDOWS_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_SECONDS_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
+    CONSENSUS_SAMPLE_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     horizon: int
     samples: int
@@ -84,7 +85,8 @@ class Summary(_message.Message):
     windows: int
     compute_seconds: float
     model: str
-    def __init__(self, object_id: _Optional[str] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., windows: _Optional[int] = ..., compute_seconds: _Optional[float] = ..., model: _Optional[str] = ...) -> None: ...
+    consensus_sample: int
+    def __init__(self, object_id: _Optional[str] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., windows: _Optional[int] = ..., compute_seconds: _Optional[float] = ..., model: _Optional[str] = ..., consensus_sample: _Optional[int] = ...) -> None: ...
 
 class PredictResponse(_message.Message):
     __slots__ = ("samples", "windows", "summary")

@@ -21,7 +21,8 @@ from model.correction import Corrector, choose_reference, contact_counts
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import PAST, Motion
 from model.nets.stgnn import CorrectorConfig, InteractionPredictor
-from model.train import ResumableTrainer, TrainingData
+from model.training.data import TrainingData
+from model.training.trainer import ResumableTrainer
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,7 @@ class CorrectorTrainConfig:
     contact_weight: float = 1.0
     penetration_weight: float = 1.0
     anneal: float = 0.3
+    ema_decay: float = 0.999
     eval_every: int = 500
     seed: int = 0
 
@@ -71,18 +73,19 @@ def corrector_losses(corr: Corrector, m: Motion, pts: torch.Tensor) -> dict[str,
 
 class CorrectorTrainer(ResumableTrainer):
     name = "corrector"
-    score_key = "trans_err_reference"
 
-    def __init__(self, data_root: Path, cfg: CorrectorTrainConfig, overrides: dict,
-                 run_dir: Path, ship: Path) -> None:
+    def __init__(self, data_root: Path, split: dict[str, list[str]], cfg: CorrectorTrainConfig,
+                 overrides: dict, run_dir: Path, ship: Path) -> None:
         self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
         torch.manual_seed(cfg.seed)
-        self.data = TrainingData(data_root, cfg.seed)
+        self.data = TrainingData(data_root, split, cfg.seed)
         self.net_config = dataclasses.replace(CorrectorConfig(), **overrides)
         self.corr = Corrector(InteractionPredictor(self.net_config))
         self.net = self.corr.net
+        self.setup_ema()
+        self.eval_corr = Corrector(self.ema.module)  # type: ignore[arg-type]
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=1e-4)
-        self.step, self.best, self.history, self.seconds = 0, math.inf, [], 0.0
+        self.step, self.history, self.seconds = 0, [], 0.0
 
     def physics_weight(self) -> float:
         return min(1.0, self.step / max(1, self.cfg.anneal * self.cfg.steps))
@@ -107,9 +110,9 @@ class CorrectorTrainer(ResumableTrainer):
     def evaluate(self) -> dict[str, float]:
         """Future object translation error (mm) on val: the chosen reference vs the ground,
         and the zero-velocity forecast (the padding the corrector starts from)."""
-        self.corr.net.eval()
+        self.eval_corr.net.eval()
         m, pts = self.data.canonical_val(self.cfg.points)
-        terms = corrector_losses(self.corr, m, pts)
+        terms = corrector_losses(self.eval_corr, m, pts)
         t_true = m.object_translation[:, PAST:]
         trans = terms["pred_trans"][:, :, PAST:]
         rows = torch.arange(t_true.shape[0])

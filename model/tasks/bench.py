@@ -66,7 +66,7 @@ def _peak_rss_mb(config: str) -> float:
     """Peak RSS of a fresh process that builds the config and samples one 50-step window."""
     code = (
         "import resource, torch\n"
-        "from model.bench import time_window\n"
+        "from model.tasks.bench import time_window\n"
         "from model.nets.denoiser import CONFIGS, InteractionDenoiser\n"
         f"net = InteractionDenoiser(CONFIGS[{config!r}]).eval()\n"
         "time_window(net, 50, 8, 1)\n"

@@ -1,4 +1,4 @@
-"""``python -m model evaluate``: the forecast table on the val split.
+"""``python -m model evaluate``: the forecast table on a split (``crossval`` runs it per fold).
 
 Rows: zero velocity, constant velocity, diffusion without correction; at 25 future frames
 (one window) and 100 (autoregressive rollout); Best-of-Many at 1, 5 and 10 samples (the first
@@ -23,9 +23,10 @@ from model.data import omomo
 from model.data.windows import make_windows, split_of
 from model.hoi import PAST, Motion
 from model.predictor import DEFAULT_STEPS, Predictor
-from model.report import format_table
+from model.tasks.report import format_table
 
 log = logging.getLogger(__name__)
+DAMPING = (0.93, 0.97)  # the baseline row's (human, object): the residual reference's
 
 
 def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
@@ -67,17 +68,12 @@ def correction_modes(corrector_path: Path | None, variants: list[str]
     return modes
 
 
-def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
-             samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
-             variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
-             long_stride: int = 30) -> dict[str, dict[str, float]]:
+def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None], chosen: list,
+                       points: dict[str, torch.Tensor], horizons: list[int], samples: list[int],
+                       steps: int, seed: int = 0, stride: int = 10, long_stride: int = 30
+                       ) -> dict[str, dict[str, float]]:
+    """The table's rows on the windows of ``chosen`` sequences (see module doc)."""
     body = CapsuleBody()
-    pred = Predictor.load(checkpoint)
-    modes = correction_modes(corrector, variants)
-    seqs = omomo.load_all(data_root / "omomo")
-    names = split_of(seqs)[split]
-    chosen = [s for s in seqs if s.name in names]
-    points = omomo.load_all_object_points(data_root / "omomo")
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
     for h in horizons:
@@ -86,7 +82,9 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
         pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
         log.info("horizon %d: %d windows", h, len(w))
         for name, fn in (("zero velocity", baselines.zero_velocity),
-                         ("constant velocity", baselines.constant_velocity)):
+                         ("constant velocity", baselines.constant_velocity),
+                         ("damped velocity (d={}, {})".format(*DAMPING),
+                          lambda p, n: baselines.damped_velocity(p, n, *DAMPING))):
             m = metrics.window_metrics(metrics.Forecast(fn(past, h), 1), fut, pts, body)
             rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
         for variant, mode in modes.items():
@@ -103,6 +101,31 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     return rows
 
 
+def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
+             samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
+             variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
+             long_stride: int = 30, folds: int = 4) -> dict[str, dict[str, float]]:
+    """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
+    (fold I of ``folds`` blocked folds; only honest for a model not trained on it)."""
+    from model.tasks.train import data_split
+
+    pred = Predictor.load(checkpoint)
+    modes = correction_modes(corrector, variants)
+    seqs = omomo.load_all(data_root / "omomo")
+    if split.startswith("fold:"):
+        names = data_split(data_root, folds, int(split.split(":")[1]))["val"]
+    else:
+        names = split_of(seqs)[split]
+    trained_on = set(pred.meta.get("split", {}).get("train", []))
+    if trained_on & set(names):
+        log.warning("the checkpoint was trained on %d of these %d sequences: the figures are "
+                    "not held-out figures", len(trained_on & set(names)), len(names))
+    chosen = [s for s in seqs if s.name in names]
+    points = omomo.load_all_object_points(data_root / "omomo")
+    return evaluate_sequences(pred, modes, chosen, points, horizons, samples, steps, seed,
+                              stride, long_stride)
+
+
 def main(args) -> None:
     if args.analysis:
         for k, v in correction_analysis(args.data, args.checkpoint, args.corrector, args.stride,
@@ -111,7 +134,7 @@ def main(args) -> None:
         return
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
-                    args.long_stride)
+                    args.long_stride, args.folds)
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--horizon {' '.join(map(str, args.horizon))} "
@@ -128,7 +151,9 @@ def main(args) -> None:
 
 def add_arguments(p) -> None:
     p.add_argument("--checkpoint", type=Path, default=Path("checkpoints/diffusion.pt"))
-    p.add_argument("--split", default="val", choices=["train", "val"])
+    p.add_argument("--split", default="val",
+                   help="train or val (the first version's split), or fold:I (blocked folds)")
+    p.add_argument("--folds", type=int, default=4, help="number of folds for --split fold:I")
     p.add_argument("--horizon", type=int, nargs="+", default=[25, 100])
     p.add_argument("--samples", type=int, nargs="+", default=[1, 5, 10])
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS)

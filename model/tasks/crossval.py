@@ -1,0 +1,155 @@
+"""``python -m model crossval --name NAME [--folds K] [KEY=VALUE ...]``: a recipe's honest figures.
+
+For each of K blocked folds by whole sequence (``model/training/folds.py``) it trains the
+diffusion model (the recipe given by the config name and KEY=VALUE overrides) on the other
+folds, optionally a corrector too (``--corrector-steps``), and evaluates on the held-out fold
+the same table as ``evaluate``. Prints and writes (``docs/crossval/NAME.md`` and ``.json``)
+each row's mean and spread over folds, and each fold's figures. Resumable: a fold whose model
+is trained is not trained again, and a fold already evaluated is read back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+from pathlib import Path
+
+from model import metrics
+from model.correction import CorrectionMode, Corrector
+from model.data import omomo
+from model.predictor import DEFAULT_STEPS, Predictor
+from model.tasks.evaluate import evaluate_sequences
+from model.tasks.train import data_split, run_training
+
+log = logging.getLogger(__name__)
+
+
+def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
+    ship = run / "diffusion.pt"
+    if not ship.exists():
+        run_training(argparse.Namespace(
+            what="diffusion", data=args.data, config=args.config, run=run / "diffusion",
+            ship=ship, folds=args.folds, fold=fold, overrides=args.overrides))
+    corr = None
+    if args.corrector_steps:
+        corr = run / "corrector.pt"
+        if not corr.exists():
+            run_training(argparse.Namespace(
+                what="corrector", data=args.data, config="default", run=run / "corrector",
+                ship=corr, folds=args.folds, fold=fold,
+                overrides=[f"steps={args.corrector_steps}", "batch=16",
+                           f"eval_every={args.corrector_steps}"]))
+    return ship, corr
+
+
+def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
+    split = data_split(args.data, args.folds, fold)
+    pred = Predictor.load(ship)
+    assert not set(pred.meta["split"]["train"]) & set(split["val"]), "fold leaks"
+    modes: dict[str, CorrectionMode | None] = {"diffusion": None}
+    if corr is not None:
+        c = Corrector.load(corr)
+        assert not set(c.meta["split"]["train"]) & set(split["val"]), "fold leaks"
+        modes["full"] = CorrectionMode(c)
+    seqs = [s for s in omomo.load_all(args.data / "omomo") if s.name in split["val"]]
+    points = omomo.load_all_object_points(args.data / "omomo")
+    rows = evaluate_sequences(pred, modes, seqs, points, args.horizon, args.samples,
+                              args.steps, args.seed, args.stride, args.long_stride)
+    return {"held_out": split["val"], "rows": rows}
+
+
+def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
+    """Row -> metric -> (mean, std) over folds; plus each row's MPJPE-H and Trans. Err. as a
+    ratio to constant velocity at the same horizon (the ratio taken per fold, then averaged)."""
+    names = [n for n in per_fold[0]["rows"] if not n.startswith("_")]
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    for n in names:
+        out[n] = {}
+        h = n.split(", ")[1] if ", " in n else ""
+        cv = f"constant velocity, {h}"
+        for k in (*metrics.NAMES, "mpjpe_h/cv", "trans_err/cv"):
+            if "/" in k:
+                base = k.split("/")[0]
+                vals = [f["rows"][n][base] / f["rows"][cv][base] for f in per_fold]
+            else:
+                vals = [f["rows"][n][k] for f in per_fold]
+            out[n][k] = (statistics.fmean(vals), statistics.stdev(vals) if len(vals) > 1 else 0)
+    return out
+
+
+def format_report(args, per_fold: list[dict], agg: dict) -> str:
+    cols = (*metrics.NAMES, "mpjpe_h/cv", "trans_err/cv")
+    unit = {**metrics.UNITS, "mpjpe_h/cv": "x", "trans_err/cv": "x"}
+    cmd = ("python -m model crossval --name " + args.name + f" --folds {args.folds} --config "
+           f"{args.config} --corrector-steps {args.corrector_steps} --horizon "
+           f"{' '.join(map(str, args.horizon))} --samples {' '.join(map(str, args.samples))} "
+           f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
+           + " ".join(args.overrides)).strip()
+    lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
+             f"{args.folds} blocked folds by whole sequence; mean ± std over folds. Units: "
+             "mm, Rot. Err. 1e-3 quaternion L1, Pene. and contact floating %, ratios to "
+             "constant velocity taken per fold.", "",
+             "| method | " + " | ".join(f"{c} ({unit[c]})" for c in cols) + " |",
+             "|---" * (len(cols) + 1) + "|"]
+    for n, r in agg.items():
+        cells = [f"{r[c][0]:.2f} ± {r[c][1]:.2f}" if "/" in c else f"{r[c][0]:.1f} ± {r[c][1]:.1f}"
+                 for c in cols]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += ["", "Per fold, MPJPE-H (mm) and Trans. Err. (mm):", "",
+              "| method | " + " | ".join(f"fold {i}" for i in range(len(per_fold))) + " |",
+              "|---" * (len(per_fold) + 1) + "|"]
+    for n in agg:
+        lines.append(f"| {n} | " + " | ".join(
+            f"{f['rows'][n]['mpjpe_h']:.1f} / {f['rows'][n]['trans_err']:.1f}"
+            for f in per_fold) + " |")
+    lines += ["", "Held-out sequences:", ""]
+    for i, f in enumerate(per_fold):
+        windows = {k[6:]: int(v["windows"]) for k, v in f["rows"].items()
+                   if k.startswith("_cost")}
+        lines.append(f"- fold {i}: {', '.join(f['held_out'])} (windows: {windows})")
+    return "\n".join(lines)
+
+
+def main(args) -> None:
+    root = Path("runs") / "crossval" / args.name
+    per_fold = []
+    folds = [args.only] if args.only is not None else range(args.folds)
+    for fold in folds:
+        run = root / f"fold{fold}"
+        ship, corr = train_fold(args, fold, run)
+        cached = run / f"eval-{args.steps}-c{args.corrector_steps}.json"
+        if cached.exists():
+            per_fold.append(json.loads(cached.read_text()))
+            continue
+        result = evaluate_fold(args, fold, ship, corr)
+        cached.write_text(json.dumps(result, indent=1))
+        per_fold.append(result)
+    if args.only is not None:
+        return
+    agg = aggregate(per_fold)
+    text = format_report(args, per_fold, agg)
+    print(text)
+    out = args.out or Path("docs") / "crossval" / f"{args.name}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text + "\n")
+    out.with_suffix(".json").write_text(json.dumps(
+        {"folds": per_fold, "mean_std": agg}, indent=1))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--name", required=True, help="the recipe's name (runs/crossval/NAME)")
+    p.add_argument("--folds", type=int, default=4)
+    p.add_argument("--only", type=int, default=None, help="train and evaluate one fold only")
+    p.add_argument("--config", default="default", help="named network config")
+    p.add_argument("--corrector-steps", type=int, default=0,
+                   help="also train a corrector per fold for this many steps (0: none)")
+    p.add_argument("--horizon", type=int, nargs="+", default=[25, 100])
+    p.add_argument("--samples", type=int, nargs="+", default=[1, 5])
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stride", type=int, default=10)
+    p.add_argument("--long-stride", type=int, default=30)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("overrides", nargs="*", help="KEY=VALUE for the diffusion recipe")

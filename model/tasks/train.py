@@ -1,0 +1,84 @@
+"""``python -m model train {diffusion,corrector} [--folds K --fold I] [KEY=VALUE ...]``.
+
+Without ``--fold`` the model trains on every shared OMOMO sequence (how the shipped weights
+are made, for the step count that cross-validation chose); with it, on all folds but fold I
+of K, evaluating on fold I as it goes (what ``crossval`` runs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from model.data import omomo
+from model.training.folds import fold_split
+
+
+def data_split(data_root: Path, folds: int | None, fold: int | None) -> dict[str, list[str]]:
+    """All sequences for training, or the train/val split of one blocked fold."""
+    seqs = sorted((data_root / "omomo" / "sequences").glob("*.pt"))
+    names = [p.stem for p in seqs]
+    if not names:
+        raise SystemExit(f"no OMOMO sequences under {data_root / 'omomo' / 'sequences'}")
+    if fold is None:
+        return {"train": names, "val": []}
+    objects = [omomo.object_name_of(p) for p in seqs]
+    return fold_split(names, objects, folds or 4, fold)
+
+
+def parse_value(value: str):
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return value
+
+
+def split_overrides(items: list[str], net_cls, train_cls) -> tuple[dict, dict]:
+    """``KEY=VALUE`` items -> (network config overrides, training config overrides)."""
+    net_fields = {f.name for f in dataclasses.fields(net_cls)}
+    train_fields = {f.name for f in dataclasses.fields(train_cls)}
+    net_over, train_over = {}, {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key in net_fields:
+            net_over[key] = parse_value(value)
+        elif key in train_fields:
+            train_over[key] = parse_value(value)
+        else:
+            raise SystemExit(f"unknown override {key!r}")
+    return net_over, train_over
+
+
+def run_training(args) -> None:
+    split = data_split(args.data, args.folds, args.fold)
+    if args.what == "corrector":
+        from model.nets.stgnn import CorrectorConfig
+        from model.training.corrector import CorrectorTrainConfig, CorrectorTrainer
+
+        net_o, train_o = split_overrides(args.overrides, CorrectorConfig, CorrectorTrainConfig)
+        ship = args.ship or Path("checkpoints/corrector.pt")
+        CorrectorTrainer(args.data, split, CorrectorTrainConfig(**train_o), net_o,
+                         args.run or Path("runs") / "corrector", ship).run()
+        return
+    from model.nets.denoiser import CONFIGS
+    from model.training.diffusion import DiffusionTrainer, TrainConfig
+
+    net_over, train_over = split_overrides(args.overrides, type(CONFIGS[args.config]),
+                                           TrainConfig)
+    run_dir = args.run or Path("runs") / f"diffusion-{args.config}"
+    ship = args.ship or Path("checkpoints/diffusion.pt")
+    DiffusionTrainer(args.data, split, args.config, net_over, TrainConfig(**train_over),
+                     run_dir, ship).run()
+
+
+def add_arguments(p) -> None:
+    p.add_argument("what", choices=["diffusion", "corrector"])
+    p.add_argument("--config", default="default", help="named network config")
+    p.add_argument("--run", type=Path, default=None, help="run folder (resumes if present)")
+    p.add_argument("--ship", type=Path, default=None,
+                   help="where the final EMA weights go (default checkpoints/<what>.pt)")
+    p.add_argument("--folds", type=int, default=None, help="number of blocked folds")
+    p.add_argument("--fold", type=int, default=None, help="hold out this fold (0-based)")
+    p.add_argument("overrides", nargs="*", help="KEY=VALUE for the network or training config")

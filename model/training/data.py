@@ -1,0 +1,120 @@
+"""The training data of both models: a split's windows and object points, and augmented
+batches of them (rotation about z, left-right mirroring, speed, noise on the past)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import torch
+
+from model import rotations
+from model.data import omomo
+from model.data.windows import WindowSet, make_windows, mirror, rotate_z
+from model.hoi import PAST, WINDOW, Motion, canonical_window
+from model.predictor import subsample_points
+
+log = logging.getLogger(__name__)
+
+MAX_SPEED = 1.25  # the fastest speed augmentation; train windows are this much longer
+
+
+def resample(m: Motion, speed: torch.Tensor, frames: int) -> Motion:
+    """Play windows (B, T) at ``speed`` (B,) times their recorded rate: ``frames`` frames at
+    positions 0, s, 2s, ... (linear interpolation; rotations re-orthonormalised)."""
+    b, t = m.joints.shape[:2]
+    pos = torch.arange(frames, dtype=torch.float32)[None] * speed[:, None]  # (B, frames)
+    assert float(pos.max()) <= t - 1 + 1e-4, "window too short for this speed"
+    i0 = pos.floor().long().clamp(max=t - 1)
+    i1 = (i0 + 1).clamp(max=t - 1)
+    f = (pos - i0)[..., None]  # (B, frames, 1)
+    rows = torch.arange(b)[:, None]
+
+    def lerp(x: torch.Tensor) -> torch.Tensor:
+        fx = f.reshape(*f.shape, *([1] * (x.ndim - 3)))
+        return x[rows, i0] * (1 - fx) + x[rows, i1] * fx
+
+    rot = rotations.sixd_to_matrix(rotations.matrix_to_6d(lerp(m.object_rotation)))
+    return Motion(lerp(m.joints), rot, lerp(m.object_translation))
+
+
+class TrainingData:
+    """Windows of the named train (and optional val) sequences, with augmented batches.
+
+    Args:
+        split: {"train": names, "val": names}; an empty val list trains on everything.
+        speed: (low, high) range of the speed augmentation; (1, 1) turns it off.
+        past_noise: std (m) of Gaussian noise added to the past joints and object translation.
+    """
+
+    def __init__(self, data_root: Path, split: dict[str, list[str]], seed: int,
+                 mirror_prob: float = 0.5, speed: tuple[float, float] = (1.0, 1.0),
+                 past_noise: float = 0.0) -> None:
+        seqs = omomo.load_all(data_root / "omomo")
+        known = {s.name for s in seqs}
+        missing = (set(split["train"]) | set(split.get("val", []))) - known
+        if missing:
+            raise ValueError(f"sequences not in {data_root}: {sorted(missing)}")
+        if set(split["train"]) & set(split.get("val", [])):
+            raise ValueError("train and val share sequences")
+        self.split = {"train": sorted(split["train"]), "val": sorted(split.get("val", []))}
+        train = [s for s in seqs if s.name in self.split["train"]]
+        val = [s for s in seqs if s.name in self.split["val"]]
+        assert 1 / MAX_SPEED - 1e-6 <= speed[0] <= speed[1] <= MAX_SPEED, speed
+        self.speed, self.past_noise = speed, past_noise
+        self.span = math.ceil((WINDOW - 1) * MAX_SPEED) + 1 if speed != (1.0, 1.0) else WINDOW
+        self.train = make_windows(train, stride=1, length=self.span)
+        self.val = make_windows(val, stride=5) if val else None
+        self.points = omomo.load_all_object_points(data_root / "omomo")
+        self.mirror_prob = mirror_prob
+        self.gen = torch.Generator().manual_seed(seed)
+        log.info("train %d windows (%d sequences), val %d windows (%d sequences)",
+                 len(self.train), len(train), len(self.val) if self.val else 0, len(val))
+
+    def points_of(self, w: WindowSet, idx: torch.Tensor) -> torch.Tensor:
+        return torch.stack([self.points[w.object_names[int(i)]] for i in w.object_index[idx]])
+
+    def train_windows(self) -> Motion:
+        """Every train window at its recorded speed (B, H+F), for the normaliser's statistics."""
+        return self.train.motion.frame_slice(0, WINDOW)
+
+    def world_batch(self, batch: int) -> tuple[Motion, torch.Tensor]:
+        """Random train windows (B, H+F), at a random speed, rotated about z and mirrored
+        left-right at random, with noise on the past."""
+        g = self.gen
+        idx = torch.randint(0, len(self.train), (batch,), generator=g)
+        w = self.train.subset(idx)
+        pts = self.points_of(self.train, idx)
+        m = w.motion
+        if self.span > WINDOW:
+            lo, hi = math.log(self.speed[0]), math.log(self.speed[1])
+            speed = torch.exp(lo + (hi - lo) * torch.rand(batch, generator=g))
+            m = resample(m, speed, WINDOW)
+        m = rotate_z(m, torch.rand(len(idx), generator=g) * 2 * math.pi)
+        flip = torch.rand(len(idx), generator=g) < self.mirror_prob
+        if flip.any():
+            mm, mp = mirror(m, pts)
+            f4, f3 = flip[:, None, None, None], flip[:, None, None]
+            m = Motion(torch.where(f4, mm.joints, m.joints),
+                       torch.where(f4, mm.object_rotation, m.object_rotation),
+                       torch.where(f3, mm.object_translation, m.object_translation))
+            pts = torch.where(f3, mp, pts)
+        if self.past_noise > 0:
+            joints, trans = m.joints.clone(), m.object_translation.clone()
+            joints[:, :PAST] += self.past_noise * torch.randn(joints[:, :PAST].shape, generator=g)
+            trans[:, :PAST] += self.past_noise * torch.randn(trans[:, :PAST].shape, generator=g)
+            m = Motion(joints, m.object_rotation, trans)
+        return m, pts
+
+    def canonical_batch(self, batch: int, points: int) -> tuple[Motion, torch.Tensor]:
+        m, pts = self.world_batch(batch)
+        return canonical_window(m), subsample_points(pts, points, self.gen)
+
+    def canonical_val(self, points: int) -> tuple[Motion, torch.Tensor]:
+        assert self.val is not None, "no val sequences in this split"
+        m = self.val.motion
+        idx = torch.arange(len(self.val))
+        pts = subsample_points(self.points_of(self.val, idx), points,
+                               torch.Generator().manual_seed(0))
+        return canonical_window(m), pts

@@ -1,0 +1,158 @@
+"""The interaction diffusion recipe: its config, loss and trainer.
+
+``python -m model train diffusion`` trains on every shared sequence (the shipped model) or,
+with ``--fold``, on all but one fold (cross-validation, ``model/training/folds.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from model import metrics
+from model.body import CapsuleBody
+from model.diffusion.schedule import cosine
+from model.diffusion.target import Target
+from model.hoi import HUMAN_DIMS, PAST, Motion, canonical_window
+from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+from model.predictor import SHAPE_POINTS, Normalizer, Predictor, subsample_points
+from model.training.data import TrainingData
+from model.training.trainer import ResumableTrainer
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    batch: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 300
+    human_weight: float = 1.0
+    object_weight: float = 1.0
+    future_weight: float = 2.0  # future frames count more than the (known) past ones
+    velocity_weight: float = 1.0
+    mirror_prob: float = 0.5
+    # What is diffused (model/diffusion/target.py): "residual" over a damped constant
+    # velocity (damping d per frame), or "absolute" features (the first shipped model).
+    target: str = "residual"
+    damping: float = 0.93  # human; the damped velocity that forecasts best on its own
+    object_damping: float = 0.97  # object (model/tasks/evaluate.py prints both as baselines)
+    ema_decay: float = 0.999
+    speed_low: float = 0.8  # speed augmentation: windows played 0.8x to 1.25x
+    speed_high: float = 1.25
+    past_noise: float = 0.0  # metres of Gaussian noise on the past frames
+    eval_every: int = 500
+    eval_windows: int = 128
+    eval_steps: int = 20
+    seed: int = 0
+
+
+def canonical_features(m: Motion) -> torch.Tensor:
+    """World windows (B, H+F) -> canonical features (B, H+F, D), framed by their past."""
+    return canonical_window(m).to_features()
+
+
+def diffusion_loss(pred: torch.Tensor, target: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """Weighted x0 loss: human and object terms, past and future, plus velocity terms.
+
+    The velocity target is the true velocity of the window (the public code compares the
+    predicted velocity with zeros, a bug not copied here).
+    """
+    w = torch.ones(pred.shape[1], device=pred.device)
+    w[PAST:] = cfg.future_weight
+    w = w / w.mean()
+
+    def term(a: torch.Tensor, b: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        err = (a - b).pow(2)  # (B, T, D)
+        human = err[..., :HUMAN_DIMS].mean(-1)
+        obj = err[..., HUMAN_DIMS:].mean(-1)
+        return ((cfg.human_weight * human + cfg.object_weight * obj) * frames).mean()
+
+    pos = term(pred, target, w)
+    vel = term(pred[:, 1:] - pred[:, :-1], target[:, 1:] - target[:, :-1], w[1:])
+    return pos + cfg.velocity_weight * vel
+
+
+class DiffusionTrainer(ResumableTrainer):
+    name = "diffusion"
+
+    def __init__(self, data_root: Path, split: dict[str, list[str]], config_name: str,
+                 overrides: dict, cfg: TrainConfig, run_dir: Path, ship: Path) -> None:
+        self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
+        torch.manual_seed(cfg.seed)
+        self.data = TrainingData(data_root, split, cfg.seed, cfg.mirror_prob,
+                                 (cfg.speed_low, cfg.speed_high), cfg.past_noise)
+        feats = canonical_features(self.data.train_windows())
+        self.normalizer = Normalizer.fit(feats)
+        self.target = Target.fit(cfg.target, feats, PAST, cfg.damping, cfg.object_damping)
+        self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
+        self.config_name = config_name
+        self.net = InteractionDenoiser(self.net_config)
+        self.setup_ema()
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr,
+                                     weight_decay=cfg.weight_decay)
+        self.schedule = cosine(self.net_config.num_train_timesteps)
+        self.step, self.history, self.seconds = 0, [], 0.0
+        log.info("%.2fM parameters", sum(p.numel() for p in self.net.parameters()) / 1e6)
+
+    def batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(y0 (B, T, D) diffused target, past (B, H, D) normalised condition, points)."""
+        m, pts = self.data.world_batch(self.cfg.batch)
+        x = canonical_features(m)
+        y0 = self.target.encode(x, x[:, :PAST])
+        past = self.normalizer.normalize(x[:, :PAST])
+        return y0, past, subsample_points(pts, SHAPE_POINTS, self.data.gen)
+
+    def lr_at(self, step: int) -> float:
+        if step < self.cfg.warmup:
+            return self.cfg.lr * (step + 1) / self.cfg.warmup
+        p = (step - self.cfg.warmup) / max(1, self.cfg.steps - self.cfg.warmup)
+        return self.cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+    def train_step(self) -> float:
+        self.net.train()
+        y0, past, pts = self.batch()
+        i = torch.randint(0, len(self.schedule), (y0.shape[0],), generator=self.data.gen)
+        noise = torch.randn(y0.shape, generator=self.data.gen)
+        y_t = self.schedule.q_sample(y0, i, noise).float()
+        pred = self.net(y_t, self.schedule.timesteps[i], Condition(past, pts))
+        loss = diffusion_loss(pred, y0, self.cfg)
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr_at(self.step)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+        self.opt.step()
+        return float(loss.detach())
+
+    def predictor(self) -> Predictor:
+        """The EMA weights with this run's normaliser and target, ready to forecast."""
+        return Predictor(self.eval_net, self.normalizer, target=self.target)
+
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float]:
+        val = self.data.val
+        assert val is not None
+        n = min(self.cfg.eval_windows, len(val))
+        idx = torch.linspace(0, len(val) - 1, n).long()
+        w = val.subset(idx)
+        pts = self.data.points_of(val, idx)
+        r = self.predictor().predict_window(w.motion.frame_slice(0, PAST), pts,
+                                            steps=self.cfg.eval_steps, ddim=True,
+                                            generator=torch.Generator().manual_seed(0))
+        self.ema.module.eval()
+        m = metrics.window_metrics(metrics.Forecast(r.future, 1), w.motion.frame_slice(PAST),
+                                   pts, CapsuleBody())
+        return {k: float(m[k].mean()) for k in ("mpjpe_h", "trans_err", "rot_err")}
+
+    def extra_state(self) -> dict:
+        return {"config_name": self.config_name,
+                "normalizer": {"mean": self.normalizer.mean, "std": self.normalizer.std},
+                "target": self.target.to_dict()}

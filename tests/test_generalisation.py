@@ -1,0 +1,118 @@
+"""The pieces of the recipe that generalises: the residual target, the EMA that is shipped,
+folds by whole sequence, the speed augmentation, and the consensus sample."""
+
+import math
+
+import pytest
+import torch
+
+from model.__main__ import main
+from model.consensus import medoid
+from model.diffusion.target import Target
+from model.hoi import FEATURE_DIMS, HUMAN_DIMS, PAST, WINDOW, Motion
+from model.predictor import Predictor
+from model.training.data import resample
+from model.training.folds import blocked_folds, fold_split
+
+
+def _windows(n=6, t=WINDOW, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, t, FEATURE_DIMS, generator=g).cumsum(1) * 0.01
+
+
+@pytest.mark.parametrize("kind", ["absolute", "residual"])
+def test_target_round_trips_exactly(kind):
+    x = _windows()
+    target = Target.fit(kind, x, PAST, damping=0.9, object_damping=0.97)
+    y = target.encode(x, x[:, :PAST])
+    torch.testing.assert_close(target.decode(y, x[:, :PAST]), x, rtol=0, atol=1e-6)
+    bound = target.bind(x[:, :PAST])
+    torch.testing.assert_close(bound.denormalize(bound.normalize(x)), x, rtol=0, atol=1e-6)
+    restored = Target.from_dict(target.to_dict())
+    assert restored.kind == kind and torch.equal(restored.encode(x, x[:, :PAST]), y)
+
+
+def test_residual_reference_is_the_damped_velocity():
+    x = _windows(2)
+    t = Target.fit("residual", x, PAST, damping=0.5, object_damping=1.0)
+    ref = t.reference(x[:, :PAST], WINDOW)
+    assert torch.equal(ref[:, :PAST], x[:, :PAST])  # the known past is its own reference
+    v = x[:, PAST - 1] - x[:, PAST - 2]
+    # Human: d + d^2 = 0.75 velocities after two frames; object undamped: 2 velocities.
+    torch.testing.assert_close(ref[:, PAST + 1, :HUMAN_DIMS],
+                               x[:, PAST - 1, :HUMAN_DIMS] + 0.75 * v[:, :HUMAN_DIMS])
+    torch.testing.assert_close(ref[:, PAST + 1, HUMAN_DIMS:],
+                               x[:, PAST - 1, HUMAN_DIMS:] + 2 * v[:, HUMAN_DIMS:])
+    # A still person is the zero residual.
+    still = x[:, PAST - 1:PAST].expand(-1, WINDOW, -1)
+    assert t.encode(still, still[:, :PAST]).abs().max() == 0
+
+
+def test_blocked_folds_hold_whole_sequences_in_recording_order():
+    names, objects = [], []
+    for obj, n in (("box", 7), ("chair", 4), ("table", 9)):
+        for i in range(n):
+            names.append(f"sub1_{obj}_{i:03d}")
+            objects.append(obj)
+    folds = blocked_folds(names, objects, 3)
+    assert sorted(sum(folds, [])) == sorted(names)  # every sequence in exactly one fold
+    for a in range(3):
+        for b in range(a + 1, 3):
+            assert not set(folds[a]) & set(folds[b])
+    for obj, n in (("box", 7), ("chair", 4), ("table", 9)):
+        assert f"sub1_{obj}_{n - 1:03d}" in folds[-1]  # the last take of every object
+        idx = [int(x[-3:]) for x in folds[1] if f"_{obj}_" in x]
+        assert idx == list(range(min(idx), max(idx) + 1))  # contiguous runs, not interleaved
+    for k in range(3):
+        split = fold_split(names, objects, 3, k)
+        assert not set(split["train"]) & set(split["val"])
+        assert set(split["train"]) | set(split["val"]) == set(names)
+    with pytest.raises(ValueError):
+        blocked_folds(names, objects, 5)  # chair has only 4 takes
+
+
+def test_resample_speed():
+    x = _windows(2, 44)
+    m = Motion.from_features(x)
+    same = resample(m, torch.ones(2), WINDOW)
+    torch.testing.assert_close(same.joints, m.joints[:, :WINDOW])
+    fast = resample(m, torch.full((2,), 1.25), WINDOW)  # frame 4 sits at position 5
+    torch.testing.assert_close(fast.joints[:, 4], m.joints[:, 5])
+    slow = resample(m, torch.full((2,), 0.5), WINDOW)  # halfway between frames 0 and 1
+    torch.testing.assert_close(slow.object_translation[:, 1],
+                               (m.object_translation[:, 0] + m.object_translation[:, 1]) / 2)
+    det = torch.linalg.det(fast.object_rotation)
+    torch.testing.assert_close(det, torch.ones_like(det))
+
+
+def test_medoid_on_a_constructed_example():
+    # Five samples offset along x by 3, 0, 10, 2, 1 cm: the middle one (2 cm) is the medoid
+    # (summed distances 12 against 13 for 1 cm and 3 cm), and it is not sample 0.
+    offsets = torch.tensor([3.0, 0.0, 10.0, 2.0, 1.0]) / 100
+    joints = torch.zeros(5, 4, 22, 3)
+    joints[..., 0] += offsets[:, None, None]
+    trans = torch.zeros(5, 4, 3)
+    trans[..., 0] += offsets[:, None]
+    rot = torch.eye(3).expand(5, 4, 3, 3)
+    assert medoid(Motion(joints, rot, trans)) == 3
+    assert medoid(Motion(joints[:1], rot[:1], trans[:1])) == 0
+
+
+def test_the_ema_weights_are_saved_and_served(data_root, tmp_path):
+    main(["--data", str(data_root), "train", "diffusion", "--config", "tiny", "--run",
+          str(tmp_path / "run"), "--ship", str(tmp_path / "ship.pt"), "--folds", "4", "--fold",
+          "3", "steps=6", "eval_every=3", "batch=4", "eval_windows=4", "eval_steps=2",
+          "ema_decay=0.5", "lr=0.01", "warmup=1"])
+    last = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    ship = torch.load(tmp_path / "ship.pt", weights_only=False)
+    ema = {k[len("module."):]: v for k, v in last["ema"].items() if k.startswith("module.")}
+    raw = last["raw_model"]
+    assert any(not torch.equal(ema[k], raw[k]) for k in raw)  # the average is not the last
+    for k in raw:
+        assert torch.equal(ship["model"][k], ema[k])
+    served = Predictor.load(tmp_path / "ship.pt")
+    for k, v in served.net.state_dict().items():
+        assert torch.equal(v, ema[k])
+    assert served.target.kind == "residual"
+    assert not set(ship["split"]["train"]) & set(ship["split"]["val"])
+    assert "mpjpe_h" in ship["val_figures"] and math.isfinite(ship["val_figures"]["mpjpe_h"])
