@@ -104,6 +104,7 @@ class Predictor:
         on_step: Callable[[int], None] | None = None,
         sampler: sampling.Sampler | None = None,
         correction: CorrectionMode | None = None,
+        temperature: float = 1.0,
     ) -> WindowResult:
         """Forecast F future frames after each past.
 
@@ -112,6 +113,7 @@ class Predictor:
             points: (B, P, 3) object-frame surface points of each window's object.
             samples: S samples per past, drawn as one batch.
             steps: reverse steps (the schedule respaced to this many).
+            temperature: scales the sampler's noise (1: the model's distribution).
         Returns:
             WindowResult whose ``future`` is (B*S, F), element-major.
         """
@@ -132,7 +134,7 @@ class Predictor:
         shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
         out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts), shape,
                                            generator, x0_hook=x0_hook, ddim=ddim,
-                                           on_step=on_step)
+                                           on_step=on_step, temperature=temperature)
         m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
         rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                           frame.yaw.repeat_interleave(samples, 0))
@@ -153,6 +155,7 @@ class Predictor:
         on_step: Callable[[int], None] | None = None,
         sampler: sampling.Sampler | None = None,
         correction: CorrectionMode | None = None,
+        temperature: float = 1.0,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
 
@@ -172,7 +175,7 @@ class Predictor:
             hook = hook_factory(history, pts) if hook_factory else None
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
                                     ddim=ddim, x0_hook=hook, on_step=on_step, sampler=sampler,
-                                    correction=correction)
+                                    correction=correction, temperature=temperature)
             take = min(FUTURE, horizon - produced)
             fut = r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,

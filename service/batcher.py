@@ -78,10 +78,11 @@ class Batcher:
 
         def run(denoiser, schedule: Schedule, condition, shape, generator=None, *,
                 x0_hook=None, ddim=False, cache_encoder=True,
-                on_step: Callable[[int], None] | None = None) -> sampling.SampleOutput:
+                on_step: Callable[[int], None] | None = None,
+                temperature: float = 1.0) -> sampling.SampleOutput:
             assert denoiser is self.net, "the batcher serves one network"
             steps = sampling.reverse_process(schedule, shape, generator, ddim=ddim,
-                                             on_step=on_step)
+                                             on_step=on_step, temperature=temperature)
             job = _Job(condition, steps, x0_hook, shape[0], cancel, deadline)
             self._incoming.put(job)
             job.done.wait()

@@ -193,7 +193,11 @@ class Engine:
             "diffusion": {"config": meta.get("config"), "config_name": meta.get("config_name"),
                           "step": meta.get("step"), "git_commit": meta.get("git_commit"),
                           "seed": meta.get("seed"), "val_figures": meta.get("val_figures"),
-                          "data": meta.get("data"), "split": meta.get("split")},
+                          "data": meta.get("data"), "split": meta.get("split"),
+                          "target": self.predictor.target.kind if self.predictor else None,
+                          "train_config": meta.get("train_config"),
+                          "train_command": meta.get("train_command"),
+                          "crossval": meta.get("crossval")},
             "corrector": None if self.corrector is None else {
                 "checkpoint": str(self.settings.corrector_checkpoint),
                 "config": self.corrector.meta.get("config"),

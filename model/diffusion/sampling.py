@@ -53,15 +53,18 @@ def reverse_process(
     *,
     ddim: bool = False,
     on_step: Callable[[int], None] | None = None,
+    temperature: float = 1.0,
 ) -> Generator[Step, torch.Tensor, SampleOutput]:
     """The reverse process as a coroutine: yields (x_t, t, step) and is sent back x0.
 
     This is ``sample`` without the network and the hook, so a batcher can run the steps of
     many calls through one network call (and their hooks through one correction). The x0
-    sent back is the (corrected) estimate. Returns (StopIteration.value) the SampleOutput.
+    sent back is the (corrected) estimate. ``temperature`` scales the initial noise and each
+    DDPM step's noise (1: the model's distribution; below 1: samples nearer its mode).
+    Returns (StopIteration.value) the SampleOutput.
     """
     device = schedule.alpha_bar.device
-    x = torch.randn(shape, generator=generator, device=device)
+    x = torch.randn(shape, generator=generator, device=device) * temperature
     out = SampleOutput(x0=x)
     ab, ab_prev = schedule.alpha_bar, schedule.alpha_bar_prev
     for i in reversed(range(len(schedule))):
@@ -82,7 +85,8 @@ def reverse_process(
             mean = (a_prev**0.5 * beta / (1 - a)) * x0 + ((1 - beta) ** 0.5 * (1 - a_prev)
                                                           / (1 - a)) * x
             var = beta * (1 - a_prev) / (1 - a)
-            x = mean + var**0.5 * torch.randn(shape, generator=generator, device=device)
+            x = mean + temperature * var**0.5 * torch.randn(shape, generator=generator,
+                                                            device=device)
     out.x0 = x
     return out
 
@@ -98,6 +102,7 @@ def sample(
     ddim: bool = False,
     cache_encoder: bool = True,
     on_step: Callable[[int], None] | None = None,
+    temperature: float = 1.0,
 ) -> SampleOutput:
     """Draw x0 ~ p(x0 | condition) by the reverse process.
 
@@ -109,11 +114,13 @@ def sample(
         x0_hook: maps each x0 estimate to a corrected x0; told the step.
         ddim: deterministic DDIM updates instead of the DDPM posterior.
         on_step: called with the step index before each step (may raise to cancel).
+        temperature: scales the initial and per-step noise (see ``reverse_process``).
     Returns:
         SampleOutput with x0 and the original timesteps at which the hook was applied.
     """
     memory = denoiser.encode(condition) if cache_encoder else None
-    steps = reverse_process(schedule, shape, generator, ddim=ddim, on_step=on_step)
+    steps = reverse_process(schedule, shape, generator, ddim=ddim, on_step=on_step,
+                            temperature=temperature)
     hook_steps: list[int] = []
     x_t, t, info = next(steps)
     while True:

@@ -31,14 +31,14 @@ def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
     if not ship.exists():
         run_training(argparse.Namespace(
             what="diffusion", data=args.data, config=args.config, run=run / "diffusion",
-            ship=ship, folds=args.folds, fold=fold, overrides=args.overrides))
+            ship=ship, folds=args.folds, fold=fold, overrides=args.overrides, crossval=None))
     corr = None
     if args.corrector_steps:
         corr = run / "corrector.pt"
         if not corr.exists():
             run_training(argparse.Namespace(
                 what="corrector", data=args.data, config="default", run=run / "corrector",
-                ship=corr, folds=args.folds, fold=fold,
+                ship=corr, folds=args.folds, fold=fold, crossval=None,
                 overrides=[f"steps={args.corrector_steps}", "batch=16",
                            f"eval_every={args.corrector_steps}"]))
     return ship, corr
@@ -134,8 +134,9 @@ def main(args) -> None:
     out = args.out or Path("docs") / "crossval" / f"{args.name}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text + "\n")
+    command = text.split("`")[1]
     out.with_suffix(".json").write_text(json.dumps(
-        {"folds": per_fold, "mean_std": agg}, indent=1))
+        {"command": command, "folds": per_fold, "mean_std": agg}, indent=1))
 
 
 def add_arguments(p) -> None:

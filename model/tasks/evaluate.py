@@ -18,6 +18,7 @@ import torch
 
 from model import baselines, metrics
 from model.body import CapsuleBody
+from model.consensus import medoid
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
@@ -45,6 +46,18 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
         outs.append(m)
     return Motion(torch.cat([o.joints for o in outs]), torch.cat([o.object_rotation for o in outs]),
                   torch.cat([o.object_translation for o in outs]))
+
+
+def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
+    """(B*S, T) element-major futures -> (B,) index of the medoid among each window's first k
+    samples (``model.consensus``)."""
+    b = f.joints.shape[0] // samples
+    out = []
+    for i in range(b):
+        rows = slice(i * samples, i * samples + k)
+        out.append(medoid(Motion(f.joints[rows], f.object_rotation[rows],
+                                 f.object_translation[rows])))
+    return torch.tensor(out)
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule")
@@ -96,6 +109,11 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None],
                 bom = metrics.best_of_many({n: v[:, :k] for n, v in per.items()})
                 name = f"{VARIANT_NAMES[variant]}, {h} frames, {k} sample{'s' if k > 1 else ''}"
                 rows[name] = {n: float(v.mean()) for n, v in bom.items()}
+                if k > 1:  # the one answer a caller gets: the medoid of the k samples
+                    pick = consensus_of(f, max_s, k)
+                    rows[f"{VARIANT_NAMES[variant]}, {h} frames, consensus of {k}"] = {
+                        n: float(v[torch.arange(len(pick)), pick].mean())
+                        for n, v in per.items()}
             rows[f"_cost, {variant}, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
             log.info("%s at %d frames: %.0f s", variant, h, secs)
     return rows

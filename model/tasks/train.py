@@ -8,6 +8,7 @@ of K, evaluating on fold I as it goes (what ``crossval`` runs).
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 from model.data import omomo
@@ -59,8 +60,10 @@ def run_training(args) -> None:
 
         net_o, train_o = split_overrides(args.overrides, CorrectorConfig, CorrectorTrainConfig)
         ship = args.ship or Path("checkpoints/corrector.pt")
-        CorrectorTrainer(args.data, split, CorrectorTrainConfig(**train_o), net_o,
-                         args.run or Path("runs") / "corrector", ship).run()
+        corrector = CorrectorTrainer(args.data, split, CorrectorTrainConfig(**train_o), net_o,
+                                     args.run or Path("runs") / "corrector", ship)
+        corrector.annotations = annotations(args)
+        corrector.run()
         return
     from model.nets.denoiser import CONFIGS
     from model.training.diffusion import DiffusionTrainer, TrainConfig
@@ -69,8 +72,26 @@ def run_training(args) -> None:
                                            TrainConfig)
     run_dir = args.run or Path("runs") / f"diffusion-{args.config}"
     ship = args.ship or Path("checkpoints/diffusion.pt")
-    DiffusionTrainer(args.data, split, args.config, net_over, TrainConfig(**train_over),
-                     run_dir, ship).run()
+    trainer = DiffusionTrainer(args.data, split, args.config, net_over,
+                               TrainConfig(**train_over), run_dir, ship)
+    trainer.annotations = annotations(args)
+    trainer.run()
+
+
+def annotations(args) -> dict:
+    """What goes into the checkpoint beside the weights: the command that trained it and,
+    with ``--crossval``, the cross-validated figures of its recipe."""
+    out: dict = {"train_command": "python -m model train " + args.what + " --config "
+                 + getattr(args, "config", "default") + " " + " ".join(args.overrides)}
+    path = getattr(args, "crossval", None)
+    if path is not None:
+        cv = json.loads(Path(path).read_text())
+        out["crossval"] = {"source": str(path), "command": cv.get("command"),
+                           "figures": {row: {k: v[0] for k, v in cols.items()}
+                                       for row, cols in cv["mean_std"].items()},
+                           "spread": {row: {k: v[1] for k, v in cols.items()}
+                                      for row, cols in cv["mean_std"].items()}}
+    return out
 
 
 def add_arguments(p) -> None:
@@ -81,4 +102,6 @@ def add_arguments(p) -> None:
                    help="where the final EMA weights go (default checkpoints/<what>.pt)")
     p.add_argument("--folds", type=int, default=None, help="number of blocked folds")
     p.add_argument("--fold", type=int, default=None, help="hold out this fold (0-based)")
+    p.add_argument("--crossval", type=Path, default=None,
+                   help="a crossval .json whose figures go into the checkpoint")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE for the network or training config")

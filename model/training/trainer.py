@@ -69,6 +69,8 @@ class ResumableTrainer:
     ship: Path
     step: int = 0
     seconds: float = 0.0
+    # Stored in the checkpoint as they are: e.g. the cross-validated figures of the recipe.
+    annotations: dict = {}
 
     def setup_ema(self) -> None:
         self.ema = ema_model(self.net, self.cfg.ema_decay)
@@ -96,7 +98,7 @@ class ResumableTrainer:
                 "rng": self.data.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "train_seconds": self.seconds,
                 "machine": f"{platform.machine()} {torch.get_num_threads()} threads CPU",
-                "data": DATA_LICENCE, **self.extra_state()}
+                "data": DATA_LICENCE, **self.annotations, **self.extra_state()}
 
     def resume(self, path: Path) -> None:
         ck = torch.load(path, map_location="cpu", weights_only=False)
