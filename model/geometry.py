@@ -45,3 +45,17 @@ def markers_inside_object(body: CapsuleBody, m: Motion, sdf: SDFGrid) -> torch.T
     local = torch.einsum("btji,btmj->btmi", m.object_rotation,
                          markers - m.object_translation[:, :, None])  # R^T (x - t)
     return sdf.query(local)
+
+
+HAND_JOINTS = ("l_wrist", "r_wrist")
+HAND_REACH = 1.0  # m: hand-object distances are clipped here (farther is just "far")
+
+
+def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
+    """(B, T) frames and (B, P, 3) object points -> (B, T, 2): each wrist's distance to the
+    nearest object surface point, clipped at HAND_REACH (the denoiser's contact input)."""
+    from model.hoi import JOINT
+
+    wrists = m.joints[:, :, [JOINT[j] for j in HAND_JOINTS]]  # (B, T, 2, 3)
+    return marker_object_distance(wrists, object_points_world(m, points)).clamp(max=HAND_REACH)
+

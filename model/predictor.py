@@ -14,8 +14,10 @@ import torch
 
 from model.correction import CorrectionMode
 from model.diffusion import sampling
+from model.diffusion.preconditioning import denoiser
 from model.diffusion.schedule import cosine, respace
 from model.diffusion.target import Target
+from model.geometry import hand_object_distance
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser
 
@@ -73,7 +75,8 @@ class Predictor:
 
     def __init__(self, net: InteractionDenoiser, normalizer: Normalizer,
                  meta: dict | None = None, target: Target | None = None) -> None:
-        self.net = net.eval()
+        self.network = net.eval()  # the module; ``net`` is it as the sampler calls it
+        self.net = denoiser(net, cosine(net.config.num_train_timesteps))
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
@@ -132,7 +135,10 @@ class Predictor:
             hook = correction.hook(target, past_c.repeat(samples), pts, schedule)
             x0_hook = hook
         shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
-        out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts), shape,
+        contact = hand_object_distance(past_c.repeat(samples), pts) \
+            if self.net.config.contact_inputs else None
+        out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts, contact),
+                                           shape,
                                            generator, x0_hook=x0_hook, ddim=ddim,
                                            on_step=on_step, temperature=temperature)
         m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)

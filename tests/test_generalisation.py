@@ -116,3 +116,29 @@ def test_the_ema_weights_are_saved_and_served(data_root, tmp_path):
     assert served.target.kind == "residual"
     assert not set(ship["split"]["train"]) & set(ship["split"]["val"])
     assert "mpjpe_h" in ship["val_figures"] and math.isfinite(ship["val_figures"]["mpjpe_h"])
+
+
+def test_hand_object_distance_on_a_constructed_case():
+    from model.geometry import HAND_REACH, hand_object_distance
+    from model.hoi import JOINT
+
+    joints = torch.zeros(1, 2, 22, 3)
+    joints[0, :, JOINT["l_wrist"]] = torch.tensor([0.3, 0.0, 1.0])  # 10 cm from the point
+    joints[0, :, JOINT["r_wrist"]] = torch.tensor([5.0, 0.0, 1.0])  # far: clipped
+    points = torch.tensor([[[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]])  # (1, P, 3), object frame
+    m = Motion(joints, torch.eye(3).expand(1, 2, 3, 3), torch.tensor([[0.0, 0.0, 1.0]] * 2)[None])
+    d = hand_object_distance(m, points)
+    torch.testing.assert_close(d[0, :, 0], torch.full((2,), 0.1))
+    torch.testing.assert_close(d[0, :, 1], torch.full((2,), HAND_REACH))
+
+
+def test_a_contact_model_refuses_a_condition_without_contact():
+    import dataclasses
+
+    from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+
+    net = InteractionDenoiser(dataclasses.replace(CONFIGS["tiny"], contact_inputs=2))
+    past, pts = torch.zeros(1, PAST, FEATURE_DIMS), torch.zeros(1, 16, 3)
+    assert net.encode(Condition(past, pts, torch.zeros(1, PAST, 2))).shape == (1, PAST, 32)
+    with pytest.raises(AssertionError, match="contact"):
+        net.encode(Condition(past, pts))

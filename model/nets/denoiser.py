@@ -17,6 +17,8 @@ from torch import nn
 from model.hoi import FEATURE_DIMS, FUTURE, PAST
 from model.nets.pointnet import PointNet
 
+CONTACT_SCALE = 0.3  # m: contact distances enter the encoder in units of 30 cm
+
 
 @dataclass(frozen=True)
 class DenoiserConfig:
@@ -35,6 +37,11 @@ class DenoiserConfig:
     # the first and second half of the decoder. 0: off (the shipped default).
     qna_layers: int = 0
     qna_window: int = 5
+    # Per past frame, the wrists' distances to the object surface (model.geometry
+    # .hand_object_distance) as extra encoder inputs: whether the object is in hand. 0: off.
+    contact_inputs: int = 0
+    # What the output layer predicts: "x0", or "v" (model/diffusion/preconditioning.py).
+    output: str = "x0"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -51,10 +58,12 @@ CONFIGS = {
 
 @dataclass(frozen=True)
 class Condition:
-    """What a window is conditioned on: past (B, H, D) normalised features, points (B, P, 3)."""
+    """What a window is conditioned on: past (B, H, D) normalised features, points (B, P, 3)
+    of the object, and optionally contact (B, H, C) hand-object distances (m)."""
 
     past: torch.Tensor
     points: torch.Tensor
+    contact: torch.Tensor | None = None
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -104,7 +113,7 @@ class InteractionDenoiser(nn.Module):
         super().__init__()
         self.config = c = config
         self.shape = PointNet(c.width)
-        self.past_in = nn.Linear(c.features, c.width)
+        self.past_in = nn.Linear(c.features + c.contact_inputs, c.width)
         self.x_in = nn.Linear(c.features, c.width)
         self.past_pos = nn.Parameter(torch.randn(c.past, c.width) * 0.02)
         self.x_pos = nn.Parameter(torch.randn(c.past + c.future, c.width) * 0.02)
@@ -129,7 +138,12 @@ class InteractionDenoiser(nn.Module):
         b, h, d = cond.past.shape
         assert h == self.config.past and d == self.config.features, cond.past.shape
         shape = self.shape(cond.points)  # (B, W)
-        tokens = self.past_in(cond.past) + self.past_pos + shape[:, None]
+        past = cond.past
+        if self.config.contact_inputs:
+            assert cond.contact is not None and cond.contact.shape == (
+                b, h, self.config.contact_inputs), "this model needs the contact inputs"
+            past = torch.cat([past, cond.contact / CONTACT_SCALE], -1)
+        tokens = self.past_in(past) + self.past_pos + shape[:, None]
         return self.encoder(tokens)
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:

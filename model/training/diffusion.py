@@ -16,8 +16,10 @@ import torch
 
 from model import metrics
 from model.body import CapsuleBody
+from model.diffusion.preconditioning import denoiser
 from model.diffusion.schedule import cosine
 from model.diffusion.target import Target
+from model.geometry import hand_object_distance
 from model.hoi import HUMAN_DIMS, PAST, Motion, canonical_window
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import SHAPE_POINTS, Normalizer, Predictor, subsample_points
@@ -95,20 +97,24 @@ class DiffusionTrainer(ResumableTrainer):
         self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
         self.config_name = config_name
         self.net = InteractionDenoiser(self.net_config)
+        self.schedule = cosine(self.net_config.num_train_timesteps)
+        self.denoiser = denoiser(self.net, self.schedule)  # x0 from the net's output
         self.setup_ema()
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr,
                                      weight_decay=cfg.weight_decay)
-        self.schedule = cosine(self.net_config.num_train_timesteps)
         self.step, self.history, self.seconds = 0, [], 0.0
         log.info("%.2fM parameters", sum(p.numel() for p in self.net.parameters()) / 1e6)
 
-    def batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(y0 (B, T, D) diffused target, past (B, H, D) normalised condition, points)."""
+    def batch(self) -> tuple[torch.Tensor, Condition]:
+        """(y0 (B, T, D) diffused target, its condition)."""
         m, pts = self.data.world_batch(self.cfg.batch)
         x = canonical_features(m)
         y0 = self.target.encode(x, x[:, :PAST])
         past = self.normalizer.normalize(x[:, :PAST])
-        return y0, past, subsample_points(pts, SHAPE_POINTS, self.data.gen)
+        pts = subsample_points(pts, SHAPE_POINTS, self.data.gen)
+        contact = hand_object_distance(m.frame_slice(0, PAST), pts) \
+            if self.net_config.contact_inputs else None
+        return y0, Condition(past, pts, contact)
 
     def lr_at(self, step: int) -> float:
         if step < self.cfg.warmup:
@@ -118,11 +124,11 @@ class DiffusionTrainer(ResumableTrainer):
 
     def train_step(self) -> float:
         self.net.train()
-        y0, past, pts = self.batch()
+        y0, cond = self.batch()
         i = torch.randint(0, len(self.schedule), (y0.shape[0],), generator=self.data.gen)
         noise = torch.randn(y0.shape, generator=self.data.gen)
         y_t = self.schedule.q_sample(y0, i, noise).float()
-        pred = self.net(y_t, self.schedule.timesteps[i], Condition(past, pts))
+        pred = self.denoiser(y_t, self.schedule.timesteps[i], cond)  # x0 estimate
         loss = diffusion_loss(pred, y0, self.cfg)
         for g in self.opt.param_groups:
             g["lr"] = self.lr_at(self.step)
