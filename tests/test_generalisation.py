@@ -142,3 +142,39 @@ def test_a_contact_model_refuses_a_condition_without_contact():
     assert net.encode(Condition(past, pts, torch.zeros(1, PAST, 2))).shape == (1, PAST, 32)
     with pytest.raises(AssertionError, match="contact"):
         net.encode(Condition(past, pts))
+
+
+class _Oracle:
+    """A 'network' that outputs a given tensor, to test the output parameterisation."""
+
+    def __init__(self, out):
+        self.out, self.config = out, type("C", (), {"output": "v"})()
+
+    def encode(self, condition):
+        return None
+
+    def decode(self, x_t, t, memory):
+        return self.out
+
+
+def test_v_output_recovers_x0_from_the_true_v_and_copies_x_t_at_low_noise():
+    from model.diffusion.preconditioning import Preconditioned, denoiser
+    from model.diffusion.schedule import cosine
+
+    schedule = cosine(1000)
+    g = torch.Generator().manual_seed(0)
+    x0, noise = torch.randn(3, WINDOW, 5, generator=g), torch.randn(3, WINDOW, 5, generator=g)
+    t = torch.tensor([0, 400, 999])
+    ab = schedule.alpha_bar[t].float()[:, None, None]
+    x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+    v = ab.sqrt() * noise - (1 - ab).sqrt() * x0
+    net = Preconditioned(_Oracle(v), schedule)
+    torch.testing.assert_close(net.decode(x_t, t, None), x0, rtol=0, atol=1e-5)
+    # Whatever the network says (100 here), at t = 0 the estimate stays near x_t: off by
+    # about sqrt(1 - ab_0) * 100 = 0.64, where a direct x0 output would be off by 100.
+    wild = Preconditioned(_Oracle(torch.full_like(x0, 100.0)), schedule)
+    gap = (wild.decode(x_t, torch.zeros(3, dtype=torch.long), None) - x_t).abs().max()
+    assert gap < 0.7
+    plain = _Oracle(v)
+    plain.config.output = "x0"
+    assert denoiser(plain, schedule) is plain

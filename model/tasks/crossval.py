@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import statistics
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from model.tasks.evaluate import evaluate_sequences
 from model.tasks.train import data_split, run_training
 
 log = logging.getLogger(__name__)
+RATIOS = ("mpjpe_h/cv", "mpjpe_h/best", "trans_err/cv")  # best: the better of zero and CV
 
 
 def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
@@ -62,15 +64,21 @@ def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
 
 def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
     """Row -> metric -> (mean, std) over folds; plus each row's MPJPE-H and Trans. Err. as a
-    ratio to constant velocity at the same horizon (the ratio taken per fold, then averaged)."""
+    ratio to constant velocity at the same horizon, and MPJPE-H to the better of zero and
+    constant velocity (each ratio taken per fold, then averaged)."""
     names = [n for n in per_fold[0]["rows"] if not n.startswith("_")]
     out: dict[str, dict[str, tuple[float, float]]] = {}
     for n in names:
         out[n] = {}
-        h = n.split(", ")[1] if ", " in n else ""
-        cv = f"constant velocity, {h}"
-        for k in (*metrics.NAMES, "mpjpe_h/cv", "trans_err/cv"):
-            if "/" in k:
+        found = re.search(r"(\d+) frames", n)
+        h = found.group(1) if found else ""
+        cv, zv = f"constant velocity, {h} frames", f"zero velocity, {h} frames"
+        for k in (*metrics.NAMES, *RATIOS):
+            if k == "mpjpe_h/best":
+                vals = [f["rows"][n]["mpjpe_h"] / min(f["rows"][cv]["mpjpe_h"],
+                                                      f["rows"][zv]["mpjpe_h"])
+                        for f in per_fold]
+            elif "/" in k:
                 base = k.split("/")[0]
                 vals = [f["rows"][n][base] / f["rows"][cv][base] for f in per_fold]
             else:
@@ -80,8 +88,8 @@ def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]
 
 
 def format_report(args, per_fold: list[dict], agg: dict) -> str:
-    cols = (*metrics.NAMES, "mpjpe_h/cv", "trans_err/cv")
-    unit = {**metrics.UNITS, "mpjpe_h/cv": "x", "trans_err/cv": "x"}
+    cols = (*metrics.NAMES, *RATIOS)
+    unit = {**metrics.UNITS, **{r: "x" for r in RATIOS}}
     cmd = ("python -m model crossval --name " + args.name + f" --folds {args.folds} --config "
            f"{args.config} --corrector-steps {args.corrector_steps} --horizon "
            f"{' '.join(map(str, args.horizon))} --samples {' '.join(map(str, args.samples))} "
@@ -89,8 +97,9 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            + " ".join(args.overrides)).strip()
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
              f"{args.folds} blocked folds by whole sequence; mean ± std over folds. Units: "
-             "mm, Rot. Err. 1e-3 quaternion L1, Pene. and contact floating %, ratios to "
-             "constant velocity taken per fold.", "",
+             "mm, Rot. Err. 1e-3 quaternion L1, Pene. and contact floating %; ratios (x) to "
+             "constant velocity (cv) and to the better of zero and constant velocity (best), "
+             "taken per fold.", "",
              "| method | " + " | ".join(f"{c} ({unit[c]})" for c in cols) + " |",
              "|---" * (len(cols) + 1) + "|"]
     for n, r in agg.items():
