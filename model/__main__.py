@@ -1,5 +1,5 @@
-"""Command line: ``python -m model {data-report,train,evaluate,crossval,bench}``; the tasks
-live in ``model/tasks/``."""
+"""Command line: ``python -m model {data-report,train,evaluate,crossval,annotate,bench}``;
+the tasks live in ``model/tasks/``."""
 
 from __future__ import annotations
 
@@ -25,6 +25,9 @@ def main(argv: list[str] | None = None) -> None:
     evaluate.add_arguments(sub.add_parser("evaluate", help="the forecast table on a split"))
     crossval.add_arguments(sub.add_parser(
         "crossval", help="train and evaluate a recipe on blocked folds by whole sequence"))
+    an = sub.add_parser("annotate", help="store cross-validated figures in a checkpoint")
+    an.add_argument("checkpoint", type=Path)
+    an.add_argument("--crossval", type=Path, required=True, help="a crossval .json")
     be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
     be.add_argument("--configs", nargs="+", default=["default", "paper"])
     be.add_argument("--repeats", type=int, default=3)
@@ -48,6 +51,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.command == "train":
         train.run_training(args)
+        return
+    if args.command == "annotate":
+        train.annotate(args)
         return
     if args.command == "data-report":
         from model.tasks.report import data_report

@@ -178,3 +178,24 @@ def test_v_output_recovers_x0_from_the_true_v_and_copies_x_t_at_low_noise():
     plain = _Oracle(v)
     plain.config.output = "x0"
     assert denoiser(plain, schedule) is plain
+
+
+def test_temperature_zero_ddim_is_deterministic_and_temperature_one_is_the_default():
+    from model.diffusion import sampling
+    from model.diffusion.schedule import cosine, respace
+    from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+
+    torch.manual_seed(0)
+    net = InteractionDenoiser(CONFIGS["tiny"]).eval()
+    schedule = respace(cosine(1000), 8)
+    cond = Condition(torch.randn(2, PAST, FEATURE_DIMS), torch.randn(2, 16, 3))
+    shape = (2, WINDOW, FEATURE_DIMS)
+
+    def run(seed, **kw):
+        with torch.no_grad():
+            return sampling.sample(net, schedule, cond, shape,
+                                   torch.Generator().manual_seed(seed), **kw).x0
+
+    assert torch.equal(run(1, ddim=True, temperature=0.0), run(2, ddim=True, temperature=0.0))
+    assert not torch.equal(run(1), run(2))
+    assert torch.equal(run(1), run(1, temperature=1.0))

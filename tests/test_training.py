@@ -47,3 +47,31 @@ def test_shipped_checkpoints_load():
     assert Corrector.load(root / "corrector.pt").meta["step"] > 0
     for f in root.glob("*.pt"):
         assert f.stat().st_size < 50 * 1024 * 1024
+
+
+def test_crossval_writes_the_table_and_annotate_stores_it(data_root, tmp_path, monkeypatch):
+    import json
+
+    monkeypatch.chdir(tmp_path)  # runs/ and the report land here
+    out = tmp_path / "cv.md"
+    main(["--data", str(data_root), "crossval", "--name", "t", "--folds", "2", "--config",
+          "tiny", "--horizon", "25", "--samples", "1", "2", "--steps", "3", "--stride", "120",
+          "--out", str(out), "steps=2", "eval_every=2", "batch=4", "eval_windows=4",
+          "eval_steps=2"])
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert len(report["folds"]) == 2
+    held = [set(f["held_out"]) for f in report["folds"]]
+    assert not held[0] & held[1] and len(held[0] | held[1]) == 45
+    for i in range(2):  # each fold's model never saw its held-out takes
+        ck = torch.load(tmp_path / "runs" / "crossval" / "t" / f"fold{i}" / "diffusion.pt",
+                        weights_only=False)
+        assert not set(ck["split"]["train"]) & held[i]
+        assert set(ck["split"]["train"]) | held[i] == held[0] | held[1]
+    row = "diffusion without correction, 25 frames, 1 sample"
+    mean, std = report["mean_std"][row]["mpjpe_h"]
+    per_fold = [f["rows"][row]["mpjpe_h"] for f in report["folds"]]
+    assert abs(mean - sum(per_fold) / 2) < 1e-6 and std >= 0
+    assert row in out.read_text() and "consensus of 2" in out.read_text()
+    ship = tmp_path / "runs" / "crossval" / "t" / "fold0" / "diffusion.pt"
+    main(["annotate", str(ship), "--crossval", str(out.with_suffix(".json"))])
+    assert Predictor.load(ship).meta["crossval"]["figures"][row]["mpjpe_h"] == mean

@@ -78,6 +78,27 @@ def run_training(args) -> None:
     trainer.run()
 
 
+def annotate(args) -> None:
+    """``python -m model annotate CHECKPOINT --crossval JSON``: store a recipe's
+    cross-validated figures in a checkpoint trained before they were all in (the weights are
+    untouched)."""
+    import torch
+
+    ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+    ck["crossval"] = crossval_entry(args.crossval)
+    torch.save(ck, args.checkpoint)
+    print(f"{args.checkpoint}: crossval figures of {args.crossval} stored")
+
+
+def crossval_entry(path: Path) -> dict:
+    cv = json.loads(Path(path).read_text())
+    return {"source": str(path), "command": cv.get("command"),
+            "figures": {row: {k: v[0] for k, v in cols.items()}
+                        for row, cols in cv["mean_std"].items()},
+            "spread": {row: {k: v[1] for k, v in cols.items()}
+                       for row, cols in cv["mean_std"].items()}}
+
+
 def annotations(args) -> dict:
     """What goes into the checkpoint beside the weights: the command that trained it and,
     with ``--crossval``, the cross-validated figures of its recipe."""
@@ -85,12 +106,7 @@ def annotations(args) -> dict:
                  + getattr(args, "config", "default") + " " + " ".join(args.overrides)}
     path = getattr(args, "crossval", None)
     if path is not None:
-        cv = json.loads(Path(path).read_text())
-        out["crossval"] = {"source": str(path), "command": cv.get("command"),
-                           "figures": {row: {k: v[0] for k, v in cols.items()}
-                                       for row, cols in cv["mean_std"].items()},
-                           "spread": {row: {k: v[1] for k, v in cols.items()}
-                                      for row, cols in cv["mean_std"].items()}}
+        out["crossval"] = crossval_entry(path)
     return out
 
 
