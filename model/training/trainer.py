@@ -94,7 +94,7 @@ class ResumableTrainer:
                 "raw_model": self.net.state_dict(), "ema": self.ema.state_dict(),
                 "optimizer": self.opt.state_dict(), "step": self.step,
                 "history": self.history, "train_config": dataclasses.asdict(self.cfg),
-                "split": self.data.split, "seed": self.cfg.seed, "git_commit": git_commit(),
+                "split": self.data.split, "seed": self.cfg.seed, "git_commit": self.commit,
                 "rng": self.data.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "train_seconds": self.seconds,
                 "machine": f"{platform.machine()} {torch.get_num_threads()} threads CPU",
@@ -112,6 +112,7 @@ class ResumableTrainer:
         log.info("resumed at step %d", self.step)
 
     def run(self) -> None:
+        self.commit = git_commit()  # the code this run started from
         self.history: list[dict] = getattr(self, "history", [])
         self.run_dir.mkdir(parents=True, exist_ok=True)
         last = self.run_dir / "last.pt"
