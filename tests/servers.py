@@ -14,6 +14,7 @@ from pathlib import Path
 import httpx
 import torch
 
+from model.diffusion.target import Target
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
 from model.nets.stgnn import CorrectorConfig, InteractionPredictor
 from model.predictor import Normalizer
@@ -32,9 +33,12 @@ def tiny_checkpoint(path: Path) -> Path:
     torch.manual_seed(0)
     net = InteractionDenoiser(CONFIGS["tiny"])
     norm = Normalizer(torch.zeros(net.config.features), torch.ones(net.config.features))
+    # The residual target over the damped velocity, as the shipped model diffuses.
+    target = Target("residual", torch.zeros(net.config.features),
+                    torch.full((net.config.features,), 0.1), 0.93, 0.97)
     torch.save({"config": net.config.to_dict(), "config_name": "tiny", "model": net.state_dict(),
-                "normalizer": {"mean": norm.mean, "std": norm.std}, "step": 0,
-                "git_commit": "test", "seed": 0}, path)
+                "normalizer": {"mean": norm.mean, "std": norm.std},
+                "target": target.to_dict(), "step": 0, "git_commit": "test", "seed": 0}, path)
     return path
 
 

@@ -223,6 +223,7 @@ def test_health_metadata_metrics(service):
     assert c.get("/v2/health/ready").json()["ready"] is True
     meta = c.get("/v2/models/interdiff").json()
     assert meta["diffusion"]["config_name"] == "tiny"
+    assert meta["diffusion"]["target"] == "residual"
     assert meta["object_store"] == ("redis" if "INTERDIFF_REDIS_URL" in service.env
                                     else "directory")
     assert c.get("/docs").status_code == 200
