@@ -43,8 +43,16 @@ def test_shipped_checkpoints_load():
 
     root = Path(__file__).resolve().parents[1] / "checkpoints"
     pred = Predictor.load(root / "diffusion.pt")
-    assert pred.meta["val_figures"]["mpjpe_h"] > 0 and pred.meta["config_name"] == "default"
-    assert Corrector.load(root / "corrector.pt").meta["step"] > 0
+    # Trained on every shared sequence, for the step count cross-validation chose, with the
+    # cross-validated figures of its recipe inside.
+    assert pred.meta["config_name"] == "default" and pred.target.kind == "residual"
+    assert len(pred.meta["split"]["train"]) == 45 and pred.meta["split"]["val"] == []
+    assert pred.meta["step"] == pred.meta["train_config"]["steps"]
+    cv = pred.meta["crossval"]["figures"]["diffusion without correction, 25 frames, 1 sample"]
+    assert cv["mpjpe_h/cv"] < 1.0  # beats constant velocity on held-out takes
+    assert "raw_model" not in pred.meta and "ema" not in pred.meta
+    corr = Corrector.load(root / "corrector.pt")
+    assert corr.meta["step"] > 0 and len(corr.meta["split"]["train"]) == 45
     for f in root.glob("*.pt"):
         assert f.stat().st_size < 50 * 1024 * 1024
 
