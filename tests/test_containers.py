@@ -31,10 +31,10 @@ def _entrypoint(env: dict) -> subprocess.CompletedProcess:
                           env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
 
 
-def test_entrypoint_checks_run_outside_a_container(tmp_path):
+def test_entrypoint_checks_run_outside_a_container(tmp_path, redis_url):
     ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
     ok = _entrypoint({"INTERDIFF_DIFFUSION_CHECKPOINT": str(ckpt),
-                      "INTERDIFF_REDIS_URL": "redis://127.0.0.1:6379/7"})
+                      "INTERDIFF_REDIS_URL": redis_url})
     assert ok.returncode == 0, ok.stderr
     assert "entrypoint: ok" in ok.stdout
     missing = _entrypoint({"INTERDIFF_DIFFUSION_CHECKPOINT": str(tmp_path / "none.pt")})

@@ -12,7 +12,6 @@ import grpc
 import httpx
 import numpy as np
 import pytest
-import redis
 import trimesh
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
@@ -22,26 +21,15 @@ from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
 from tests.servers import RedisServer, Service
 
-SHARED_REDIS = "redis://127.0.0.1:6379/7"
 KEY = "test-key-123"
-
-
-def _redis_up() -> bool:
-    try:
-        return bool(redis.Redis.from_url(SHARED_REDIS, socket_timeout=1).ping())
-    except redis.RedisError:
-        return False
 
 
 @pytest.fixture(scope="module", params=["redis", "directory"])
 def service(request, tmp_path_factory):
     tmp = tmp_path_factory.mktemp(request.param)
     env = {}
-    if request.param == "redis":
-        if not _redis_up():
-            pytest.fail("Redis must answer on 127.0.0.1:6379 (.ci/run starts it)")
-        redis.Redis.from_url(SHARED_REDIS).flushdb()
-        env["INTERDIFF_REDIS_URL"] = SHARED_REDIS
+    if request.param == "redis":  # the session's own Redis (conftest.redis_url)
+        env["INTERDIFF_REDIS_URL"] = request.getfixturevalue("redis_url")
     s = Service(tmp, INTERDIFF_MAX_HORIZON="200", **env).wait_ready()
     yield s
     s.stop()
@@ -442,3 +430,13 @@ def test_graceful_shutdown_finishes_streams(tmp_path):
             messages.append(json.loads(line))
     assert [m["type"] for m in messages] == ["window"] * 4 + ["summary"]
     assert s.proc.wait(30) == 0
+
+
+def test_the_suite_uses_a_redis_it_started(redis_url):
+    import os
+
+    import redis
+
+    if "INTERDIFF_TEST_REDIS_URL" not in os.environ:  # never the machine's 6379
+        assert redis.Redis.from_url(redis_url).connection_pool.connection_kwargs["port"] != 6379
+    assert redis.Redis.from_url(redis_url, socket_timeout=1).ping()
