@@ -48,7 +48,9 @@ class WindowDiagnostics(BaseModel):
 class PredictResponse(BaseModel):
     frames: list[list[FrameOut]] = Field(description="[sample][frame]")
     windows: list[WindowDiagnostics]
-    summary: dict
+    summary: dict = Field(description="object_id, horizon, samples, steps, correction, seed, "
+                          "windows, compute_seconds, model, and consensus_sample: the index "
+                          "of the medoid sample (closest on average to the others)")
 
 
 class ObjectSummary(BaseModel):
