@@ -59,6 +59,11 @@ class PredictParams:
     steps: int | None = None
     correction: bool | None = None
     seed: int | None = None
+    sampler: str | None = None
+    temperature: float | None = None
+
+
+SAMPLERS = ("ddpm", "ddim")
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,8 @@ class ValidRequest:
     steps: int
     correction: bool
     seed: int
+    sampler: str = "ddpm"
+    temperature: float = 1.0
 
 
 @dataclass
@@ -96,13 +103,16 @@ class RolloutSummary:
     compute_seconds: float = 0.0
     model: str = "interdiff"
     consensus_sample: int = 0  # the medoid of the samples over the whole forecast
+    sampler: str = "ddpm"
+    temperature: float = 1.0
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"object_id": self.object_id, "horizon": self.horizon, "samples": self.samples,
                 "steps": self.steps, "correction": self.correction, "seed": self.seed,
                 "windows": self.windows, "compute_seconds": self.compute_seconds,
-                "model": self.model, "consensus_sample": self.consensus_sample}
+                "model": self.model, "consensus_sample": self.consensus_sample,
+                "sampler": self.sampler, "temperature": self.temperature}
 
 
 def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -255,8 +265,15 @@ class Engine:
         seed = secrets.randbits(63) if p.seed is None else int(p.seed)
         if not 0 <= seed < 2**63:
             raise InvalidArgument("seed", "must be in [0, 2^63)")
+        sampler = p.sampler or "ddpm"
+        if sampler not in SAMPLERS:
+            raise InvalidArgument("sampler", f"one of {', '.join(SAMPLERS)}, got {sampler!r}")
+        temperature = 1.0 if p.temperature is None else float(p.temperature)
+        if not 0.0 <= temperature <= 1.0:  # NaN fails too
+            raise InvalidArgument("temperature", f"must be between 0 and 1, got {temperature}")
         return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
-                             trans[-PAST:], horizon, samples, steps, correction, seed)
+                             trans[-PAST:], horizon, samples, steps, correction, seed, sampler,
+                             temperature)
 
     def _admit(self) -> None:
         if self.draining.is_set():
@@ -291,14 +308,16 @@ class Engine:
                           as_t(p.object_translation))
             pts = torch.from_numpy(geo.points.points)[None]
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
-                                     bool(p.correction), p.seed)
+                                     bool(p.correction), p.seed, sampler=p.sampler,
+                                     temperature=p.temperature)
             mode = CorrectionMode(self.corrector) if p.correction and self.corrector else None
             t0 = time.perf_counter()
             parts: list[Motion] = []
             for w in self.predictor.rollout(past, pts, p.horizon, samples=p.samples,
                                             steps=p.steps, seed=p.seed,
                                             sampler=self.batcher.sampler(cancel, deadline),
-                                            correction=mode):
+                                            correction=mode, ddim=p.sampler == "ddim",
+                                            temperature=p.temperature):
                 summary.windows += 1
                 parts.append(w.future)
                 yield WindowOut(w.index, w.first_frame, frames_of(w.future),

@@ -191,7 +191,8 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     def params_of(body: PredictBody) -> PredictParams:
         return PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
                              body.past.object_translation, body.horizon, body.samples,
-                             body.steps, body.correction, body.seed)
+                             body.steps, body.correction, body.seed, body.sampler,
+                             body.temperature)
 
     @app.post("/v1/predict", response_model=PredictResponse,
               responses={404: {}, 422: {}, 429: {}, 503: {}})

@@ -22,6 +22,11 @@ class PredictBody(BaseModel):
     steps: int | None = Field(None, description="reverse diffusion steps")
     correction: bool | None = Field(None, description="interaction correction on or off")
     seed: int | None = Field(None, description="seed for reproducible samples")
+    sampler: str | None = Field(None, description='"ddpm" (default: samples from the '
+                                "model's distribution) or \"ddim\" (deterministic updates; "
+                                "with temperature 0 a point forecast)")
+    temperature: float | None = Field(None, description="0 to 1, scales the sampler's noise "
+                                      "(default 1)")
 
 
 class PointsBody(BaseModel):
@@ -49,8 +54,9 @@ class PredictResponse(BaseModel):
     frames: list[list[FrameOut]] = Field(description="[sample][frame]")
     windows: list[WindowDiagnostics]
     summary: dict = Field(description="object_id, horizon, samples, steps, correction, seed, "
-                          "windows, compute_seconds, model, and consensus_sample: the index "
-                          "of the medoid sample (closest on average to the others)")
+                          "windows, compute_seconds, model, sampler, temperature, and "
+                          "consensus_sample: the index of the medoid sample (closest on "
+                          "average to the others)")
 
 
 class ObjectSummary(BaseModel):

@@ -126,6 +126,16 @@ def test_predict_http(service):
     again = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
                                         "samples": 3, "steps": 10, "seed": 5}).json()
     assert again["frames"] == out["frames"]  # reproducible under a seed
+    assert out["summary"]["sampler"] == "ddpm" and out["summary"]["temperature"] == 1.0
+    # The point forecast: deterministic DDIM with no noise gives every sample one answer.
+    point = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 30,
+                                        "samples": 2, "steps": 10, "seed": 1,
+                                        "sampler": "ddim", "temperature": 0}).json()
+    assert point["frames"][0] == point["frames"][1]
+    assert point["summary"]["sampler"] == "ddim" and point["summary"]["temperature"] == 0
+    for bad, field in (({"sampler": "euler"}, "sampler"), ({"temperature": 1.5}, "temperature")):
+        r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), **bad})
+        assert r.status_code == 422 and r.json()["field"] == field, r.text
 
 
 def test_stream_ndjson_first_window_before_the_last(service):
@@ -254,6 +264,16 @@ def test_grpc_end_to_end(service):
     assert [m.WhichOneof("message") for m in stream] == ["window", "window", "summary"]
     assert stream[1].window.diagnostics.first_frame == 25
     assert stream[-1].summary.consensus_sample == resp.summary.consensus_sample
+    point = stub.Predict(pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()),
+                                           horizon=25, samples=2, steps=8, sampler="ddim",
+                                           temperature=0.0))
+    assert point.summary.sampler == "ddim" and point.summary.temperature == 0.0
+    assert list(point.samples[0].frames[5].joints) == list(point.samples[1].frames[5].joints)
+    with pytest.raises(grpc.RpcError) as bad:
+        stub.Predict(pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()),
+                                       sampler="euler"))
+    assert bad.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "sampler" in bad.value.details()
     # The same seed gives the same numbers over both APIs' unary and streaming forms.
     assert list(stream[0].window.samples[0].frames[3].joints) == \
         list(resp.samples[0].frames[3].joints)
