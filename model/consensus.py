@@ -8,14 +8,21 @@ import torch
 from model.hoi import Motion
 
 
-def sample_distances(m: Motion) -> torch.Tensor:
-    """(S, F) samples of one forecast -> (S, S) mean distance (m) between every two samples:
-    over frames, of the 22 joints and the object's position together."""
-    s = m.joints.shape[0]
-    pts = torch.cat([m.joints, m.object_translation[:, :, None]], 2).reshape(s, -1, 3)
-    return (pts[:, None] - pts[None]).norm(dim=-1).mean(-1)  # (S, S)
+def sample_distances(m: Motion, samples: int | None = None) -> torch.Tensor:
+    """(B*S, F) samples, element-major (S of each of B forecasts; all one forecast when
+    ``samples`` is None) -> (B, S, S) mean distance (m) between every two samples of a
+    forecast: over frames, of the 22 joints and the object's position together."""
+    n = m.joints.shape[0]
+    s = n if samples is None else samples
+    pts = torch.cat([m.joints, m.object_translation[:, :, None]], 2).reshape(n // s, s, -1, 3)
+    return (pts[:, :, None] - pts[:, None]).norm(dim=-1).mean(-1)  # (B, S, S)
+
+
+def medoids(m: Motion, samples: int) -> torch.Tensor:
+    """(B*S, F) element-major samples -> (B,) each forecast's medoid (ties: lowest)."""
+    return sample_distances(m, samples).sum(2).argmin(1)
 
 
 def medoid(m: Motion) -> int:
     """Index of the sample whose summed distance to all others is smallest (ties: lowest)."""
-    return int(sample_distances(m).sum(1).argmin())
+    return int(medoids(m, m.joints.shape[0])[0])

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 from model.body import CapsuleBody
-from model.hoi import Motion
+from model.hoi import JOINT, Motion
 from model.objects import SDFGrid
 
 CONTACT_THRESHOLD = 0.02  # m: a marker this close to the object's points touches it
@@ -54,8 +54,5 @@ HAND_REACH = 1.0  # m: hand-object distances are clipped here (farther is just "
 def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
     """(B, T) frames and (B, P, 3) object points -> (B, T, 2): each wrist's distance to the
     nearest object surface point, clipped at HAND_REACH (the denoiser's contact input)."""
-    from model.hoi import JOINT
-
     wrists = m.joints[:, :, [JOINT[j] for j in HAND_JOINTS]]  # (B, T, 2, 3)
     return marker_object_distance(wrists, object_points_world(m, points)).clamp(max=HAND_REACH)
-

@@ -124,9 +124,15 @@ class Motion:
 
     def cat(self, other: Motion) -> Motion:
         """Concatenate in time."""
-        return Motion(torch.cat([self.joints, other.joints], 1),
-                      torch.cat([self.object_rotation, other.object_rotation], 1),
-                      torch.cat([self.object_translation, other.object_translation], 1))
+        return Motion.concat([self, other], 1)
+
+    @staticmethod
+    def concat(parts: list[Motion], dim: int) -> Motion:
+        """Concatenate motions in time (``dim`` 1) or batch (``dim`` 0), in one copy."""
+        assert dim in (0, 1), dim
+        return Motion(torch.cat([p.joints for p in parts], dim),
+                      torch.cat([p.object_rotation for p in parts], dim),
+                      torch.cat([p.object_translation for p in parts], dim))
 
     def repeat(self, n: int) -> Motion:
         """Repeat each batch element n times (B -> B*n, element-major)."""

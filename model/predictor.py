@@ -75,12 +75,12 @@ class Predictor:
 
     def __init__(self, net: InteractionDenoiser, normalizer: Normalizer,
                  meta: dict | None = None, target: Target | None = None) -> None:
+        self.base_schedule = cosine(net.config.num_train_timesteps)
         self.network = net.eval()  # the module; ``net`` is it as the sampler calls it
-        self.net = denoiser(net, cosine(net.config.num_train_timesteps))
+        self.net = denoiser(net, self.base_schedule)
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
-        self.base_schedule = cosine(net.config.num_train_timesteps)
 
     @staticmethod
     def load(path: str | Path) -> Predictor:

@@ -324,10 +324,7 @@ class Engine:
                                 {"index": w.index, "first_frame": w.first_frame,
                                  "frames": w.future.frames, "corrected_steps": w.corrections,
                                  "reference": w.reference, "compute_seconds": w.seconds})
-            whole = parts[0]
-            for part in parts[1:]:
-                whole = whole.cat(part)
-            summary.consensus_sample = medoid(whole)
+            summary.consensus_sample = medoid(Motion.concat(parts, 1))
             summary.compute_seconds = time.perf_counter() - t0
             yield summary
         finally:

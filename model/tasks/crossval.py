@@ -18,10 +18,8 @@ import statistics
 from pathlib import Path
 
 from model import metrics
-from model.correction import CorrectionMode, Corrector
-from model.data import omomo
-from model.predictor import DEFAULT_STEPS, Predictor
-from model.tasks.evaluate import evaluate_sequences
+from model.predictor import DEFAULT_STEPS
+from model.tasks.evaluate import evaluate
 from model.tasks.train import data_split, run_training
 
 log = logging.getLogger(__name__)
@@ -47,19 +45,11 @@ def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
 
 
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
-    split = data_split(args.data, args.folds, fold)
-    pred = Predictor.load(ship)
-    assert not set(pred.meta["split"]["train"]) & set(split["val"]), "fold leaks"
-    modes: dict[str, CorrectionMode | None] = {"diffusion": None}
-    if corr is not None:
-        c = Corrector.load(corr)
-        assert not set(c.meta["split"]["train"]) & set(split["val"]), "fold leaks"
-        modes["full"] = CorrectionMode(c)
-    seqs = [s for s in omomo.load_all(args.data / "omomo") if s.name in split["val"]]
-    points = omomo.load_all_object_points(args.data / "omomo")
-    rows = evaluate_sequences(pred, modes, seqs, points, args.horizon, args.samples,
-                              args.steps, args.seed, args.stride, args.long_stride)
-    return {"held_out": split["val"], "rows": rows}
+    """``evaluate`` on the held-out fold, refusing models that saw any of its takes."""
+    rows = evaluate(args.data, ship, f"fold:{fold}", args.horizon, args.samples, args.steps,
+                    args.seed, corr, ("diffusion", "full") if corr else ("diffusion",),
+                    args.stride, args.long_stride, args.folds, require_held_out=True)
+    return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
 def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:

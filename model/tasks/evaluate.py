@@ -18,16 +18,18 @@ import torch
 
 from model import baselines, metrics
 from model.body import CapsuleBody
-from model.consensus import medoid
+from model.consensus import medoids
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
 from model.hoi import PAST, Motion
 from model.predictor import DEFAULT_STEPS, Predictor
 from model.tasks.report import format_table
+from model.training.diffusion import TrainConfig
 
 log = logging.getLogger(__name__)
-DAMPING = (0.93, 0.97)  # the baseline row's (human, object): the residual reference's
+# The baseline row's damping (human, object): the residual reference's defaults.
+DAMPING = (TrainConfig.damping, TrainConfig.object_damping)
 
 
 def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
@@ -38,26 +40,19 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
     for s in range(0, past.joints.shape[0], batch):
         chunk = Motion(past.joints[s:s + batch], past.object_rotation[s:s + batch],
                        past.object_translation[s:s + batch])
-        windows = list(pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
-                                    steps=steps, seed=seed + s, correction=correction))
-        m = windows[0].future
-        for w in windows[1:]:
-            m = m.cat(w.future)
-        outs.append(m)
-    return Motion(torch.cat([o.joints for o in outs]), torch.cat([o.object_rotation for o in outs]),
-                  torch.cat([o.object_translation for o in outs]))
+        windows = pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
+                               steps=steps, seed=seed + s, correction=correction)
+        outs.append(Motion.concat([w.future for w in windows], 1))
+    return Motion.concat(outs, 0)
 
 
 def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
     """(B*S, T) element-major futures -> (B,) index of the medoid among each window's first k
     samples (``model.consensus``)."""
     b = f.joints.shape[0] // samples
-    out = []
-    for i in range(b):
-        rows = slice(i * samples, i * samples + k)
-        out.append(medoid(Motion(f.joints[rows], f.object_rotation[rows],
-                                 f.object_translation[rows])))
-    return torch.tensor(out)
+    keep = (torch.arange(b)[:, None] * samples + torch.arange(k)).reshape(-1)  # (B*k,)
+    return medoids(Motion(f.joints[keep], f.object_rotation[keep], f.object_translation[keep]),
+                   k)
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule")
@@ -122,9 +117,12 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None],
 def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
              variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
-             long_stride: int = 30, folds: int = 4) -> dict[str, dict[str, float]]:
+             long_stride: int = 30, folds: int = 4, require_held_out: bool = False
+             ) -> dict[str, dict[str, float]]:
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
-    (fold I of ``folds`` blocked folds; only honest for a model not trained on it)."""
+    (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
+    checkpoint trained on some of the split's sequences is warned about, or refused with
+    ``require_held_out``."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
@@ -134,10 +132,14 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
         names = data_split(data_root, folds, int(split.split(":")[1]))["val"]
     else:
         names = split_of(seqs)[split]
-    trained_on = set(pred.meta.get("split", {}).get("train", []))
-    if trained_on & set(names):
-        log.warning("the checkpoint was trained on %d of these %d sequences: the figures are "
-                    "not held-out figures", len(trained_on & set(names)), len(names))
+    correctors = {m.corrector for m in modes.values() if m is not None}
+    for what, meta in (("diffusion", pred.meta), *(("corrector", c.meta) for c in correctors)):
+        seen = set(meta.get("split", {}).get("train", [])) & set(names)
+        if seen and require_held_out:
+            raise ValueError(f"the {what} checkpoint was trained on {sorted(seen)}")
+        if seen:
+            log.warning("the %s checkpoint was trained on %d of these %d sequences: the "
+                        "figures are not held-out figures", what, len(seen), len(names))
     chosen = [s for s in seqs if s.name in names]
     points = omomo.load_all_object_points(data_root / "omomo")
     return evaluate_sequences(pred, modes, chosen, points, horizons, samples, steps, seed,

@@ -153,7 +153,6 @@ class DiffusionTrainer(ResumableTrainer):
         r = self.predictor().predict_window(w.motion.frame_slice(0, PAST), pts,
                                             steps=self.cfg.eval_steps, ddim=True,
                                             generator=torch.Generator().manual_seed(0))
-        self.ema.module.eval()
         m = metrics.window_metrics(metrics.Forecast(r.future, 1), w.motion.frame_slice(PAST),
                                    pts, CapsuleBody())
         return {k: float(m[k].mean()) for k in ("mpjpe_h", "trans_err", "rot_err")}
