@@ -1,0 +1,174 @@
+"""The probes behind ``docs/generalisation.md``: what the fold models of a cross-validated
+recipe do, beyond the crossval table.
+
+    python bench/diagnose.py damping            # damped-velocity sweep, all 45 sequences
+    python bench/diagnose.py still              # object error, still vs moving (fold 0)
+    python bench/diagnose.py low-noise          # x0 estimate precision by noise level (fold 0)
+    python bench/diagnose.py sampling           # samplers and temperatures (fold 0)
+    python bench/diagnose.py folds              # DDIM point forecast and stillness gate, 4 folds
+
+The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
+Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from model import baselines  # noqa: E402
+from model.data import default_data_root, omomo  # noqa: E402
+from model.data.windows import make_windows  # noqa: E402
+from model.diffusion.schedule import cosine  # noqa: E402
+from model.geometry import hand_object_distance  # noqa: E402
+from model.hoi import PAST, Motion, canonical_window  # noqa: E402
+from model.nets.denoiser import Condition  # noqa: E402
+from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
+from model.tasks.train import data_split  # noqa: E402
+
+
+def mm(a: torch.Tensor, b: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    return (a - b).norm(dim=-1).mean(dims) * 1000
+
+
+class Fold:
+    """The held-out windows of one fold and the fold's model."""
+
+    def __init__(self, args, fold: int, stride: int) -> None:
+        seqs = omomo.load_all(args.data / "omomo")
+        pts = omomo.load_all_object_points(args.data / "omomo")
+        names = data_split(args.data, 4, fold)["val"]
+        self.w = make_windows([s for s in seqs if s.name in names], stride=stride)
+        self.past, self.fut = self.w.motion.frame_slice(0, PAST), self.w.motion.frame_slice(PAST)
+        self.pts = torch.stack([pts[self.w.object_names[i]] for i in self.w.object_index])
+        self.pred = Predictor.load(args.runs / f"fold{fold}" / "diffusion.pt")
+        self.cv = baselines.constant_velocity(self.past, 25)
+
+    def forecast(self, samples: int = 1, **kw) -> Motion:
+        return self.pred.predict_window(self.past, self.pts, samples=samples, steps=50,
+                                        generator=torch.Generator().manual_seed(0), **kw).future
+
+    def errors(self, m: Motion, samples: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, S) body and object-translation errors."""
+        f = self.fut.repeat(samples)
+        return (mm(m.joints, f.joints, (1, 2)).reshape(-1, samples),
+                mm(m.object_translation, f.object_translation, (1,)).reshape(-1, samples))
+
+
+def damping(args) -> None:
+    seqs = omomo.load_all(args.data / "omomo")
+    w = make_windows(seqs, stride=10, length=PAST + 25)
+    past = w.motion.frame_slice(0, PAST)
+    fut = w.motion.frame_slice(PAST)
+    print(f"{len(w)} windows, 25 frames\n\n| d | MPJPE-H | Trans. Err. |\n|---|---|---|")
+    for d in (0.0, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 1.0):
+        m = baselines.damped_velocity(past, 25, d, d)
+        print(f"| {d} | {float(mm(m.joints, fut.joints, (0, 1, 2))):.1f} | "
+              f"{float(mm(m.object_translation, fut.object_translation, (0, 1))):.1f} |")
+
+
+def still(args) -> None:
+    f = Fold(args, 0, 20)
+    m = f.forecast(ddim=True, temperature=0.0)
+    dv = baselines.damped_velocity(f.past, 25, 0.93, 0.97)
+    speed = (f.past.object_translation[:, -1] - f.past.object_translation[:, -2]).norm(dim=-1)
+    moved = (f.fut.object_translation[:, -1] - f.past.object_translation[:, -1]).norm(dim=-1)
+    errs = {k: f.errors(x)[1][:, 0] for k, x in (("model", m), ("damped", dv), ("cv", f.cv))}
+    print("| windows | model (DDIM, temperature 0) | damped velocity | constant velocity |")
+    print("|---|---|---|---|")
+    for name, sel in (("object still in the past", speed * 30 < 0.05),
+                      ("object moving in the past", speed * 30 >= 0.05),
+                      ("object still in the future", moved < 0.05)):
+        print(f"| {name} ({int(sel.sum())}) | " + " | ".join(
+            f"{float(e[sel].mean()):.1f}" for e in errs.values()) + " |")
+
+
+@torch.no_grad()
+def low_noise(args) -> None:
+    f = Fold(args, 0, 20)
+    pred, sched = f.pred, cosine(1000)
+    pts = subsample_points(f.pts, SHAPE_POINTS, torch.Generator().manual_seed(0))
+    m = canonical_window(f.w.motion)
+    x = m.to_features()
+    y0 = pred.target.encode(x, x[:, :PAST])
+    mem = pred.net.encode(Condition(pred.normalizer.normalize(x[:, :PAST]), pts))
+    still_ = (m.object_translation[:, -1] - m.object_translation[:, PAST - 1]).norm(dim=-1) < 0.05
+    g = torch.Generator().manual_seed(0)
+    print("| t | body | still object | moving object |\n|---|---|---|---|")
+    for t in (10, 100, 300, 600, 900, 999):
+        i = torch.full((len(f.w),), t)
+        y_t = sched.q_sample(y0, i, torch.randn(y0.shape, generator=g)).float()
+        est = Motion.from_features(pred.target.decode(pred.net.decode(y_t, i, mem),
+                                                      x[:, :PAST]))
+        body = mm(est.joints[:, PAST:], m.joints[:, PAST:], (0, 1, 2))
+        obj = mm(est.object_translation[:, PAST:], m.object_translation[:, PAST:], (1,))
+        print(f"| {t} | {float(body):.1f} | {float(obj[still_].mean()):.1f} | "
+              f"{float(obj[~still_].mean()):.1f} |")
+
+
+def sampling(args) -> None:
+    f = Fold(args, 0, 20)
+    print(f"{len(f.w)} windows\n\n| sampler | 1 sample | best of 5 |\n|---|---|---|")
+    for ddim, tau in ((False, 1.0), (False, 0.5), (True, 0.0), (True, 1.0)):
+        j, t = f.errors(f.forecast(5, ddim=ddim, temperature=tau), 5)
+        print(f"| {'DDIM' if ddim else 'DDPM'}, temperature {tau:g} | {float(j[:, 0].mean()):.1f}"
+              f" / {float(t[:, 0].mean()):.1f} | {float(j.min(1).values.mean()):.1f} / "
+              f"{float(t.min(1).values.mean()):.1f} |")
+
+
+def gate(f: Fold, m: Motion, radius: float) -> Motion:
+    """Hold the object at its last pose until a forecast wrist comes within ``radius``."""
+    last = f.past.frame_slice(-1)
+    near_last = hand_object_distance(last, f.pts).min(-1).values[:, 0] < radius
+    held = Motion(m.joints, last.object_rotation.expand(-1, 25, -1, -1),
+                  last.object_translation.expand(-1, 25, -1))
+    near = hand_object_distance(held, f.pts).min(-1).values < radius  # (B, F)
+    touched = torch.cummax((near | near_last[:, None]).int(), 1).values.bool()
+    return Motion(m.joints,
+                  torch.where(touched[..., None, None], m.object_rotation, last.object_rotation),
+                  torch.where(touched[..., None], m.object_translation,
+                              last.object_translation))
+
+
+def folds(args) -> None:
+    rows: dict[str, list[tuple[float, float, float, float]]] = {}
+    for k in range(4):
+        f = Fold(args, k, 10)
+        cj, ct = (float(e.mean()) for e in f.errors(f.cv))
+        ddpm = f.forecast()
+        variants = {"DDPM, temperature 1 (served)": ddpm,
+                    "DDIM, temperature 0": f.forecast(ddim=True, temperature=0.0)}
+        for r in (0.15, 0.2, 0.25):
+            variants[f"DDPM + still-until-touched gate, r = {r * 100:.0f} cm"] = gate(f, ddpm, r)
+        for name, m in variants.items():
+            j, t = (float(e.mean()) for e in f.errors(m))
+            rows.setdefault(name, []).append((j, j / cj, t, t / ct))
+    print("| sampler / post-process | MPJPE-H @25 (mm) | / CV | Trans. Err. @25 (mm) | / CV |")
+    print("|---|---|---|---|---|")
+    for name, v in rows.items():
+        columns = enumerate(zip(*v, strict=True))  # mm, ratio, mm, ratio
+        cells = [f"{statistics.fmean(c):.{2 if i % 2 else 1}f} ± "
+                 f"{statistics.stdev(c):.{2 if i % 2 else 1}f}" for i, c in columns]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds"])
+    p.add_argument("--data", type=Path, default=default_data_root())
+    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
+    args = p.parse_args()
+    torch.manual_seed(0)
+    {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
+     "folds": folds}[args.probe](args)
+
+
+if __name__ == "__main__":
+    main()
