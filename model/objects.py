@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,16 +34,26 @@ import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from model import binary
+from model import binary, mesh_files
+
+log = logging.getLogger(__name__)
 
 DERIVATION_VERSION = 1
+MAX_COORDINATE_M = 1000.0  # object coordinates, metres
+MIN_EXTENT_M = 1e-3  # an object smaller than this in every direction is degenerate
+MIN_AREA_M2 = 1e-8
 MESH_TYPES = ("obj", "ply", "glb", "stl")
 DEFAULT_POINTS = 2048
 DEFAULT_SDF_RESOLUTION = 64
 
 
 class ObjectError(ValueError):
-    """An object that cannot be registered: unreadable, empty, non-finite or too large."""
+    """An object that cannot be registered: unreadable, empty, degenerate, out of range or
+    too large. ``field`` names the part of the upload at fault (``points``, ``file``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field, self.message = field, message
 
 
 @dataclass(frozen=True)
@@ -62,39 +73,46 @@ class ObjectAsset:
     def from_points(points: np.ndarray, name: str = "") -> ObjectAsset:
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 4:
-            raise ObjectError(f"points: expected (P >= 4, 3), got {pts.shape}")
-        if not np.isfinite(pts).all():
-            raise ObjectError("points: non-finite values")
-        pts32 = pts.astype(np.float32)
+            raise ObjectError("points", f"expected (P >= 4, 3), got {pts.shape}")
+        pts32 = _in_range("points", pts)
         return ObjectAsset(content_id(pts32, None), name, pts32, None)
 
     @staticmethod
-    def from_mesh(mesh: trimesh.Trimesh, name: str = "") -> ObjectAsset:
-        v = np.asarray(mesh.vertices, dtype=np.float32)
+    def from_mesh(mesh: trimesh.Trimesh, name: str = "", field: str = "mesh") -> ObjectAsset:
+        v = _in_range(field, np.asarray(mesh.vertices, dtype=np.float64))
         f = np.asarray(mesh.faces, dtype=np.int64)
         if len(v) < 3 or len(f) < 1:
-            raise ObjectError(f"mesh: {len(v)} vertices and {len(f)} faces, too few")
-        if not np.isfinite(v).all():
-            raise ObjectError("mesh: non-finite vertex coordinates")
+            raise ObjectError(field, f"{len(v)} vertices and {len(f)} faces, too few")
+        if not trimesh.Trimesh(v, f, process=False).area > MIN_AREA_M2:
+            raise ObjectError(field, "the mesh has no surface area (degenerate triangles)")
         return ObjectAsset(content_id(v, f), name, v, f)
 
     @staticmethod
     def from_mesh_bytes(data: bytes, file_type: str, name: str = "",
                         max_vertices: int | None = None) -> ObjectAsset:
-        """Parse an OBJ, PLY, GLB or STL upload (scenes are merged into one mesh)."""
+        """Parse an OBJ, PLY, GLB or STL upload (scenes are merged into one mesh).
+
+        The file's own counts (vertices, faces, GLB nodes and primitives) are checked against
+        the limits before parsing; a parse failure names the format, not the parser's text.
+        """
         file_type = file_type.lower().lstrip(".")
         if file_type not in MESH_TYPES:
-            raise ObjectError(f"file: type {file_type!r} not one of {', '.join(MESH_TYPES)}")
+            raise ObjectError("file", f"type {file_type!r} not one of {', '.join(MESH_TYPES)}")
+        refused = None if max_vertices is None else mesh_files.refusal(data, file_type,
+                                                                        max_vertices)
+        if refused is not None:
+            raise ObjectError("file", refused)
         try:
             mesh = trimesh.load(io.BytesIO(data), file_type=file_type, force="mesh",
                                 process=False)
         except Exception as e:
-            raise ObjectError(f"file: not a readable {file_type.upper()} mesh ({e})") from e
+            log.info("unreadable %s upload: %s: %s", file_type, type(e).__name__, e)
+            raise ObjectError("file", f"not a readable {file_type.upper()} mesh") from None
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ObjectError(f"file: no triangles found in the {file_type.upper()} file")
+            raise ObjectError("file", f"no triangles found in the {file_type.upper()} file")
         if max_vertices is not None and len(mesh.vertices) > max_vertices:
-            raise ObjectError(f"file: {len(mesh.vertices)} vertices, limit {max_vertices}")
-        return ObjectAsset.from_mesh(mesh, name)
+            raise ObjectError("file", f"{len(mesh.vertices)} vertices, limit {max_vertices}")
+        return ObjectAsset.from_mesh(mesh, name, field="file")
 
     @staticmethod
     def from_file(path: str | Path, name: str | None = None) -> ObjectAsset:
@@ -124,6 +142,19 @@ class ObjectAsset:
         if meta.get("kind") != "object_asset":
             raise binary.FormatError(f"not an object asset: {meta.get('kind')}")
         return ObjectAsset(meta["id"], meta["name"], arrays["vertices"], arrays.get("faces"))
+
+
+def _in_range(field: str, xyz: np.ndarray) -> np.ndarray:
+    """(N, 3) coordinates as float32, each within MAX_COORDINATE_M, with some extent."""
+    if not np.isfinite(xyz).all():
+        raise ObjectError(field, "non-finite coordinates")
+    if np.abs(xyz).max(initial=0.0) > MAX_COORDINATE_M:
+        raise ObjectError(field, f"coordinates beyond +-{MAX_COORDINATE_M:g} m (metres, the "
+                          "object's own frame)")
+    if len(xyz) and float(np.ptp(xyz, axis=0).max()) < MIN_EXTENT_M:
+        raise ObjectError(field, f"all points within {MIN_EXTENT_M * 1000:g} mm of each "
+                          "other: the object has no extent")
+    return xyz.astype(np.float32)
 
 
 def content_id(vertices: np.ndarray, faces: np.ndarray | None) -> str:

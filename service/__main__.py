@@ -3,7 +3,9 @@
 Start-up: both servers listen at once (liveness answers), the model loads and is warmed by
 one real prediction in the background, and only then readiness turns true (HTTP
 /v2/health/ready, gRPC health SERVING). SIGTERM: readiness turns false, new predictions get
-503 / UNAVAILABLE, in-flight work finishes within ``INTERDIFF_SHUTDOWN_GRACE_S``, then exit.
+503 / UNAVAILABLE while both ports stay open and in-flight work finishes (at most
+``INTERDIFF_SHUTDOWN_GRACE_S``); then the servers close and the process exits 0. A second
+SIGTERM skips the wait.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 
 import uvicorn
 
@@ -23,14 +26,30 @@ log = logging.getLogger("service")
 
 
 class DrainingServer(uvicorn.Server):
-    """A uvicorn server that first marks the engine draining when told to exit."""
+    """A uvicorn server that drains before it closes: told to exit, it marks the engine
+    draining and keeps its port open (answering 503 to readiness and to new work) until the
+    engine's in-flight requests are done or the grace period is over."""
 
-    def __init__(self, config: uvicorn.Config, on_exit) -> None:
+    def __init__(self, config: uvicorn.Config, engine: Engine, on_drain, grace_s: float) -> None:
         super().__init__(config)
-        self._on_exit = on_exit
+        self._engine, self._on_drain, self._grace_s = engine, on_drain, grace_s
+        self._drain_started = False
 
     def handle_exit(self, sig, frame) -> None:
-        self._on_exit()
+        if self._drain_started:  # a second signal: stop now
+            super().handle_exit(sig, frame)
+            return
+        self._drain_started = True
+        self._on_drain()
+        threading.Thread(target=self._exit_when_idle, args=(sig, frame), name="drain",
+                         daemon=True).start()
+
+    def _exit_when_idle(self, sig, frame) -> None:
+        end = time.monotonic() + self._grace_s
+        while self._engine.in_flight > 0 and time.monotonic() < end:
+            time.sleep(0.05)
+        log.info("drained (%d requests still in flight); closing the servers",
+                 self._engine.in_flight)
         super().handle_exit(sig, frame)
 
 
@@ -66,7 +85,7 @@ def main() -> None:
                             timeout_graceful_shutdown=int(settings.shutdown_grace_s),
                             access_log=False)
     log.info("HTTP listening on %s:%d", settings.host, settings.http_port)
-    DrainingServer(config, drain).run()
+    DrainingServer(config, engine, drain, settings.shutdown_grace_s).run()
     drain()
     grpc_server.stop(settings.shutdown_grace_s).wait()
     engine.close()

@@ -26,16 +26,9 @@ from model.diffusion import sampling
 from model.diffusion.schedule import Schedule
 from model.nets.denoiser import InteractionDenoiser
 from service import metrics
+from service.errors import Cancelled, DeadlineExceeded
 
 log = logging.getLogger(__name__)
-
-
-class Cancelled(Exception):
-    """The client went away or cancelled."""
-
-
-class DeadlineExceeded(Exception):
-    """The client's deadline passed before the work was done."""
 
 
 @dataclass
@@ -107,9 +100,9 @@ class Batcher:
 
     def _expired(self, job: _Job, now: float) -> BaseException | None:
         if job.cancel is not None and job.cancel.is_set():
-            return Cancelled("cancelled")
+            return Cancelled("cancelled by the client")
         if job.deadline is not None and now > job.deadline:
-            return DeadlineExceeded("deadline exceeded")
+            return DeadlineExceeded("the deadline passed before the forecast was done")
         return None
 
     def _loop(self) -> None:

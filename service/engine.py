@@ -21,29 +21,19 @@ from model.consensus import medoid
 from model.correction import CorrectionMode, Corrector
 from model.data import procedural
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
-from model.objects import ObjectAsset, surface_points
 from model.predictor import Predictor
 from model.rotations import matrix_to_quat, quat_to_matrix
 from service import metrics
 from service.batcher import Batcher
-from service.registry import DirectoryStore, RedisStore, Registry, StoreUnavailable
+from service.derivation import PointCloud, Source, Workers
+from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull
+from service.registry import DirectoryStore, RedisStore, Registry
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
 
 
-class InvalidArgument(ValueError):
-    def __init__(self, field_name: str, message: str) -> None:
-        super().__init__(f"{field_name}: {message}")
-        self.field = field_name
-
-
-class NotReady(RuntimeError):
-    """The model is not loaded and warm yet, or the service is draining."""
-
-
-class QueueFull(RuntimeError):
-    pass
+MAX_COORDINATE_M = 1000.0  # every number of a past: positions in metres, quaternions
 
 
 @dataclass(frozen=True)
@@ -126,6 +116,9 @@ def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
         raise InvalidArgument(name, f"expected shape {want}, got {' x '.join(map(str, a.shape))}")
     if not np.isfinite(a).all():
         raise InvalidArgument(name, "contains NaN or infinite values")
+    if np.abs(a).max(initial=0.0) > MAX_COORDINATE_M:
+        raise InvalidArgument(name, f"values beyond +-{MAX_COORDINATE_M:g} (metres, or "
+                              "quaternion components), outside the model's range")
     return a
 
 
@@ -139,10 +132,13 @@ class Engine:
             self.store = DirectoryStore(settings.object_dir)
         log.info("object store: %s", self.store.name if settings.redis_url is None
                  else f"redis ({settings.redis_url})")
+        workers = Workers(settings.derive_timeout_s, settings.derive_memory_mb * 2**20,
+                          settings.derive_workers)
         self.registry = Registry(self.store, points=settings.surface_points,
                                  sdf_resolution=settings.sdf_resolution,
                                  ttl_s=settings.derived_ttl_s,
-                                 local_capacity=settings.local_cache_objects)
+                                 local_capacity=settings.local_cache_objects, deriver=workers)
+        self.registry.keep(settings.store_check_s)
         self.predictor: Predictor | None = None
         self.corrector: Corrector | None = None
         self.batcher: Batcher | None = None
@@ -177,18 +173,25 @@ class Engine:
             log.exception("model failed to load")
 
     def _warm(self) -> None:
+        """One default request on a carried box, its geometry derived by the worker (which
+        starts the fork server), so the first caller meets warm code paths."""
         assert self.predictor is not None and self.batcher is not None
+        s = self.settings
         seq = procedural.carry(frames=PAST)
-        box = ObjectAsset.from_points(procedural.box_points((0.3, 0.33, 0.3)))
-        pts = torch.from_numpy(surface_points(box, self.settings.surface_points).points)[None]
+        box = PointCloud(procedural.box_points((0.3, 0.33, 0.3)), "warm-up box")
+        derived = self.registry.deriver.run(box, s.surface_points, s.sdf_resolution)
+        pts = torch.from_numpy(derived.points.points)[None]
         past = Motion.from_sequences([seq])
-        mode = CorrectionMode(self.corrector) if self.corrector else None
-        list(self.predictor.rollout(past, pts, FUTURE, steps=self.settings.default_steps,
-                                    sampler=self.batcher.sampler(), correction=mode))
+        mode = CorrectionMode(self.corrector) if self.corrector and s.default_correction \
+            else None
+        list(self.predictor.rollout(past, pts, s.default_horizon, samples=s.default_samples,
+                                    steps=s.default_steps, sampler=self.batcher.sampler(),
+                                    correction=mode))
 
     def close(self) -> None:
         if self.batcher is not None:
             self.batcher.close()
+        self.registry.close()
 
     @property
     def in_flight(self) -> int:
@@ -225,8 +228,10 @@ class Engine:
 
     # Objects.
 
-    def register(self, asset: ObjectAsset) -> dict:
-        return self.registry.register(asset)
+    def register(self, source: Source) -> dict:
+        """Register a mesh file or point cloud; raises ObjectError, QueueFull or
+        StoreUnavailable. The same content gives the same id."""
+        return self.registry.register(source)
 
     def object_summary(self, object_id: str) -> dict:
         return self.registry.summary(object_id)
@@ -318,6 +323,9 @@ class Engine:
                                             sampler=self.batcher.sampler(cancel, deadline),
                                             correction=mode, ddim=p.sampler == "ddim",
                                             temperature=p.temperature):
+                if not _finite(w.future):
+                    raise OutOfRange("past", "the forecast is not finite: the past lies "
+                                     "outside the range the model was trained on")
                 summary.windows += 1
                 parts.append(w.future)
                 yield WindowOut(w.index, w.first_frame, frames_of(w.future),
@@ -331,6 +339,11 @@ class Engine:
             self._release()
 
 
+def _finite(m: Motion) -> bool:
+    return bool(torch.isfinite(m.joints).all() and torch.isfinite(m.object_rotation).all()
+                and torch.isfinite(m.object_translation).all())
+
+
 def frames_of(m: Motion) -> list[list[dict]]:
     """(S, F) motion -> [sample][frame] -> {joints, object_rotation, object_translation}."""
     q = matrix_to_quat(m.object_rotation).tolist()
@@ -339,5 +352,4 @@ def frames_of(m: Motion) -> list[list[dict]]:
              for f in range(m.frames)] for s in range(len(j))]
 
 
-__all__ = ["Engine", "InvalidArgument", "NotReady", "QueueFull", "StoreUnavailable",
-           "PredictParams", "WindowOut", "RolloutSummary"]
+__all__ = ["Engine", "PredictParams", "WindowOut", "RolloutSummary"]

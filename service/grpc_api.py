@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import secrets
 import threading
 import time
 from concurrent import futures
@@ -13,45 +12,24 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from model.objects import ObjectAsset, ObjectError
 from service import metrics
-from service.batcher import Cancelled, DeadlineExceeded
-from service.engine import (
-    Engine,
-    InvalidArgument,
-    NotReady,
-    PredictParams,
-    QueueFull,
-    RolloutSummary,
-    WindowOut,
-)
+from service.derivation import MeshFile, PointCloud
+from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
+from service.errors import InvalidArgument, ServiceError, TooLarge, as_service_error, check_api_key
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
-from service.registry import StoreUnavailable, UnknownObject
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
 SERVICE = pb.DESCRIPTOR.services_by_name["InterDiff"].full_name
-OPEN_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+# Exact methods that need no API key: health and reflection.
+OPEN_METHODS = frozenset({"/grpc.health.v1.Health/Check", "/grpc.health.v1.Health/Watch",
+                          "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo"})
 
 
 def status_of(e: BaseException) -> tuple[grpc.StatusCode, str]:
-    if isinstance(e, InvalidArgument | ObjectError):
-        return grpc.StatusCode.INVALID_ARGUMENT, str(e)
-    if isinstance(e, UnknownObject):
-        return grpc.StatusCode.NOT_FOUND, f"object_id: unknown object {e.args[0]!r}"
-    if isinstance(e, QueueFull):
-        return grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)
-    if isinstance(e, NotReady):
-        return grpc.StatusCode.UNAVAILABLE, str(e)
-    if isinstance(e, StoreUnavailable):
-        return grpc.StatusCode.UNAVAILABLE, f"object store unavailable: {e}"
-    if isinstance(e, DeadlineExceeded):
-        return grpc.StatusCode.DEADLINE_EXCEEDED, str(e)
-    if isinstance(e, Cancelled):
-        return grpc.StatusCode.CANCELLED, str(e)
-    log.exception("unexpected error", exc_info=e)
-    return grpc.StatusCode.INTERNAL, f"internal error: {type(e).__name__}"
+    err = as_service_error(e)
+    return err.grpc_code, str(err)
 
 
 def _frames(frames: list[dict]) -> list[pb.Frame]:
@@ -145,21 +123,24 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         try:
             s = self.engine.settings
             which = request.WhichOneof("source")
+            name = request.name[:200]
             if which == "mesh":
                 if len(request.mesh.data) > s.max_mesh_bytes:
-                    raise InvalidArgument("mesh.data", f"{len(request.mesh.data)} bytes, "
-                                          f"limit {s.max_mesh_bytes}")
-                asset = ObjectAsset.from_mesh_bytes(request.mesh.data, request.mesh.format,
-                                                    request.name, s.max_mesh_vertices)
+                    raise TooLarge("mesh.data", f"{len(request.mesh.data)} bytes, the limit is "
+                                   f"{s.max_mesh_bytes}")
+                source: MeshFile | PointCloud = MeshFile(
+                    request.mesh.data, request.mesh.format, name, s.max_mesh_vertices,
+                    field="mesh")
             elif which == "points":
-                xyz = np.asarray(request.points.xyz, dtype=np.float64)
-                if xyz.size % 3 or xyz.size // 3 > s.max_points:
-                    raise InvalidArgument("points.xyz", f"expected P x 3 values with P <= "
-                                          f"{s.max_points}, got {xyz.size} values")
-                asset = ObjectAsset.from_points(xyz.reshape(-1, 3), request.name)
+                n = len(request.points.xyz)
+                if n % 3 or not 4 <= n // 3 <= s.max_points:
+                    raise InvalidArgument("points.xyz", f"expected P x 3 values with 4 <= P <= "
+                                          f"{s.max_points}, got {n} values")
+                source = PointCloud(np.asarray(request.points.xyz, dtype=np.float64)
+                                    .reshape(-1, 3), name, field="points.xyz")
             else:
                 raise InvalidArgument("source", "give a mesh or points")
-            summary = self.engine.register(asset)
+            summary = self.engine.register(source)
         except Exception as e:  # noqa: BLE001
             code, msg = status_of(e)
             self._observe("RegisterObject", t0, code)
@@ -192,13 +173,14 @@ class AuthInterceptor(grpc.ServerInterceptor):
         self._deny = deny
 
     def intercept_service(self, continuation, details):
-        if not self.keys or details.method.startswith(OPEN_METHODS):
+        if not self.keys or details.method in OPEN_METHODS:
             return continuation(details)
         meta = dict(details.invocation_metadata or ())
-        value = meta.get("authorization", "")
-        token = value[7:] if value.lower().startswith("bearer ") else value
-        if any(secrets.compare_digest(token, k) for k in self.keys):
+        try:
+            check_api_key(meta.get("authorization"), self.keys)
             return continuation(details)
+        except ServiceError:
+            pass
         handler = continuation(details)
         if handler is not None and handler.response_streaming:
             return grpc.unary_stream_rpc_method_handler(self._deny)

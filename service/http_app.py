@@ -1,41 +1,66 @@
-"""The HTTP API (FastAPI): ``create_app(settings, engine)``; OpenAPI at /docs."""
-
-from __future__ import annotations
+"""The HTTP API (FastAPI): ``create_app(settings, engine)``; OpenAPI at /openapi.json, docs
+at /docs (served by the service itself, no internet needed)."""
 
 import asyncio
 import json
 import logging
-import secrets
 import threading
 import time
-from collections.abc import AsyncIterator
-from typing import Annotated
+from collections.abc import AsyncIterator, Iterator
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import Depends, FastAPI, Request
+from fastapi import Depends, FastAPI, Path, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
+from fastapi.security import HTTPBearer
+from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.datastructures import UploadFile as StarletteUpload
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from model.objects import ObjectAsset, ObjectError
 from service import metrics
-from service.batcher import Cancelled, DeadlineExceeded
-from service.engine import (
-    Engine,
+from service.derivation import MeshFile, PointCloud
+from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
+from service.errors import (
+    Cancelled,
     InvalidArgument,
-    NotReady,
-    PredictParams,
-    QueueFull,
-    RolloutSummary,
-    WindowOut,
+    ServiceError,
+    TooLarge,
+    as_service_error,
+    check_api_key,
 )
-from service.registry import StoreUnavailable, UnknownObject
-from service.schemas import ObjectSummary, PointsBody, PredictBody, PredictResponse
+from service.schemas import (
+    OBJECT_ID_PATTERN,
+    ErrorBody,
+    Health,
+    ObjectSummary,
+    PredictResponse,
+    request_models,
+)
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
-OPEN_PATHS = ("/v2/health/", "/docs", "/openapi.json", "/redoc")
+STATIC = "/docs/static"
+# Exact paths that need no API key: health, the API's own description, metrics.
+OPEN_PATHS = frozenset({"/v2/health/live", "/v2/health/ready", "/docs", "/redoc",
+                        "/docs/oauth2-redirect", "/openapi.json", "/metrics"} |
+                       {f"{STATIC}/{f}" for f in ("swagger-ui-bundle.js", "swagger-ui.css",
+                                                  "favicon.png", "redoc.standalone.js")})
+BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
+MULTIPART_OVERHEAD = 64 * 1024  # boundaries and the name field around a mesh upload
+DISCONNECT_POLL_S = 0.05
+ERRORS = {status: {"model": ErrorBody, "description": text} for status, text in (
+    (400, "malformed request (e.g. a multipart body that cannot be parsed)"),
+    (401, "missing or wrong API key"), (404, "unknown object"),
+    (413, "request body over the limit"), (422, "invalid field (named in `field`)"),
+    (429, "queue full: retry later"), (503, "not ready, draining, or the object store is "
+                                            "unavailable"),
+    (504, "deadline exceeded"))}
+
+
+def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    return {s: ERRORS[s] for s in (*statuses, 401, 413, 503)}
 
 
 def get_engine(request: Request) -> Engine:
@@ -43,34 +68,20 @@ def get_engine(request: Request) -> Engine:
 
 
 EngineDep = Annotated[Engine, Depends(get_engine)]
-
-
-def _error(status: int, message: str, field: str | None = None) -> JSONResponse:
-    return JSONResponse({"error": message, "field": field}, status_code=status)
+# Documents the scheme (the docs page's Authorize button); the check itself is the one
+# shared with gRPC, in the middleware below.
+BEARER = [Depends(HTTPBearer(auto_error=False, description="an API key, when the server "
+                             "has INTERDIFF_API_KEYS set"))]
 
 
 def error_response(e: BaseException) -> JSONResponse:
-    """The engine's exceptions as HTTP statuses; never a bare 500 for a known failure."""
-    if isinstance(e, InvalidArgument):
-        return _error(422, str(e), e.field)
-    if isinstance(e, ObjectError):
-        return _error(422, str(e), "file" if str(e).startswith("file") else "points")
-    if isinstance(e, UnknownObject):
-        return _error(404, f"object_id: unknown object {e.args[0]!r}", "object_id")
-    if isinstance(e, QueueFull):
-        return _error(429, str(e))
-    if isinstance(e, NotReady):
-        return _error(503, str(e))
-    if isinstance(e, StoreUnavailable):
-        return _error(503, f"object store unavailable, cannot persist or load: {e}")
-    if isinstance(e, DeadlineExceeded):
-        return _error(504, str(e))
-    log.exception("unexpected error", exc_info=e)
-    return _error(500, f"internal error: {type(e).__name__}")
+    err = as_service_error(e)
+    return JSONResponse(err.body(), status_code=err.http_status)
 
 
-class Observe:
-    """ASGI middleware: API keys, body size limit, request counts and latencies by route."""
+class Guard:
+    """ASGI middleware, before any route: the API key, the body size limit enforced while
+    the body arrives (chunked or not), and request counts and latencies by route."""
 
     def __init__(self, app, settings: Settings) -> None:
         self.app, self.settings = app, settings
@@ -87,120 +98,162 @@ class Observe:
                 status["code"] = message["status"]
             await send(message)
 
-        headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
-        refusal = self._refuse(headers, scope["path"])
         try:
+            refusal, receive = await self._admit(scope, receive)
             await (refusal or self.app)(scope, receive, send_observed)
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
             metrics.REQUESTS.labels("http", route, str(status["code"])).inc()
             metrics.LATENCY.labels("http", route).observe(time.perf_counter() - t0)
 
-    def _refuse(self, headers: dict[str, str], path: str) -> JSONResponse | None:
-        keys = self.settings.api_keys
-        if keys and not (path.startswith(OPEN_PATHS) or path == "/metrics"):
-            header = headers.get("authorization", "")
-            token = header[7:] if header.lower().startswith("bearer ") else ""
-            if not any(secrets.compare_digest(token, k) for k in keys):
-                return _error(401, "missing or wrong API key (Authorization: Bearer <key>)")
-        size = headers.get("content-length")
-        limit = self.settings.max_mesh_bytes if path == "/v1/objects" else \
-            self.settings.max_request_bytes
-        if size is not None and size.isdigit() and int(size) > limit:
-            return _error(413, f"request body of {size} bytes, the limit is {limit}")
-        return None
+    async def _admit(self, scope, receive):
+        headers = dict(scope.get("headers", []))  # raw bytes: any header bytes are fine here
+        if scope["path"] not in OPEN_PATHS:
+            try:
+                check_api_key(headers.get(b"authorization"), self.settings.api_keys)
+            except ServiceError as e:
+                return error_response(e), receive
+        if scope["method"] not in BODY_METHODS:
+            return None, receive
+        limit = (self.settings.max_mesh_bytes + MULTIPART_OVERHEAD
+                 if scope["path"] == "/v1/objects" else self.settings.max_request_bytes)
+        size = headers.get(b"content-length", b"")
+        if size.isdigit() and int(size) > limit:
+            return error_response(TooLarge(None, f"request body of {int(size)} bytes, the "
+                                           f"limit is {limit}")), receive
+        # Read the body here, counting, so no route ever holds more than the limit.
+        chunks, total = [], 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                chunks.append(message)
+                break
+            total += len(message.get("body", b""))
+            if total > limit:
+                return error_response(TooLarge(None, f"request body over the limit of {limit} "
+                                               "bytes")), receive
+            chunks.append(message)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(m.get("body", b"") for m in chunks if m["type"] == "http.request")
+        replay = [{"type": "http.request", "body": body, "more_body": False}]
+
+        async def replayed():
+            return replay.pop() if replay else await receive()
+
+        return None, replayed
 
 
 def create_app(settings: Settings, engine: Engine) -> FastAPI:
-    app = FastAPI(title="InterDiff prediction service", version="1.0",
-                  description="Forecasts 3D human-object interactions (InterDiff, ICCV 2023).")
-    app.add_middleware(Observe, settings=settings)
+    PredictBody, PointsBody = request_models(settings)
+    app = FastAPIOffline(
+        title="InterDiff prediction service", version="1.0", static_url=STATIC,
+        description="Forecasts 3D human-object interactions (InterDiff, ICCV 2023). Register "
+        "an object, then send past frames and get its future, whole or streamed. Every error "
+        "is an `ErrorBody` naming the field at fault.")
+    app.add_middleware(Guard, settings=settings)
     app.state.engine = engine
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         first = exc.errors()[0] if exc.errors() else {}
-        loc = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
-        return _error(422, f"{loc}: {first.get('msg', 'invalid')}", loc or None)
+        loc = ".".join(str(p) for p in first.get("loc", ()) if p not in ("body", "path"))
+        return error_response(InvalidArgument(loc or None, str(first.get("msg", "invalid"))))
 
-    @app.get("/v2/health/live")
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        body = {"error": str(exc.detail), "field": None, "code": {
+            400: "invalid_argument", 404: "not_found", 405: "unimplemented"}.get(
+                exc.status_code, "unknown")}
+        return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
+
+    @app.get("/v2/health/live", responses=errors())
     def live() -> dict:
         return {"live": True}
 
-    @app.get("/v2/health/ready")
+    @app.get("/v2/health/ready", response_model=Health,
+             responses={503: {"model": Health, "description": "not ready or draining"}})
     def ready(engine: EngineDep) -> JSONResponse:
         ok = engine.ready.is_set() and not engine.draining.is_set()
         return JSONResponse({"ready": ok, "draining": engine.draining.is_set()},
                             status_code=200 if ok else 503)
 
-    @app.get("/v2/models/interdiff")
+    @app.get("/v2/models/interdiff", dependencies=BEARER, responses=errors())
     def model_metadata(engine: EngineDep) -> dict:
         return engine.metadata()
 
-    @app.get("/metrics")
+    @app.get("/metrics", response_class=PlainTextResponse, responses={200: {
+        "content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
+        "description": "Prometheus text format"}})
     def prometheus() -> Response:
         return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
 
-    @app.post("/v1/objects", response_model=ObjectSummary,
-              responses={422: {}, 413: {}, 503: {}},
-              openapi_extra={"requestBody": {"content": {
-                  "multipart/form-data": {"schema": {"type": "object", "properties": {
-                      "file": {"type": "string", "format": "binary"},
-                      "name": {"type": "string"}}}},
-                  "application/json": {"schema": PointsBody.model_json_schema()}}}})
+    @app.post("/v1/objects", response_model=ObjectSummary, status_code=201,
+              dependencies=BEARER, responses=errors(400, 422, 429),
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "multipart/form-data": {"schema": {
+                      "type": "object", "required": ["file"], "properties": {
+                          "file": {"type": "string", "format": "binary", "description":
+                                   "OBJ, PLY, GLB or STL (the type from the file name), at "
+                                   f"most {settings.max_mesh_bytes} bytes and "
+                                   f"{settings.max_mesh_vertices} vertices"},
+                          "name": {"type": "string", "maxLength": 200}}}},
+                  "application/json": {"schema": PointsBody.model_json_schema(
+                      ref_template="#/components/schemas/{model}")}}}})
     async def register(request: Request, engine: EngineDep) -> JSONResponse:
         """Register a mesh (multipart field ``file``: OBJ, PLY, GLB, STL) or a point cloud
-        (JSON ``{"points": P x 3, "name": ...}``). The same content returns the same id."""
+        (JSON ``{"points": P x 3, "name": ...}``). The same content returns the same id.
+        Its geometry is derived before it is stored, in a worker with time and memory
+        limits."""
         kind = request.headers.get("content-type", "")
+        source: MeshFile | PointCloud
         try:
             if kind.startswith("multipart/form-data"):
-                form = await request.form()
-                upload = form.get("file")
-                if not isinstance(upload, StarletteUpload):
-                    return _error(422, "file: a mesh file is required", "file")
-                data = await upload.read()
-                if len(data) > settings.max_mesh_bytes:
-                    return _error(413, f"file: {len(data)} bytes, limit {settings.max_mesh_bytes}",
-                                  "file")
-                name = str(form.get("name") or upload.filename or "")
-                suffix = (upload.filename or "").rsplit(".", 1)[-1] if upload.filename else ""
-                asset = await asyncio.to_thread(ObjectAsset.from_mesh_bytes, data, suffix,
-                                                name.rsplit(".", 1)[0],
-                                                settings.max_mesh_vertices)
-            else:
+                source = await _mesh_upload(request, settings)
+            elif kind.split(";")[0].strip() in ("application/json", ""):
                 try:
                     body = PointsBody.model_validate_json(await request.body())
                 except ValueError as e:
-                    return _error(422, f"points: {e}".splitlines()[0], "points")
-                if len(body.points) > settings.max_points:
-                    return _error(422, f"points: {len(body.points)} points, limit "
-                                       f"{settings.max_points}", "points")
-                asset = ObjectAsset.from_points(np.asarray(body.points), body.name or "")
-            summary = await asyncio.to_thread(engine.register, asset)
-        except (ObjectError, StoreUnavailable) as e:
+                    raise _first_error("points", e) from None
+                points = body.model_dump()
+                source = PointCloud(np.asarray(points["points"], dtype=np.float64),
+                                    points["name"] or "")
+            else:
+                raise InvalidArgument("content-type", "send multipart/form-data (a mesh "
+                                      "file) or application/json (points)")
+            summary = await asyncio.to_thread(engine.register, source)
+        except Exception as e:  # noqa: BLE001 - mapped to a status
             return error_response(e)
         return JSONResponse(summary, status_code=201)
 
-    @app.get("/v1/objects/{object_id}", response_model=ObjectSummary, responses={404: {}})
-    async def get_object(object_id: str, engine: EngineDep) -> JSONResponse:
+    @app.get("/v1/objects/{object_id}", response_model=ObjectSummary, dependencies=BEARER,
+             responses=errors(404, 422))
+    async def get_object(object_id: Annotated[str, Path(pattern=OBJECT_ID_PATTERN,
+                                                        max_length=28)],
+                         engine: EngineDep) -> JSONResponse:
         try:
             return JSONResponse(await asyncio.to_thread(engine.object_summary, object_id))
-        except (UnknownObject, StoreUnavailable) as e:
+        except Exception as e:  # noqa: BLE001
             return error_response(e)
 
-    def params_of(body: PredictBody) -> PredictParams:
+    def params_of(body) -> PredictParams:
         return PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
                              body.past.object_translation, body.horizon, body.samples,
                              body.steps, body.correction, body.seed, body.sampler,
                              body.temperature)
 
-    @app.post("/v1/predict", response_model=PredictResponse,
-              responses={404: {}, 422: {}, 429: {}, 503: {}})
-    async def predict(body: PredictBody, request: Request, engine: EngineDep) -> JSONResponse:
-        """Forecast ``horizon`` future frames; answers when the whole rollout is done."""
+    @app.post("/v1/predict", response_model=PredictResponse, dependencies=BEARER,
+              responses=errors(404, 422, 429, 504))
+    async def predict(body: PredictBody, request: Request,  # type: ignore[valid-type]
+                      engine: EngineDep) -> JSONResponse:
+        """Forecast ``horizon`` future frames; answers when the whole rollout is done. A
+        client that disconnects stops the work at the next diffusion step."""
         cancel = threading.Event()
+        items: list = []
         try:
-            items = await asyncio.to_thread(lambda: list(engine.rollout(params_of(body), cancel)))
+            async for item in _until_disconnected(
+                    _threaded(engine.rollout(params_of(body), cancel), cancel), request, cancel):
+                items.append(item)
         except Exception as e:  # noqa: BLE001 - mapped to a status
             return error_response(e)
         windows = [w for w in items if isinstance(w, WindowOut)]
@@ -209,9 +262,13 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         return JSONResponse({"frames": frames, "windows": [w.diagnostics for w in windows],
                              "summary": summary.to_dict()})
 
-    @app.post("/v1/predict/stream", responses={200: {"content": {
-        "application/x-ndjson": {}, "text/event-stream": {}}}})
-    async def predict_stream(body: PredictBody, request: Request,
+    @app.post("/v1/predict/stream", dependencies=BEARER, responses={
+        200: {"content": {"application/x-ndjson": {"schema": {"type": "string"}},
+                          "text/event-stream": {"schema": {"type": "string"}}},
+              "description": "one JSON message per line (or SSE event): `window` messages, "
+                             "then a `summary`, or an `error` message if it fails midway"},
+        **errors(404, 422, 429, 504)})
+    async def predict_stream(body: PredictBody, request: Request,  # type: ignore[valid-type]
                              engine: EngineDep) -> Response:
         """Stream each window as soon as it exists (NDJSON, or SSE with
         ``Accept: text/event-stream``), then a final summary message."""
@@ -220,31 +277,28 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         windows = _threaded(engine.rollout(params_of(body), cancel), cancel)
         try:
             first = await windows.__anext__()  # errors before the first window get a status
-        except StopAsyncIteration:
-            return _error(500, "no output")
         except Exception as e:  # noqa: BLE001
             return error_response(e)
         t_start = time.perf_counter()
 
-        def encode(item: WindowOut | RolloutSummary) -> str:
-            if isinstance(item, WindowOut):
-                msg = {"type": "window", "index": item.index, "first_frame": item.first_frame,
-                       "frames": item.frames, "diagnostics": item.diagnostics}
-            else:
-                msg = {"type": "summary", **item.to_dict()}
-            text = json.dumps(msg, separators=(",", ":"))
+        def encode(msg: dict) -> str:
+            text = json.dumps(msg, separators=(",", ":"), allow_nan=False)
             return f"event: {msg['type']}\ndata: {text}\n\n" if sse else text + "\n"
+
+        def message(item: WindowOut | RolloutSummary) -> dict:
+            if isinstance(item, WindowOut):
+                return {"type": "window", "index": item.index, "first_frame": item.first_frame,
+                        "frames": item.frames, "diagnostics": item.diagnostics}
+            return {"type": "summary", **item.to_dict()}
 
         async def body_iter() -> AsyncIterator[str]:
             metrics.FIRST_WINDOW.observe(time.perf_counter() - t_start)
             try:
-                yield encode(first)
+                yield encode(message(first))
                 async for item in windows:
-                    yield encode(item)
+                    yield encode(message(item))
             except Exception as e:  # noqa: BLE001 - mid-stream: report in-band, then stop
-                msg = {"type": "error", "error": str(e) or type(e).__name__}
-                yield (f"event: error\ndata: {json.dumps(msg)}\n\n" if sse
-                       else json.dumps(msg) + "\n")
+                yield encode({"type": "error", **as_service_error(e).body()})
             finally:
                 cancel.set()
 
@@ -254,7 +308,30 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     return app
 
 
-def _threaded(it, cancel: threading.Event) -> AsyncIterator:
+async def _mesh_upload(request: Request, settings: Settings) -> MeshFile:
+    form = await request.form(max_files=1, max_fields=4)
+    upload = form.get("file")
+    if not isinstance(upload, StarletteUpload):
+        raise InvalidArgument("file", "a mesh file is required (multipart field 'file')")
+    data = await upload.read(settings.max_mesh_bytes + 1)
+    if len(data) > settings.max_mesh_bytes:
+        raise TooLarge("file", f"over the limit of {settings.max_mesh_bytes} bytes")
+    filename = upload.filename or ""
+    name = str(form.get("name") or filename)[:200]
+    suffix = filename.rsplit(".", 1)[-1] if "." in filename else ""
+    return MeshFile(data, suffix, name.rsplit(".", 1)[0], settings.max_mesh_vertices)
+
+
+def _first_error(field: str, e: ValueError) -> InvalidArgument:
+    errs = getattr(e, "errors", None)
+    if callable(errs) and errs():
+        first = errs()[0]
+        loc = ".".join(str(p) for p in first.get("loc", ()))
+        return InvalidArgument(loc or field, str(first.get("msg", "invalid")))
+    return InvalidArgument(field, "not valid JSON")
+
+
+def _threaded(it: Iterator, cancel: threading.Event) -> AsyncIterator:
     """Run a blocking iterator in a thread; its items arrive through an asyncio queue.
 
     When the consumer goes away (disconnect, cancellation), ``cancel`` is set, so the
@@ -292,3 +369,26 @@ def _threaded(it, cancel: threading.Event) -> AsyncIterator:
             cancel.set()
 
     return consume()
+
+
+async def _until_disconnected(items: AsyncIterator, request: Request,
+                              cancel: threading.Event) -> AsyncIterator:
+    """``items``, stopped (``cancel`` set, then Cancelled raised) as soon as the client
+    disconnects, so its work stops at the next diffusion step."""
+    gone = asyncio.Event()
+
+    async def watch() -> None:
+        while not await request.is_disconnected():
+            await asyncio.sleep(DISCONNECT_POLL_S)
+        log.info("client disconnected; cancelling its request")
+        gone.set()
+        cancel.set()
+
+    watcher = asyncio.create_task(watch())
+    try:
+        async for item in items:
+            yield item
+    finally:
+        watcher.cancel()
+    if gone.is_set():
+        raise Cancelled("the client disconnected")

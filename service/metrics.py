@@ -17,3 +17,5 @@ STEP_SECONDS = Counter("interdiff_diffusion_step_seconds_total", "Time in networ
 IN_FLIGHT = Gauge("interdiff_requests_in_flight", "Prediction requests admitted")
 CACHE = Counter("interdiff_cache_total", "Object geometry cache lookups", ["cache", "result"])
 REDIS_ERRORS = Counter("interdiff_redis_errors_total", "Failed Redis calls")
+RESAVED = Counter("interdiff_objects_resaved_total",
+                  "Objects this process held that the store had lost and were saved again")

@@ -8,12 +8,18 @@ Derived geometry (surface points, SDF grid) is cached in a bounded in-process LR
 Redis, under versioned keys with a TTL. A cold miss computes once even under concurrent
 requests (one lock per object). With Redis slow or down, objects the process already holds
 keep working; registration raises ``StoreUnavailable``; redis-py reconnects by itself.
+
+An object is stored only once its geometry has been derived, so a failed derivation leaves
+nothing behind. Objects this process holds are checked against the store every few seconds
+(``keep``): one lost from the store (Redis restarted without persistence, flushed, evicted)
+is saved again, so that other replicas and restarts keep finding it.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -23,26 +29,14 @@ from typing import Protocol
 import redis
 
 from model import binary
-from model.objects import (
-    DERIVATION_VERSION,
-    ObjectAsset,
-    SDFGrid,
-    SurfacePoints,
-    sdf_grid,
-    surface_points,
-)
+from model.objects import DERIVATION_VERSION, ObjectAsset, SDFGrid, SurfacePoints
 from service import metrics
+from service.derivation import Derived, InProcess, Source, Workers
+from service.errors import StoreUnavailable, UnknownObject
 
 log = logging.getLogger(__name__)
 PREFIX = "interdiff"
-
-
-class StoreUnavailable(RuntimeError):
-    """The object store cannot be reached (Redis down or timing out)."""
-
-
-class UnknownObject(KeyError):
-    pass
+OBJECT_ID = re.compile(r"obj_[0-9a-f]{24}")  # model.objects.content_id's form
 
 
 @dataclass(frozen=True)
@@ -64,6 +58,8 @@ class Store(Protocol):
 
     def put_blob(self, key: str, data: bytes, ttl_s: int) -> None: ...
 
+    def missing(self, object_ids: list[str]) -> list[str]: ...
+
 
 class RedisStore:
     name = "redis"
@@ -79,7 +75,9 @@ class RedisStore:
             return fn(*args, **kwargs)
         except (redis.RedisError, OSError) as e:
             metrics.REDIS_ERRORS.inc()
-            raise StoreUnavailable(f"Redis at {self.url} unavailable: {e}") from e
+            log.warning("Redis at %s unavailable: %s", self.url, e)
+            raise StoreUnavailable("object store unavailable, cannot persist or load objects; "
+                                   "retry later") from e
 
     def put(self, asset: ObjectAsset, summary: dict) -> None:
         key = f"{PREFIX}:object:{asset.object_id}"
@@ -97,6 +95,13 @@ class RedisStore:
 
     def put_blob(self, key: str, data: bytes, ttl_s: int) -> None:
         self._call(self.client.set, f"{PREFIX}:{key}", data, ttl_s)
+
+    def missing(self, object_ids: list[str]) -> list[str]:
+        pipe = self.client.pipeline(transaction=False)
+        for object_id in object_ids:
+            pipe.exists(f"{PREFIX}:object:{object_id}")
+        found = self._call(pipe.execute)
+        return [i for i, n in zip(object_ids, found, strict=True) if not n]
 
     def ping(self) -> bool:
         try:
@@ -122,8 +127,6 @@ class DirectoryStore:
             tmp.replace(self.root / f"{asset.object_id}{suffix}")
 
     def get(self, object_id: str) -> tuple[ObjectAsset, dict] | None:
-        if not object_id.replace("_", "").isalnum():
-            return None
         a, s = self.root / f"{object_id}.idfb", self.root / f"{object_id}.json"
         if not (a.exists() and s.exists()):
             return None
@@ -135,15 +138,20 @@ class DirectoryStore:
     def put_blob(self, key: str, data: bytes, ttl_s: int) -> None:
         pass
 
+    def missing(self, object_ids: list[str]) -> list[str]:
+        return [i for i in object_ids if not (self.root / f"{i}.idfb").exists()]
+
 
 class Registry:
     def __init__(self, store: Store, *, points: int, sdf_resolution: int, ttl_s: int,
-                 local_capacity: int) -> None:
+                 local_capacity: int, deriver: Workers | InProcess | None = None) -> None:
         self.store, self.n_points, self.resolution = store, points, sdf_resolution
         self.ttl_s, self.capacity = ttl_s, local_capacity
+        self.deriver = deriver or InProcess()
         self._local: OrderedDict[str, ObjectGeometry] = OrderedDict()
         self._lock = threading.Lock()
-        self._flights: dict[str, threading.Lock] = {}
+        self._flights: dict[str, tuple[threading.Lock, int]] = {}  # id -> (lock, waiters)
+        self._stop = threading.Event()
 
     def _derived_key(self, object_id: str, what: str) -> str:
         size = self.n_points if what == "points" else self.resolution
@@ -158,11 +166,16 @@ class Registry:
                 "bounds_max": b[1].tolist(), "sdf_resolution": self.resolution,
                 "derivation_version": DERIVATION_VERSION}
 
-    def register(self, asset: ObjectAsset) -> dict:
-        """Persist the asset (raises StoreUnavailable), derive and cache its geometry."""
+    def register(self, source: Source) -> dict:
+        """Derive the geometry (raises ObjectError), then persist the asset (raises
+        StoreUnavailable) and cache what was derived."""
+        derived = self.deriver.run(source, self.n_points, self.resolution)
+        asset = derived.asset
         summary = self.summary_of(asset)
         self.store.put(asset, summary)
-        self._derive(asset, summary)
+        self._keep(derived, summary)
+        for what, value in (("points", derived.points), ("sdf", derived.sdf)):
+            self._put_blob(self._derived_key(asset.object_id, what), value.to_bytes())
         log.info("registered %s (%s, %d vertices) in the %s store", asset.object_id,
                  asset.kind, len(asset.vertices), self.store.name)
         return summary
@@ -171,58 +184,114 @@ class Registry:
         with self._lock:
             if object_id in self._local:
                 return self._local[object_id].summary
-        found = self.store.get(object_id)
+        return self._stored(object_id)[1]
+
+    def _stored(self, object_id: str) -> tuple[ObjectAsset, dict]:
+        found = self.store.get(object_id) if OBJECT_ID.fullmatch(object_id) else None
         if found is None:
             raise UnknownObject(object_id)
-        return found[1]
+        return found
 
     def geometry(self, object_id: str) -> ObjectGeometry:
-        """Points and SDF of a registered object: local cache, then Redis, then computed."""
+        """Points and SDF of a registered object: local cache, then Redis, then derived."""
         with self._lock:
             if object_id in self._local:
                 self._local.move_to_end(object_id)
                 metrics.CACHE.labels("local", "hit").inc()
                 return self._local[object_id]
-            flight = self._flights.setdefault(object_id, threading.Lock())
+            lock, waiters = self._flights.get(object_id, (threading.Lock(), 0))
+            self._flights[object_id] = (lock, waiters + 1)
         metrics.CACHE.labels("local", "miss").inc()
-        with flight:  # one computation per object, however many requests wait for it
-            with self._lock:
-                if object_id in self._local:
-                    return self._local[object_id]
-            found = self.store.get(object_id)
-            if found is None:
-                raise UnknownObject(object_id)
-            return self._derive(*found)
+        try:
+            with lock:  # one derivation per object, however many requests wait for it
+                with self._lock:
+                    if object_id in self._local:
+                        return self._local[object_id]
+                return self._load(*self._stored(object_id))
+        finally:
+            with self._lock:  # the last waiter removes the flight: no lock per id ever asked
+                lock, waiters = self._flights[object_id]
+                if waiters == 1:
+                    del self._flights[object_id]
+                else:
+                    self._flights[object_id] = (lock, waiters - 1)
 
-    def _derive(self, asset: ObjectAsset, summary: dict) -> ObjectGeometry:
-        pts = self._cached(asset.object_id, "points", SurfacePoints.from_bytes,
-                           lambda: surface_points(asset, self.n_points))
-        grid = self._cached(asset.object_id, "sdf", SDFGrid.from_bytes,
-                            lambda: sdf_grid(asset, self.resolution))
-        geo = ObjectGeometry(asset, pts, grid, summary)
+    def _load(self, asset: ObjectAsset, summary: dict) -> ObjectGeometry:
+        keys = {w: self._derived_key(asset.object_id, w) for w in ("points", "sdf")}
+        pts = self._get_blob(keys["points"], SurfacePoints.from_bytes)
+        grid = self._get_blob(keys["sdf"], SDFGrid.from_bytes)
+        if pts is None or grid is None:
+            derived = self.deriver.run(asset, self.n_points, self.resolution)
+            pts, grid = derived.points, derived.sdf
+            for key, value in ((keys["points"], pts), (keys["sdf"], grid)):
+                self._put_blob(key, value.to_bytes())
+        return self._keep(Derived(asset, pts, grid), summary)
+
+    def _keep(self, d: Derived, summary: dict) -> ObjectGeometry:
+        geo = ObjectGeometry(d.asset, d.points, d.sdf, summary)
         with self._lock:
-            self._local[asset.object_id] = geo
-            self._local.move_to_end(asset.object_id)
+            self._local[d.asset.object_id] = geo
+            self._local.move_to_end(d.asset.object_id)
             while len(self._local) > self.capacity:
                 self._local.popitem(last=False)
         return geo
 
-    def _cached(self, object_id: str, what: str, parse, compute):
-        key = self._derived_key(object_id, what)
+    def _get_blob(self, key: str, parse):
         try:
             raw = self.store.get_blob(key)
         except StoreUnavailable:
             raw = None
         if raw is not None:
             try:
+                value = parse(raw)
                 metrics.CACHE.labels("redis", "hit").inc()
-                return parse(raw)
+                return value
             except binary.FormatError as e:
                 log.warning("discarding bad cache entry %s: %s", key, e)
         metrics.CACHE.labels("redis", "miss").inc()
-        value = compute()
+        return None
+
+    def _put_blob(self, key: str, data: bytes) -> None:
         try:
-            self.store.put_blob(key, value.to_bytes(), self.ttl_s)
+            self.store.put_blob(key, data, self.ttl_s)
         except StoreUnavailable as e:
             log.warning("could not cache %s: %s", key, e)
-        return value
+
+    # Keeping the store whole.
+
+    def resave_missing(self) -> list[str]:
+        """Save again every object this process holds that the store has lost."""
+        with self._lock:
+            held = {i: g for i, g in self._local.items()}
+        if not held:
+            return []
+        lost = self.store.missing(list(held))
+        for object_id in lost:
+            geo = held[object_id]
+            self.store.put(geo.asset, geo.summary)
+            for what, value in (("points", geo.points), ("sdf", geo.sdf)):
+                self._put_blob(self._derived_key(object_id, what), value.to_bytes())
+            metrics.RESAVED.inc()
+            log.warning("object %s was missing from the %s store; saved it again", object_id,
+                        self.store.name)
+        return lost
+
+    def keep(self, interval_s: float) -> threading.Thread:
+        """Run ``resave_missing`` every ``interval_s`` in a daemon thread until ``close``."""
+
+        def loop() -> None:
+            while not self._stop.wait(interval_s):
+                try:
+                    self.resave_missing()
+                except StoreUnavailable:
+                    pass  # counted in REDIS_ERRORS; tried again next time
+                except Exception:
+                    log.exception("checking the object store failed")
+
+        thread = threading.Thread(target=loop, name="registry-keeper", daemon=True)
+        thread.start()
+        return thread
+
+    def close(self) -> None:
+        self._stop.set()
+        self.deriver.close()

@@ -1,43 +1,89 @@
-"""HTTP request and response bodies (pydantic); the OpenAPI document is built from them."""
+"""HTTP request and response bodies (pydantic); the OpenAPI document is built from them.
+
+The request bodies carry the service's limits (frames, horizon, samples, steps, points), so
+they are built from the settings by ``request_models``: the document then states the limits
+this server enforces, and pydantic refuses a request over them before any work starts.
+"""
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
+from model.hoi import NUM_JOINTS, PAST
+from model.objects import MAX_COORDINATE_M
+from service.engine import MAX_COORDINATE_M as MAX_PAST_VALUE
+from service.settings import Settings
 
-class Past(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    joints: list[list[list[float]]] = Field(
-        description="H x 22 x 3 joint positions (SMPL body-joint order), metres, z up")
-    object_rotation: list[list[float]] = Field(description="H x 4 quaternions x y z w")
-    object_translation: list[list[float]] = Field(description="H x 3 object positions")
-
-
-class PredictBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    object_id: str = Field(description="id returned by POST /v1/objects")
-    past: Past = Field(description="at least 10 past frames; the last 10 are used")
-    horizon: int | None = Field(None, description="future frames (default: server setting)")
-    samples: int | None = Field(None, description="independent samples")
-    steps: int | None = Field(None, description="reverse diffusion steps")
-    correction: bool | None = Field(None, description="interaction correction on or off")
-    seed: int | None = Field(None, description="seed for reproducible samples")
-    sampler: str | None = Field(None, description='"ddpm" (default: samples from the '
-                                "model's distribution) or \"ddim\" (deterministic updates; "
-                                "with temperature 0 a point forecast)")
-    temperature: float | None = Field(None, description="0 to 1, scales the sampler's noise "
-                                      "(default 1)")
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
+Value = Annotated[float, Field(ge=-MAX_PAST_VALUE, le=MAX_PAST_VALUE)]
+Vec3 = Annotated[list[Value], Field(min_length=3, max_length=3)]
+Quaternion = Annotated[list[Value], Field(min_length=4, max_length=4)]
+Pose = Annotated[list[Vec3], Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS)]
+Point = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+OBJECT_ID_PATTERN = r"^obj_[0-9a-f]{24}$"  # model.objects.content_id's form
+OBJECT_ID = Field(pattern=OBJECT_ID_PATTERN, max_length=28,
+                  description="id returned by POST /v1/objects",
+                  examples=["obj_0123456789abcdef01234567"])
 
 
-class PointsBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    points: list[list[float]] = Field(description="P x 3 surface points, the object's frame")
-    name: str | None = None
+def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
+    """(PredictBody, PointsBody) with this server's limits in their schema."""
+    h_min, h_max = PAST, s.max_past_frames
+
+    class Past(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        joints: list[Pose] = Field(
+            description=f"H x {NUM_JOINTS} x 3 joint positions (SMPL body-joint order), "
+            f"metres, z up; {PAST} <= H <= {s.max_past_frames}, the last {PAST} are used",
+            min_length=h_min, max_length=h_max)
+        object_rotation: list[Quaternion] = Field(
+            description="H x 4 object rotations as quaternions x y z w (normalised here)",
+            min_length=h_min, max_length=h_max)
+        object_translation: list[Vec3] = Field(description="H x 3 object positions, metres",
+                                               min_length=h_min, max_length=h_max)
+
+    class PredictBody(BaseModel):
+        model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+            "object_id": "obj_0123456789abcdef01234567",
+            "past": {"joints": [[[0.0, 0.0, 0.9]] * NUM_JOINTS] * PAST,
+                     "object_rotation": [[0.0, 0.0, 0.0, 1.0]] * PAST,
+                     "object_translation": [[0.4, 0.0, 0.8]] * PAST},
+            "horizon": 25, "samples": 1}]})
+        object_id: str = OBJECT_ID
+        past: Past = Field(description=f"at least {PAST} past frames; the last {PAST} are used")
+        horizon: int | None = Field(None, ge=1, le=s.max_horizon, description=(
+            f"future frames (default {s.default_horizon})"))
+        samples: int | None = Field(None, ge=1, le=s.max_samples, description=(
+            f"independent samples (default {s.default_samples})"))
+        steps: int | None = Field(None, ge=1, le=min(s.max_steps, 1000), description=(
+            f"reverse diffusion steps (default {s.default_steps})"))
+        correction: bool | None = Field(None, description="interaction correction on or off "
+                                        f"(default {s.default_correction})")
+        seed: int | None = Field(None, ge=0, lt=2**63, description="seed for reproducible "
+                                 "samples (default: random, echoed in the summary)")
+        sampler: Literal["ddpm", "ddim"] | None = Field(
+            None, description='"ddpm" (default: samples from the model\'s distribution) or '
+            '"ddim" (deterministic updates; with temperature 0 a point forecast)')
+        temperature: float | None = Field(None, ge=0.0, le=1.0, description="0 to 1, scales "
+                                          "the sampler's noise (default 1)")
+
+    class PointsBody(BaseModel):
+        model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+            "points": [[x, y, z] for x in (-0.15, 0.15) for y in (-0.15, 0.15)
+                       for z in (-0.15, 0.15)], "name": "box"}]})
+        points: list[Point] = Field(min_length=4, max_length=s.max_points, description=(
+            f"P x 3 surface points in the object's own frame, metres; 4 <= P <= "
+            f"{s.max_points}"))
+        name: str | None = Field(None, max_length=200)
+
+    return PredictBody, PointsBody
 
 
 class FrameOut(BaseModel):
-    joints: list[list[float]]
-    object_rotation: list[float]
+    joints: list[list[float]] = Field(description="22 x 3 joint positions, metres")
+    object_rotation: list[float] = Field(description="quaternion x y z w")
     object_translation: list[float]
 
 
@@ -50,19 +96,32 @@ class WindowDiagnostics(BaseModel):
     compute_seconds: float
 
 
+class Summary(BaseModel):
+    object_id: str
+    horizon: int
+    samples: int
+    steps: int
+    correction: bool
+    seed: int
+    windows: int
+    compute_seconds: float
+    model: str
+    consensus_sample: int = Field(description="the index of the medoid sample (closest on "
+                                  "average to the others over the whole forecast)")
+    sampler: str
+    temperature: float
+
+
 class PredictResponse(BaseModel):
     frames: list[list[FrameOut]] = Field(description="[sample][frame]")
     windows: list[WindowDiagnostics]
-    summary: dict = Field(description="object_id, horizon, samples, steps, correction, seed, "
-                          "windows, compute_seconds, model, sampler, temperature, and "
-                          "consensus_sample: the index of the medoid sample (closest on "
-                          "average to the others)")
+    summary: Summary
 
 
 class ObjectSummary(BaseModel):
     object_id: str
     name: str
-    kind: str
+    kind: Literal["mesh", "points"]
     vertices: int
     faces: int
     surface_points: int
@@ -73,5 +132,14 @@ class ObjectSummary(BaseModel):
 
 
 class ErrorBody(BaseModel):
-    error: str
-    field: str | None = None
+    """Every 4xx and 5xx answer of the HTTP API."""
+
+    error: str = Field(description="what is wrong, starting with the field at fault")
+    field: str | None = Field(None, description="the request field at fault, when one is")
+    code: str = Field(description="the gRPC status code of the same error, in lower case "
+                      "(invalid_argument, not_found, resource_exhausted, unavailable, ...)")
+
+
+class Health(BaseModel):
+    ready: bool
+    draining: bool

@@ -48,6 +48,12 @@ class Settings(BaseSettings):
     max_mesh_bytes: int = Field(20 * 1024 * 1024, description="largest mesh upload")
     max_mesh_vertices: int = Field(200_000, description="most vertices of a mesh upload")
     max_points: int = Field(100_000, description="most points of a point-cloud upload")
+    derive_timeout_s: float = Field(20.0, description="longest a mesh or point cloud may take "
+                                    "to parse and derive (worker process, killed after)")
+    derive_memory_mb: int = Field(1536, description="memory a derivation worker may add")
+    derive_workers: int = Field(1, description="derivations run at once")
+    store_check_s: float = Field(2.0, description="how often objects held here are checked "
+                                 "against the store and saved again if it lost them")
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="comma-separated API keys; empty: no auth")
     shutdown_grace_s: float = Field(20.0, description="SIGTERM: time for in-flight work")

@@ -174,13 +174,13 @@ def _bad(past=None, **kw):
 
 
 @pytest.mark.parametrize("body,field", [
-    (lambda oid: _bad({**_past(), "joints": _past(frames=12)["joints"][:5]}, object_id=oid),
+    (lambda oid: _bad({**_past(frames=12), "joints": _past(frames=11)["joints"]}, object_id=oid),
      "past.object_rotation"),
-    (lambda oid: _bad(_past(frames=6), object_id=oid), "past"),
+    (lambda oid: _bad(_past(frames=6), object_id=oid), "past.joints"),
     (lambda oid: _bad({**_past(), "joints": [[[float("nan")] * 3] * 22] * 12}, object_id=oid),
-     "past.joints"),
+     "past.joints.0.0.0"),
     (lambda oid: _bad({**_past(), "joints": [[[0.0] * 2] * 22] * 12}, object_id=oid),
-     "past.joints"),
+     "past.joints.0.0"),
     (lambda oid: _bad(object_id=oid, horizon=100000), "horizon"),
     (lambda oid: _bad(object_id=oid, samples=1000), "samples"),
     (lambda oid: _bad(object_id=oid, steps=5000), "steps"),
@@ -200,8 +200,10 @@ def test_bad_requests_name_the_field(service, body, field):
 
 def test_unknown_object_and_limits(service):
     c = httpx.Client(base_url=service.url, timeout=60)
-    r = c.post("/v1/predict", json=_bad(object_id="obj_nope"))
+    r = c.post("/v1/predict", json=_bad(object_id="obj_" + "0" * 24))
     assert r.status_code == 404 and r.json()["field"] == "object_id"
+    r = c.post("/v1/predict", json=_bad(object_id="obj_nope"))  # not an id at all
+    assert r.status_code == 422 and r.json()["field"] == "object_id"
     big = b"x" * (4 * 1024 * 1024 + 10)
     r = c.post("/v1/predict", content=big, headers={"content-type": "application/json"})
     assert r.status_code == 413

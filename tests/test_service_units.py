@@ -15,9 +15,11 @@ from model.hoi import FEATURE_DIMS, FUTURE, PAST
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.objects import ObjectAsset
 from service import protogen
-from service import registry as reg
-from service.batcher import Batcher, Cancelled, DeadlineExceeded
-from service.registry import DirectoryStore, Registry, UnknownObject
+from service import derivation
+from service.batcher import Batcher
+from service.errors import Cancelled, DeadlineExceeded, UnknownObject
+from service.derivation import PointCloud
+from service.registry import DirectoryStore, Registry
 
 
 @pytest.fixture(scope="module")
@@ -95,17 +97,17 @@ def test_registry_single_flight_and_lru(tmp_path, monkeypatch):
     r = Registry(store, points=64, sdf_resolution=12, ttl_s=60, local_capacity=1)
     a = ObjectAsset.from_points(np.random.default_rng(0).normal(size=(50, 3)))
     b = ObjectAsset.from_points(np.random.default_rng(1).normal(size=(50, 3)))
-    r.register(a)
-    r.register(b)  # capacity 1: a is evicted from the process cache, still in the store
+    r.register(PointCloud(a.vertices, ""))
+    r.register(PointCloud(b.vertices, ""))  # capacity 1: a is evicted, still in the store
     computed = []
-    original = reg.sdf_grid
+    original = derivation.sdf_grid
 
     def slow_sdf(asset, resolution):
         computed.append(asset.object_id)
         threading.Event().wait(0.2)
         return original(asset, resolution)
 
-    monkeypatch.setattr(reg, "sdf_grid", slow_sdf)
+    monkeypatch.setattr(derivation, "sdf_grid", slow_sdf)
     out = []
     threads = [threading.Thread(target=lambda: out.append(r.geometry(a.object_id)))
                for _ in range(6)]
@@ -119,6 +121,11 @@ def test_registry_single_flight_and_lru(tmp_path, monkeypatch):
     with pytest.raises(UnknownObject):
         r.geometry("obj_unknown")
     assert r.summary(a.object_id)["kind"] == "points"
+    # Misses of ids never registered leave nothing behind (no lock per id ever asked for).
+    for i in range(200):
+        with pytest.raises(UnknownObject):
+            r.geometry(f"obj_{i:024x}")
+    assert r._flights == {}
 
 
 def test_generated_grpc_code_is_current(tmp_path):
