@@ -55,13 +55,18 @@ class Derived:
 
 
 def derive(source: Source, n_points: int, resolution: int) -> Derived:
-    if isinstance(source, MeshFile):
-        asset = ObjectAsset.from_mesh_bytes(source.data, source.file_type, source.name,
-                                            source.max_vertices)
-    elif isinstance(source, PointCloud):
-        asset = ObjectAsset.from_points(source.points, source.name)
-    else:
-        asset = source
+    """The asset, its surface points and SDF; an ObjectError names the source's own field
+    (``file`` over HTTP, ``mesh.data`` or ``points.xyz`` over gRPC)."""
+    try:
+        if isinstance(source, MeshFile):
+            asset = ObjectAsset.from_mesh_bytes(source.data, source.file_type, source.name,
+                                                source.max_vertices)
+        elif isinstance(source, PointCloud):
+            asset = ObjectAsset.from_points(source.points, source.name)
+        else:
+            asset = source
+    except ObjectError as e:
+        raise ObjectError(field_of(source), e.message) from None
     return Derived(asset, surface_points(asset, n_points), sdf_grid(asset, resolution))
 
 

@@ -130,7 +130,7 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
                                    f"{s.max_mesh_bytes}")
                 source: MeshFile | PointCloud = MeshFile(
                     request.mesh.data, request.mesh.format, name, s.max_mesh_vertices,
-                    field="mesh")
+                    field="mesh.data")
             elif which == "points":
                 n = len(request.points.xyz)
                 if n % 3 or not 4 <= n // 3 <= s.max_points:

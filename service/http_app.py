@@ -183,8 +183,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         return engine.metadata()
 
     @app.get("/metrics", response_class=PlainTextResponse, responses={200: {
-        "content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
-        "description": "Prometheus text format"}})
+        "description": f"Prometheus text format ({CONTENT_TYPE_LATEST})"}})
     def prometheus() -> Response:
         return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
 

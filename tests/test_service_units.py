@@ -14,11 +14,10 @@ from model.diffusion.schedule import cosine, respace
 from model.hoi import FEATURE_DIMS, FUTURE, PAST
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.objects import ObjectAsset
-from service import protogen
-from service import derivation
+from service import derivation, protogen
 from service.batcher import Batcher
-from service.errors import Cancelled, DeadlineExceeded, UnknownObject
 from service.derivation import PointCloud
+from service.errors import Cancelled, DeadlineExceeded, UnknownObject
 from service.registry import DirectoryStore, Registry
 
 
