@@ -83,6 +83,9 @@ class ObjectAsset:
         f = np.asarray(mesh.faces, dtype=np.int64)
         if len(v) < 3 or len(f) < 1:
             raise ObjectError(field, f"{len(v)} vertices and {len(f)} faces, too few")
+        if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
+            raise ObjectError(field, f"faces must be triangles indexing the {len(v)} "
+                              "vertices")
         if not trimesh.Trimesh(v, f, process=False).area > MIN_AREA_M2:
             raise ObjectError(field, "the mesh has no surface area (degenerate triangles)")
         return ObjectAsset(content_id(v, f), name, v, f)

@@ -31,7 +31,7 @@ from service.errors import Cancelled, DeadlineExceeded
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(eq=False)  # jobs are compared by identity (their fields hold tensors)
 class _Job:
     condition: Any
     steps: Generator[sampling.Step, torch.Tensor, sampling.SampleOutput]
@@ -108,44 +108,54 @@ class Batcher:
     def _loop(self) -> None:
         active: list[_Job] = []
         while not self._stop.is_set():
-            if not active:
+            try:
+                self._round(active)
+            except BaseException as e:  # noqa: BLE001 - never let the worker die silently
+                log.exception("batcher round failed; failing its jobs")
+                for job in active:
+                    job.finish(error=e)
+                active.clear()
+
+    def _round(self, active: list[_Job]) -> None:
+        """Admit new jobs, drop expired ones, run one step for a batch of the rest."""
+        if not active:
+            try:
+                self._start(self._incoming.get(timeout=0.1), active)
+            except queue.Empty:
+                return
+            until = time.monotonic() + self.max_wait_s
+            while time.monotonic() < until:
                 try:
-                    self._start(self._incoming.get(timeout=0.1), active)
-                except queue.Empty:
-                    continue
-                until = time.monotonic() + self.max_wait_s
-                while time.monotonic() < until:
-                    try:
-                        self._start(self._incoming.get(timeout=max(0.0, until - time.monotonic())),
-                                    active)
-                    except queue.Empty:
-                        break
-            while True:
-                try:
-                    self._start(self._incoming.get_nowait(), active)
+                    self._start(self._incoming.get(timeout=max(0.0, until - time.monotonic())),
+                                active)
                 except queue.Empty:
                     break
-            now = time.monotonic()
-            for job in list(active):
-                err = self._expired(job, now)
-                if err is not None:
-                    active.remove(job)
-                    job.finish(error=err)
-            if not active:
+        while True:
+            try:
+                self._start(self._incoming.get_nowait(), active)
+            except queue.Empty:
+                break
+        now = time.monotonic()
+        for job in list(active):
+            err = self._expired(job, now)
+            if err is not None:
+                active.remove(job)
+                job.finish(error=err)
+        if not active:
+            return
+        chosen: list[_Job] = []
+        rows = 0
+        for job in active:
+            if chosen and rows + job.rows > self.max_rows:
                 continue
-            chosen: list[_Job] = []
-            rows = 0
-            for job in active:
-                if chosen and rows + job.rows > self.max_rows:
-                    continue
-                chosen.append(job)
-                rows += job.rows
-            self._tick(chosen, rows)
-            for job in chosen:  # rotate so that jobs left out this tick go first next time
-                if job in active:
-                    active.remove(job)
-                    if not job.done.is_set():
-                        active.append(job)
+            chosen.append(job)
+            rows += job.rows
+        self._tick(chosen, rows)
+        for job in chosen:  # rotate so that jobs left out this tick go first next time
+            if job in active:
+                active.remove(job)
+                if not job.done.is_set():
+                    active.append(job)
 
     def _tick(self, jobs: list[_Job], rows: int) -> None:
         t0 = time.perf_counter()

@@ -67,7 +67,14 @@ def derive(source: Source, n_points: int, resolution: int) -> Derived:
             asset = source
     except ObjectError as e:
         raise ObjectError(field_of(source), e.message) from None
-    return Derived(asset, surface_points(asset, n_points), sdf_grid(asset, resolution))
+    try:
+        return Derived(asset, surface_points(asset, n_points), sdf_grid(asset, resolution))
+    except Exception as e:
+        if isinstance(source, ObjectAsset):
+            raise  # a stored asset that no longer derives is our fault, not the caller's
+        log.warning("deriving an upload failed: %s: %s", type(e).__name__, e, exc_info=True)
+        raise ObjectError(field_of(source), "its geometry could not be derived (the surface "
+                          "is inconsistent)") from None
 
 
 def field_of(source: Source) -> str:

@@ -44,6 +44,12 @@ class FieldError(ServiceError):
         super().__init__(message, field)
 
 
+class BadRequest(FieldError):
+    """A body that cannot be parsed at all (a broken multipart stream)."""
+
+    http_status, grpc_code = 400, grpc.StatusCode.INVALID_ARGUMENT
+
+
 class InvalidArgument(FieldError, ValueError):
     http_status, grpc_code = 422, grpc.StatusCode.INVALID_ARGUMENT
 

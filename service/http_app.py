@@ -23,6 +23,7 @@ from service import metrics
 from service.derivation import MeshFile, PointCloud
 from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
 from service.errors import (
+    BadRequest,
     Cancelled,
     InvalidArgument,
     ServiceError,
@@ -242,7 +243,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                              body.temperature)
 
     @app.post("/v1/predict", response_model=PredictResponse, dependencies=BEARER,
-              responses=errors(404, 422, 429, 504))
+              responses=errors(400, 404, 422, 429, 504))
     async def predict(body: PredictBody, request: Request,  # type: ignore[valid-type]
                       engine: EngineDep) -> JSONResponse:
         """Forecast ``horizon`` future frames; answers when the whole rollout is done. A
@@ -266,7 +267,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                           "text/event-stream": {"schema": {"type": "string"}}},
               "description": "one JSON message per line (or SSE event): `window` messages, "
                              "then a `summary`, or an `error` message if it fails midway"},
-        **errors(404, 422, 429, 504)})
+        **errors(400, 404, 422, 429, 504)})
     async def predict_stream(body: PredictBody, request: Request,  # type: ignore[valid-type]
                              engine: EngineDep) -> Response:
         """Stream each window as soon as it exists (NDJSON, or SSE with
@@ -308,7 +309,10 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
 
 
 async def _mesh_upload(request: Request, settings: Settings) -> MeshFile:
-    form = await request.form(max_files=1, max_fields=4)
+    try:
+        form = await request.form(max_files=1, max_fields=4)
+    except StarletteHTTPException as e:  # the multipart parser's refusals
+        raise BadRequest("file", f"malformed multipart body ({e.detail})") from None
     upload = form.get("file")
     if not isinstance(upload, StarletteUpload):
         raise InvalidArgument("file", "a mesh file is required (multipart field 'file')")

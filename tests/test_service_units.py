@@ -133,3 +133,31 @@ def test_generated_grpc_code_is_current(tmp_path):
     for name in ("interdiff_pb2.py", "interdiff_pb2_grpc.py", "interdiff_pb2.pyi"):
         assert filecmp.cmp(tmp_path / "interdiff" / "v1" / name, committed / name,
                            shallow=False), f"{name} is stale: run python -m service.protogen"
+
+
+def test_cancelling_one_of_several_jobs_leaves_the_others_running(net):
+    """Found by the reliability suite: dropping a job that is not first in the active list
+    compared jobs field by field (tensors) and killed the worker thread, hanging everyone."""
+    b = Batcher(net, max_rows=64, max_wait_s=0.05)
+    try:
+        cancels = [threading.Event() for _ in range(3)]
+        results: dict[int, object] = {}
+
+        def run(k: int) -> None:
+            try:
+                results[k] = b.sampler(cancels[k])(net, respace(cosine(), 300), _cond(k),
+                                                   SHAPE).x0.shape
+            except Cancelled as e:
+                results[k] = e
+
+        threads = [threading.Thread(target=run, args=(k,)) for k in range(3)]
+        for t in threads:
+            t.start()
+        threading.Event().wait(0.2)
+        cancels[2].set()  # the last-admitted job leaves while the others run
+        for t in threads:
+            t.join(60)
+        assert isinstance(results[2], Cancelled)
+        assert results[0] == SHAPE and results[1] == SHAPE
+    finally:
+        b.close()
