@@ -35,6 +35,7 @@ import platform
 import random
 import shutil
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -61,7 +62,7 @@ KEY = "reliability-key"
 AUTH = {"authorization": f"Bearer {KEY}"}
 METADATA = [("authorization", f"Bearer {KEY}")]
 # The suite's request shape: small enough that hundreds of them fit in minutes on 2 cores.
-LIMITS = {"INTERDIFF_MAX_STEPS": "100", "INTERDIFF_MAX_HORIZON": "50",
+LIMITS = {"INTERDIFF_MAX_STEPS": "1000", "INTERDIFF_MAX_HORIZON": "100",
           "INTERDIFF_MAX_SAMPLES": "2", "INTERDIFF_MAX_PAST_FRAMES": "30",
           "INTERDIFF_DEFAULT_STEPS": "10", "INTERDIFF_STORE_CHECK_S": "1"}
 
@@ -388,7 +389,7 @@ def sigterm_row(tmp: Path, tiny: bool, streams_n: int) -> Row:
     s = start(tmp, None, tiny, INTERDIFF_SHUTDOWN_GRACE_S="120")
     c = httpx.Client(base_url=s.url, timeout=60, headers=AUTH)
     oid = register_box(c)
-    body = {"object_id": oid, "past": past(), "horizon": 50, "steps": 100, "samples": 2}
+    body = long_body(oid, tiny)
     done: list[Streams] = []
     threads = []
     for _ in range(streams_n):
@@ -414,7 +415,8 @@ def sigterm_row(tmp: Path, tiny: bool, streams_n: int) -> Row:
     finished = sum(st.ok for st in done)
     truncated = sum(st.truncated + len(st.failed) for st in done)
     not_503 = [x for x in ready_codes if x != "503"]
-    ok = finished == streams_n and truncated == 0 and not not_503 and code == 0
+    ok = (finished == streams_n and truncated == 0 and bool(ready_codes) and not not_503
+          and code == 0)
     return Row("SIGTERM during streams", f"{streams_n} streams in flight",
                f"{finished} finished, {truncated} truncated, readiness during drain: "
                f"{len(ready_codes) - len(not_503)}/{len(ready_codes)} x 503, exit {code}",
@@ -424,24 +426,33 @@ def sigterm_row(tmp: Path, tiny: bool, streams_n: int) -> Row:
 
 # 5. Client disconnects.
 
-def disconnect_row(s: Service) -> Row:
+def long_body(object_id: str, tiny: bool) -> dict:
+    """A request that runs for seconds on either model (the tiny one is ~10x faster)."""
+    return {"object_id": object_id, "past": past(), "horizon": 50,
+            "steps": 1000 if tiny else 100, "samples": 2}
+
+
+def disconnect_row(s: Service, tiny: bool) -> Row:
     c = httpx.Client(base_url=s.url, timeout=60, headers=AUTH)
     oid = register_box(c)
-    long = {"object_id": oid, "past": past(), "horizon": 50, "steps": 100, "samples": 2}
+    long = long_body(oid, tiny)
     stub = pb_grpc.InterDiffStub(grpc.insecure_channel(s.grpc_target))
-    req = pb.PredictRequest(object_id=oid, past=grpc_past(long["past"]), horizon=50, steps=100,
-                            samples=2)
+    req = pb.PredictRequest(object_id=oid, past=grpc_past(long["past"]), horizon=50,
+                            steps=long["steps"], samples=2)
 
-    def http_once(stop: threading.Event) -> None:
-        with httpx.Client(base_url=s.url, headers=AUTH, timeout=30) as cc:
-            with cc.stream("POST", "/v1/predict", json=long):
+    def raw_http(path: str) -> Callable[[threading.Event], None]:
+        """Send the request on a bare socket and close it when told: a client that leaves
+        at any moment, before or after the first byte of the answer."""
+        data = json.dumps(long).encode()
+        head = (f"POST {path} HTTP/1.1\r\nhost: 127.0.0.1\r\nauthorization: Bearer {KEY}\r\n"
+                f"content-type: application/json\r\ncontent-length: {len(data)}\r\n\r\n")
+
+        def run(stop: threading.Event) -> None:
+            with socket.create_connection(("127.0.0.1", s.http_port), timeout=30) as sock:
+                sock.sendall(head.encode() + data)
                 stop.wait()
 
-    def http_stream(stop: threading.Event) -> None:
-        with httpx.Client(base_url=s.url, headers=AUTH, timeout=30) as cc:
-            with cc.stream("POST", "/v1/predict/stream", json=long) as r:
-                next(r.iter_lines())
-                stop.wait()
+        return run
 
     def grpc_unary(stop: threading.Event) -> None:
         f = stub.Predict.future(req, metadata=METADATA)
@@ -450,13 +461,13 @@ def disconnect_row(s: Service) -> Row:
 
     def grpc_stream(stop: threading.Event) -> None:
         it = stub.PredictStream(req, metadata=METADATA)
-        next(it)
         stop.wait()
         it.cancel()
 
     results, bad = [], []
     routes: dict[str, Callable[[threading.Event], None]] = {
-        "HTTP /v1/predict": http_once, "HTTP /v1/predict/stream": http_stream,
+        "HTTP /v1/predict": raw_http("/v1/predict"),
+        "HTTP /v1/predict/stream": raw_http("/v1/predict/stream"),
         "gRPC Predict": grpc_unary, "gRPC PredictStream": grpc_stream}
     for name, run in routes.items():
         # Many concurrent requests, so the work is still going when the clients leave.
@@ -476,13 +487,15 @@ def disconnect_row(s: Service) -> Row:
         for t in threads:
             t.join(30)
         after = metric(s.url, "interdiff_diffusion_steps_total") - steps_at
-        results.append(f"{name}: {stopped * 1000:.0f} ms, {after:.0f} steps")
+        results.append(f"{name}: {stopped * 1000:.0f} ms, {after / len(stops):.0f} steps")
         if busy == 0 or stopped > 1.0:
             bad.append(f"{name}: in flight at disconnect {busy:.0f}, stopped after "
                        f"{stopped:.2f} s")
-    return Row("client disconnects, each prediction route", "4 clients leave each route",
-               "; ".join(results), "work stops within a diffusion step (in flight back to "
-               "0, under 1 s)", not bad, bad)
+    return Row("client disconnects, each prediction route", "4 clients leave each route "
+               "mid-forecast", "time until no work is in flight, and diffusion steps each job "
+               "ran after its client left: " + "; ".join(results),
+               "work stops at the next step once the server sees the disconnect (held: in "
+               "flight back to 0 within 1 s)", not bad, bad)
 
 
 def _quiet(fn):
@@ -573,7 +586,7 @@ def run(short: bool = False, tiny: bool = False, soak_s: float | None = None,
             rows.append(schemathesis_row(s, cases, tmp))
             rows.append(fuzz_row(s))
             rows.append(outage_row(s, rs, 4 if short else 16, 2.0 if short else 5.0))
-            rows.append(disconnect_row(s))
+            rows.append(disconnect_row(s, tiny))
             rows.append(soak_row(s, 4 if short else 16, soak_s))
         finally:
             s.stop()

@@ -69,6 +69,8 @@ def derive(source: Source, n_points: int, resolution: int) -> Derived:
         raise ObjectError(field_of(source), e.message) from None
     try:
         return Derived(asset, surface_points(asset, n_points), sdf_grid(asset, resolution))
+    except MemoryError:
+        raise  # the worker's memory limit: reported as such
     except Exception as e:
         if isinstance(source, ObjectAsset):
             raise  # a stored asset that no longer derives is our fault, not the caller's

@@ -50,18 +50,17 @@ OPEN_PATHS = frozenset({"/v2/health/live", "/v2/health/ready", "/docs", "/redoc"
                                                   "favicon.png", "redoc.standalone.js")})
 BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
 MULTIPART_OVERHEAD = 64 * 1024  # boundaries and the name field around a mesh upload
-DISCONNECT_POLL_S = 0.05
 ERRORS = {status: {"model": ErrorBody, "description": text} for status, text in (
     (400, "malformed request (e.g. a multipart body that cannot be parsed)"),
     (401, "missing or wrong API key"), (404, "unknown object"),
     (413, "request body over the limit"), (422, "invalid field (named in `field`)"),
     (429, "queue full: retry later"), (503, "not ready, draining, or the object store is "
                                             "unavailable"),
-    (504, "deadline exceeded"))}
+    (504, "deadline exceeded"), (500, "internal error (details in the server log only)"))}
 
 
 def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    return {s: ERRORS[s] for s in (*statuses, 401, 413, 503)}
+    return {s: ERRORS[s] for s in (*statuses, 401, 413, 500, 503)}
 
 
 def get_engine(request: Request) -> Engine:
@@ -274,7 +273,8 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         ``Accept: text/event-stream``), then a final summary message."""
         sse = "text/event-stream" in request.headers.get("accept", "")
         cancel = threading.Event()
-        windows = _threaded(engine.rollout(params_of(body), cancel), cancel)
+        windows = _until_disconnected(_threaded(engine.rollout(params_of(body), cancel),
+                                                cancel), request, cancel)
         try:
             first = await windows.__anext__()  # errors before the first window get a status
         except Exception as e:  # noqa: BLE001
@@ -381,8 +381,9 @@ async def _until_disconnected(items: AsyncIterator, request: Request,
     gone = asyncio.Event()
 
     async def watch() -> None:
-        while not await request.is_disconnected():
-            await asyncio.sleep(DISCONNECT_POLL_S)
+        # The body has been read: the next message the server can receive is the disconnect.
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
         log.info("client disconnected; cancelling its request")
         gone.set()
         cancel.set()

@@ -140,7 +140,12 @@ def test_chunked_body_over_the_limit_is_refused_while_it_arrives(stack):
                 sock.sendall(chunk)
         except OSError:
             pass  # the server may close once it has answered
-        answer = sock.recv(4096)
+        answer = b""
+        while not answer.endswith(b"}"):
+            part = sock.recv(4096)
+            if not part:
+                break
+            answer += part
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert b'"code":"invalid_argument"' in answer
 
@@ -264,7 +269,8 @@ def test_sigterm_keeps_answering_503_until_in_flight_work_ends(tmp_path):
 
     def stream() -> None:
         with c.stream("POST", "/v1/predict/stream", json={
-                "object_id": oid, "past": past(), "horizon": 40, "steps": 1000}) as r:
+                "object_id": oid, "past": past(), "horizon": 100, "steps": 1000,
+                "samples": 2}) as r:
             lines.extend(r.iter_lines())
 
     t = threading.Thread(target=stream)
