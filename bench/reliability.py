@@ -131,7 +131,7 @@ def schemathesis_row(s: Service, cases: int, tmp: Path) -> Row:
            "-H", f"Authorization: Bearer {KEY}", "--report", "json",
            "--report-dir", str(report), "--no-color", "--request-timeout", "60",
            "--seed", "1", "--generation-database", "none", "-w", "2",
-           "--max-time", str(max(60, cases // 10))]
+           "--max-time", str(max(60, cases // 25))]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     found = sorted(report.glob("json-*.json"))
     if not found:
