@@ -10,6 +10,7 @@ SIGTERM skips the wait.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import signal
 import threading
@@ -53,8 +54,24 @@ class DrainingServer(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
+M_ARENA_MAX = -8  # glibc's mallopt parameter, as the MALLOC_ARENA_MAX variable sets it
+
+
+def cap_malloc_arenas(arenas: int) -> None:
+    """glibc gives threads their own malloc arenas (up to 8 per core) and keeps freed memory
+    in each, so a server with many threads (gRPC's pool, one rollout thread per request)
+    grows its RSS for a long while after warm-up. Cap the arenas, as MALLOC_ARENA_MAX does."""
+    if arenas <= 0:
+        return
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(M_ARENA_MAX, arenas)
+    except (OSError, AttributeError):
+        log.info("not glibc: malloc arenas left as they are")
+
+
 def main() -> None:
     settings = Settings()
+    cap_malloc_arenas(settings.malloc_arenas)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     engine = Engine(settings)

@@ -25,8 +25,8 @@ from model.predictor import Predictor
 from model.rotations import matrix_to_quat, quat_to_matrix
 from service import metrics
 from service.batcher import Batcher
-from service.derivation import PointCloud, Source, Workers
-from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull
+from service.derivation import MeshFile, PointCloud, Source, Workers
+from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull, TooLarge
 from service.registry import DirectoryStore, RedisStore, Registry
 from service.settings import Settings
 
@@ -229,8 +229,16 @@ class Engine:
     # Objects.
 
     def register(self, source: Source) -> dict:
-        """Register a mesh file or point cloud; raises ObjectError, QueueFull or
+        """Register a mesh file or point cloud (the one place their limits are checked, for
+        both transports); raises TooLarge, InvalidArgument, ObjectError, QueueFull or
         StoreUnavailable. The same content gives the same id."""
+        s = self.settings
+        if isinstance(source, MeshFile) and len(source.data) > s.max_mesh_bytes:
+            raise TooLarge(source.field, f"{len(source.data)} bytes, the limit is "
+                           f"{s.max_mesh_bytes}")
+        if isinstance(source, PointCloud) and not 4 <= len(source.points) <= s.max_points:
+            raise InvalidArgument(source.field, f"{len(source.points)} points, expected 4 to "
+                                  f"{s.max_points}")
         return self.registry.register(source)
 
     def object_summary(self, object_id: str) -> dict:

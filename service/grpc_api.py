@@ -15,7 +15,7 @@ from grpc_reflection.v1alpha import reflection
 from service import metrics
 from service.derivation import MeshFile, PointCloud
 from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
-from service.errors import InvalidArgument, ServiceError, TooLarge, as_service_error, check_api_key
+from service.errors import InvalidArgument, ServiceError, as_service_error, check_api_key
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
 from service.settings import Settings
@@ -125,17 +125,13 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
             which = request.WhichOneof("source")
             name = request.name[:200]
             if which == "mesh":
-                if len(request.mesh.data) > s.max_mesh_bytes:
-                    raise TooLarge("mesh.data", f"{len(request.mesh.data)} bytes, the limit is "
-                                   f"{s.max_mesh_bytes}")
                 source: MeshFile | PointCloud = MeshFile(
                     request.mesh.data, request.mesh.format, name, s.max_mesh_vertices,
                     field="mesh.data")
             elif which == "points":
                 n = len(request.points.xyz)
-                if n % 3 or not 4 <= n // 3 <= s.max_points:
-                    raise InvalidArgument("points.xyz", f"expected P x 3 values with 4 <= P <= "
-                                          f"{s.max_points}, got {n} values")
+                if n % 3:
+                    raise InvalidArgument("points.xyz", f"expected P x 3 values, got {n}")
                 source = PointCloud(np.asarray(request.points.xyz, dtype=np.float64)
                                     .reshape(-1, 3), name, field="points.xyz")
             else:

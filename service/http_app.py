@@ -316,9 +316,7 @@ async def _mesh_upload(request: Request, settings: Settings) -> MeshFile:
     upload = form.get("file")
     if not isinstance(upload, StarletteUpload):
         raise InvalidArgument("file", "a mesh file is required (multipart field 'file')")
-    data = await upload.read(settings.max_mesh_bytes + 1)
-    if len(data) > settings.max_mesh_bytes:
-        raise TooLarge("file", f"over the limit of {settings.max_mesh_bytes} bytes")
+    data = await upload.read(settings.max_mesh_bytes + 1)  # the engine checks the limit
     filename = upload.filename or ""
     name = str(form.get("name") or filename)[:200]
     suffix = filename.rsplit(".", 1)[-1] if "." in filename else ""

@@ -33,7 +33,7 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
     h_min, h_max = PAST, s.max_past_frames
 
     class Past(BaseModel):
-        model_config = ConfigDict(extra="forbid")
+        model_config = ConfigDict(extra="forbid", strict=True)
         joints: list[Pose] = Field(
             description=f"H x {NUM_JOINTS} x 3 joint positions (SMPL body-joint order), "
             f"metres, z up; {PAST} <= H <= {s.max_past_frames}, the last {PAST} are used",
@@ -45,7 +45,7 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
                                                min_length=h_min, max_length=h_max)
 
     class PredictBody(BaseModel):
-        model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{
             "object_id": "obj_0123456789abcdef01234567",
             "past": {"joints": [[[0.0, 0.0, 0.9]] * NUM_JOINTS] * PAST,
                      "object_rotation": [[0.0, 0.0, 0.0, 1.0]] * PAST,
@@ -70,7 +70,7 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
                                           "the sampler's noise (default 1)")
 
     class PointsBody(BaseModel):
-        model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{
             "points": [[x, y, z] for x in (-0.15, 0.15) for y in (-0.15, 0.15)
                        for z in (-0.15, 0.15)], "name": "box"}]})
         points: list[Point] = Field(min_length=4, max_length=s.max_points, description=(

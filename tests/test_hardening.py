@@ -338,3 +338,30 @@ def test_every_error_has_the_one_schema(client):
         assert r.status_code >= 400
         body = r.json()
         assert set(body) == {"error", "field", "code"}, body
+
+
+def test_registration_limits_are_the_same_over_both_transports(tmp_path):
+    """One check in the engine: HTTP and gRPC refuse the same over-limit uploads."""
+    s = Service(tmp_path, INTERDIFF_MAX_POINTS="50", INTERDIFF_MAX_MESH_BYTES="2000").wait_ready()
+    try:
+        c = httpx.Client(base_url=s.url, timeout=60)
+        stub = pb_grpc.InterDiffStub(grpc.insecure_channel(s.grpc_target))
+        many = BOX[:60]
+        r = c.post("/v1/objects", json={"points": many})
+        assert r.status_code == 422 and r.json()["field"] == "points", r.text
+        with pytest.raises(grpc.RpcError) as e:
+            stub.RegisterObject(pb.RegisterObjectRequest(points=pb.PointCloud(
+                xyz=np.ravel(many).tolist())))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert e.value.details().startswith("points.xyz: 60 points")
+        big = trimesh.creation.icosphere(subdivisions=3).export(file_type="stl")
+        assert len(big) > 2000
+        r = c.post("/v1/objects", files={"file": ("ball.stl", big)})
+        assert r.status_code == 413 and r.json()["code"] == "invalid_argument"
+        with pytest.raises(grpc.RpcError) as e:
+            stub.RegisterObject(pb.RegisterObjectRequest(mesh=pb.MeshFile(data=big,
+                                                                          format="stl")))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert e.value.details().startswith("mesh.data: ")
+    finally:
+        s.stop()
