@@ -6,12 +6,13 @@ Transport-neutral: the HTTP app and the gRPC servicer turn their requests into
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import secrets
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -83,6 +84,9 @@ class WindowOut:
 
 @dataclass
 class RolloutSummary:
+    """The last message of a forecast. ``consensus_sample``: the index of the medoid sample
+    (closest on average to the others over the whole forecast)."""
+
     object_id: str
     horizon: int
     samples: int
@@ -92,17 +96,12 @@ class RolloutSummary:
     windows: int = 0
     compute_seconds: float = 0.0
     model: str = "interdiff"
-    consensus_sample: int = 0  # the medoid of the samples over the whole forecast
+    consensus_sample: int = 0
     sampler: str = "ddpm"
     temperature: float = 1.0
-    extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"object_id": self.object_id, "horizon": self.horizon, "samples": self.samples,
-                "steps": self.steps, "correction": self.correction, "seed": self.seed,
-                "windows": self.windows, "compute_seconds": self.compute_seconds,
-                "model": self.model, "consensus_sample": self.consensus_sample,
-                "sampler": self.sampler, "temperature": self.temperature}
+        return dataclasses.asdict(self)
 
 
 def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from model.hoi import NUM_JOINTS, PAST
 from model.objects import MAX_COORDINATE_M
 from service.engine import MAX_COORDINATE_M as MAX_PAST_VALUE
+from service.engine import RolloutSummary
 from service.settings import Settings
 
 Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
@@ -96,26 +97,10 @@ class WindowDiagnostics(BaseModel):
     compute_seconds: float
 
 
-class Summary(BaseModel):
-    object_id: str
-    horizon: int
-    samples: int
-    steps: int
-    correction: bool
-    seed: int
-    windows: int
-    compute_seconds: float
-    model: str
-    consensus_sample: int = Field(description="the index of the medoid sample (closest on "
-                                  "average to the others over the whole forecast)")
-    sampler: str
-    temperature: float
-
-
 class PredictResponse(BaseModel):
     frames: list[list[FrameOut]] = Field(description="[sample][frame]")
     windows: list[WindowDiagnostics]
-    summary: Summary
+    summary: RolloutSummary
 
 
 class ObjectSummary(BaseModel):
