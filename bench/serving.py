@@ -1,0 +1,196 @@
+"""Serving speed on real requests: issue 10's ratios, measured in one run, calls interleaved.
+
+    python -m bench.serving [--repeats 5] [--out docs/bench-serving.md]
+
+What users send: the shipped service (``python -m service``, its checkpoints, default
+settings) on free ports of 127.0.0.1; the OMOMO large box registered from its mesh; pasts
+from ``sub8_largebox_000`` while the box is held and while nobody touches it; 100 future
+frames, 50 steps, over HTTP. Each ratio alternates its two calls ``--repeats`` times after a
+warm-up round, so the shared machine's drift falls on both; the table gives the medians
+beside the ratio, with the time and machine.
+
+1. correction on / off (1 sample), held and not held;
+2. 5 samples / 1 sample, correction on;
+3. 16 clients' throughput / one client's (streams, correction on, 1 sample, held);
+4. the first streamed window's arrival / the whole 100 frames (one client);
+5. the published procedure (the paper-size transformer, 1000 steps, the encoder run at every
+   step, 4 windows; in this process, untrained weights: the cost does not depend on them)
+   / this service's 100 frames with correction, on the same CPU in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import statistics
+import tempfile
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import httpx
+import torch
+
+from model.data import default_data_root, omomo
+from model.diffusion import sampling
+from model.hoi import PAST, Motion
+from model.nets.denoiser import CONFIGS, InteractionDenoiser
+from model.objects import ObjectAsset, surface_points
+from model.predictor import Predictor
+from tests.servers import ROOT, Service
+
+GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
+         "clients": "at least 3.5x", "first": "at most 0.3", "paper": "at least 60x"}
+
+
+def pasts(data: Path) -> dict[str, dict]:
+    seq = omomo.load_sequence(data / "omomo" / "sequences" / "sub8_largebox_000.pt")
+    assert seq.contact is not None
+    held = int(seq.contact.float().nonzero()[len(seq.contact.nonzero()) // 2])
+    free = max(int((~seq.contact).float().nonzero()[0]), PAST)
+    out = {}
+    for name, end in (("held", held), ("not held", free)):
+        s = seq.slice(end - PAST, end)
+        out[name] = {"joints": s.joints.tolist(), "object_rotation": s.object_rotation.tolist(),
+                     "object_translation": s.object_translation.tolist()}
+    return out
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def alternate(a, b, repeats: int) -> tuple[float, float]:
+    """Medians of a() and b(), alternating (a b, b a, ...) after one warm-up of each."""
+    ta, tb = [], []
+    a(), b()
+    for r in range(repeats):
+        for which in ("ab" if r % 2 == 0 else "ba"):
+            (ta if which == "a" else tb).append(timed(a if which == "a" else b))
+    return statistics.median(ta), statistics.median(tb)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--data", type=Path, default=default_data_root())
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    data = args.data
+    tmp = Path(tempfile.mkdtemp(prefix="bench-serving-"))
+    s = Service(tmp, INTERDIFF_DIFFUSION_CHECKPOINT=str(ROOT / "checkpoints" / "diffusion.pt"),
+                INTERDIFF_CORRECTOR_CHECKPOINT=str(ROOT / "checkpoints" / "corrector.pt"),
+                INTERDIFF_SDF_RESOLUTION="64", INTERDIFF_SURFACE_POINTS="2048",
+                INTERDIFF_TORCH_THREADS="0").wait_ready(180)
+    rows: list[tuple[str, str, str, str]] = []
+    try:
+        c = httpx.Client(base_url=s.url, timeout=600)
+        mesh = data / "omomo" / "objects" / "largebox" / "largebox.obj"
+        oid = c.post("/v1/objects", files={"file": (mesh.name, mesh.read_bytes())}).json()[
+            "object_id"]
+        ps = pasts(data)
+
+        def predict(past: dict, **kw):
+            def call() -> None:
+                r = c.post("/v1/predict", json={"object_id": oid, "past": past, "horizon": 100,
+                                                "steps": 50, "seed": 1, **kw})
+                r.raise_for_status()
+            return call
+
+        for name, past in ps.items():
+            on, off = alternate(predict(past, correction=True), predict(past, correction=False),
+                                args.repeats)
+            rows.append((f"100 frames with correction / without ({name})", f"{on / off:.2f}x",
+                         f"{on:.2f} s / {off:.2f} s", GOALS["correction"]))
+        for name, past in ps.items():
+            five, one = alternate(predict(past, samples=5), predict(past, samples=1),
+                                  args.repeats)
+            rows.append((f"5 samples / 1 sample, correction on ({name})", f"{five / one:.2f}x",
+                         f"{five:.2f} s / {one:.2f} s", GOALS["samples"]))
+
+        held = ps["held"]
+
+        def stream_once(cc: httpx.Client) -> tuple[float, float]:
+            t0 = time.perf_counter()
+            first = None
+            with cc.stream("POST", "/v1/predict/stream", json={
+                    "object_id": oid, "past": held, "horizon": 100, "steps": 50}) as r:
+                for line in r.iter_lines():
+                    if first is None:
+                        first = time.perf_counter() - t0
+                    if json.loads(line)["type"] == "error":
+                        raise RuntimeError(line)
+            return first or 0.0, time.perf_counter() - t0
+
+        def throughput(clients: int, each: int) -> float:
+            def client() -> None:
+                with httpx.Client(base_url=s.url, timeout=600) as cc:
+                    for _ in range(each):
+                        stream_once(cc)
+            threads = [threading.Thread(target=client) for _ in range(clients)]
+            t0 = time.perf_counter()
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            return clients * each / (time.perf_counter() - t0)
+
+        one_t, many_t = [], []
+        throughput(1, 1)
+        for _ in range(2):
+            one_t.append(throughput(1, 6))
+            many_t.append(throughput(16, 2))
+        one, many = statistics.median(one_t), statistics.median(many_t)
+        rows.append(("16 clients' throughput / one client's", f"{many / one:.2f}x",
+                     f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))
+        firsts, wholes = zip(*(stream_once(c) for _ in range(args.repeats + 1)), strict=True)
+        f, w = statistics.median(firsts[1:]), statistics.median(wholes[1:])
+        rows.append(("first streamed window / whole 100 frames", f"{f / w:.2f}",
+                     f"{f:.2f} s / {w:.2f} s", GOALS["first"]))
+
+        # The published procedure, in this process, on the same CPU.
+        shipped = Predictor.load(ROOT / "checkpoints" / "diffusion.pt")
+        torch.manual_seed(0)
+        paper = Predictor(InteractionDenoiser(CONFIGS["paper"]).eval(), shipped.normalizer,
+                          {}, shipped.target)
+        seq = omomo.load_sequence(data / "omomo" / "sequences" / "sub8_largebox_000.pt")
+        end = int(seq.contact.float().nonzero()[len(seq.contact.nonzero()) // 2])
+        past_m = Motion.from_sequences([seq.slice(end - PAST, end)])
+        pts = torch.from_numpy(surface_points(ObjectAsset.from_file(mesh)).points)[None]
+        every_step = functools.partial(sampling.sample, cache_encoder=False)
+
+        def published() -> None:
+            list(paper.rollout(past_m, pts, 100, steps=1000, sampler=every_step))
+
+        reps = max(1, args.repeats // 2)
+        pub_t, svc_t = [], []
+        predict(held, correction=True)()
+        for _ in range(reps):
+            pub_t.append(timed(published))
+            svc_t.append(timed(predict(held, correction=True)))
+        pub, svc = statistics.median(pub_t), statistics.median(svc_t)
+        rows.append(("published procedure / this service's 100 frames with correction",
+                     f"{pub / svc:.0f}x", f"{pub:.1f} s / {svc:.2f} s", GOALS["paper"]))
+    finally:
+        s.stop()
+    header = (f"Serving benchmark, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()} "
+              f"({platform.machine()}, {len(os.sched_getaffinity(0))} cores), torch "
+              f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, 50 steps; "
+              f"`python -m bench.serving --repeats {args.repeats}`")
+    lines = [header, "", "| figure | ratio | medians | goal |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {m} | {g} |" for a, b, m, g in rows]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
