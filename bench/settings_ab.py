@@ -1,0 +1,110 @@
+"""One setting, two values: two service processes, the same real requests alternating.
+
+    python -m bench.settings_ab INTERDIFF_TORCH_THREADS 0 1 [--repeats 5]
+
+Both processes serve the shipped checkpoints and register the OMOMO large box from its mesh;
+the request is 100 frames from the held past of ``sub8_largebox_000`` (50 steps,
+correction on). For 1 and 5 samples the two alternate call by call (A B, B A, ...) after a
+warm-up call each; then 16 clients' throughput alternates, process by process, twice. The
+idle process costs nothing while the other is measured, so the machine's drift falls on
+both. Prints the medians per value, with the time and machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import httpx
+
+from bench.serving import pasts
+from model.data import default_data_root
+from tests.servers import ROOT, Service
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("variable", help="an INTERDIFF_ setting")
+    ap.add_argument("a")
+    ap.add_argument("b")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    data = default_data_root()
+    mesh = data / "omomo" / "objects" / "largebox" / "largebox.obj"
+    past = pasts(data)["held"]
+    services: dict[str, Service] = {}
+    objects: dict[str, str] = {}
+    try:
+        for value in (args.a, args.b):
+            env = {"INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "diffusion.pt"),
+                   "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints" / "corrector.pt"),
+                   "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048",
+                   "INTERDIFF_TORCH_THREADS": "0"}  # the service's defaults, not the tests'
+            env[args.variable] = value
+            services[value] = Service(Path(tempfile.mkdtemp(prefix="settings-ab-")),
+                                      **env).wait_ready(180)
+            r = httpx.post(f"{services[value].url}/v1/objects", timeout=120,
+                           files={"file": (mesh.name, mesh.read_bytes())})
+            r.raise_for_status()
+            objects[value] = r.json()["object_id"]
+
+        def body(value: str, samples: int) -> dict:
+            return {"object_id": objects[value], "past": past, "horizon": 100, "steps": 50,
+                    "samples": samples}
+
+        def call(value: str, samples: int) -> float:
+            t0 = time.perf_counter()
+            httpx.post(f"{services[value].url}/v1/predict", json=body(value, samples),
+                       timeout=600).raise_for_status()
+            return time.perf_counter() - t0
+
+        def throughput(value: str, clients: int = 16, each: int = 2) -> float:
+            def client() -> None:
+                with httpx.Client(base_url=services[value].url, timeout=600) as c:
+                    for _ in range(each):
+                        c.post("/v1/predict", json=body(value, 1)).raise_for_status()
+            threads = [threading.Thread(target=client) for _ in range(clients)]
+            t0 = time.perf_counter()
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            return clients * each / (time.perf_counter() - t0)
+
+        order = [args.a, args.b]
+        rows = []
+        for samples in (1, 5):
+            times: dict[str, list[float]] = {v: [] for v in order}
+            for v in order:
+                call(v, samples)
+            for r in range(args.repeats):
+                for v in order if r % 2 == 0 else order[::-1]:
+                    times[v].append(call(v, samples))
+            rows.append((f"100 frames, {samples} sample{'s' if samples > 1 else ''} (s)",
+                         *(statistics.median(times[v]) for v in order)))
+        rates: dict[str, list[float]] = {v: [] for v in order}
+        for r in range(2):
+            for v in order if r % 2 == 0 else order[::-1]:
+                rates[v].append(throughput(v))
+        rows.append(("16 clients (requests/s)", *(statistics.median(rates[v]) for v in order)))
+    finally:
+        for s in services.values():
+            s.stop()
+    print(f"{args.variable} = {args.a} against {args.b}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
+          f"{platform.node()} ({platform.machine()}, {len(os.sched_getaffinity(0))} cores); "
+          f"`python -m bench.settings_ab {args.variable} {args.a} {args.b}`\n")
+    print(f"| figure | {args.a} | {args.b} | {args.b} / {args.a} |\n|---|---|---|---|")
+    for name, a, b in rows:
+        print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
