@@ -160,6 +160,9 @@ def _in_range(field: str, xyz: np.ndarray) -> np.ndarray:
     return xyz.astype(np.float32)
 
 
+OBJECT_ID_PATTERN = r"^obj_[0-9a-f]{24}$"  # every id content_id makes
+
+
 def content_id(vertices: np.ndarray, faces: np.ndarray | None) -> str:
     """A content-derived id: the same geometry gives the same id anywhere."""
     h = hashlib.sha256(b"mesh" if faces is not None else b"points")

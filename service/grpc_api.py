@@ -162,12 +162,6 @@ class AuthInterceptor(grpc.ServerInterceptor):
     def __init__(self, keys: list[str]) -> None:
         self.keys = keys
 
-        def deny(request, context):
-            context.abort(grpc.StatusCode.UNAUTHENTICATED,
-                          "missing or wrong API key (authorization: Bearer <key>)")
-
-        self._deny = deny
-
     def intercept_service(self, continuation, details):
         if not self.keys or details.method in OPEN_METHODS:
             return continuation(details)
@@ -175,12 +169,16 @@ class AuthInterceptor(grpc.ServerInterceptor):
         try:
             check_api_key(meta.get("authorization"), self.keys)
             return continuation(details)
-        except ServiceError:
-            pass
+        except ServiceError as e:
+            refusal = e
+
+        def deny(request, context):
+            context.abort(refusal.grpc_code, str(refusal))
+
         handler = continuation(details)
         if handler is not None and handler.response_streaming:
-            return grpc.unary_stream_rpc_method_handler(self._deny)
-        return grpc.unary_unary_rpc_method_handler(self._deny)
+            return grpc.unary_stream_rpc_method_handler(deny)
+        return grpc.unary_unary_rpc_method_handler(deny)
 
 
 def build_server(settings: Settings, engine: Engine) -> tuple[grpc.Server, health.HealthServicer,

@@ -16,9 +16,11 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response, Streami
 from fastapi.security import HTTPBearer
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import ValidationError
 from starlette.datastructures import UploadFile as StarletteUpload
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from model.objects import OBJECT_ID_PATTERN
 from service import metrics
 from service.derivation import MeshFile, PointCloud
 from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
@@ -32,7 +34,6 @@ from service.errors import (
     check_api_key,
 )
 from service.schemas import (
-    OBJECT_ID_PATTERN,
     ErrorBody,
     Health,
     ObjectSummary,
@@ -122,21 +123,20 @@ class Guard:
             return error_response(TooLarge(None, f"request body of {int(size)} bytes, the "
                                            f"limit is {limit}")), receive
         # Read the body here, counting, so no route ever holds more than the limit.
-        chunks, total = [], 0
+        parts: list[bytes] = []
+        total = 0
         while True:
             message = await receive()
-            if message["type"] != "http.request":
-                chunks.append(message)
+            if message["type"] != "http.request":  # the client left mid-body
                 break
-            total += len(message.get("body", b""))
+            parts.append(message.get("body", b""))
+            total += len(parts[-1])
             if total > limit:
                 return error_response(TooLarge(None, f"request body over the limit of {limit} "
                                                "bytes")), receive
-            chunks.append(message)
             if not message.get("more_body", False):
                 break
-        body = b"".join(m.get("body", b"") for m in chunks if m["type"] == "http.request")
-        replay = [{"type": "http.request", "body": body, "more_body": False}]
+        replay = [{"type": "http.request", "body": b"".join(parts), "more_body": False}]
 
         async def replayed():
             return replay.pop() if replay else await receive()
@@ -156,9 +156,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        first = exc.errors()[0] if exc.errors() else {}
-        loc = ".".join(str(p) for p in first.get("loc", ()) if p not in ("body", "path"))
-        return error_response(InvalidArgument(loc or None, str(first.get("msg", "invalid"))))
+        return error_response(_first_invalid(exc.errors()))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -212,8 +210,8 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
             elif kind.split(";")[0].strip() in ("application/json", ""):
                 try:
                     body = PointsBody.model_validate_json(await request.body())
-                except ValueError as e:
-                    raise _first_error("points", e) from None
+                except ValidationError as e:
+                    raise _first_invalid(e.errors(), "points") from None
                 points = body.model_dump()
                 source = PointCloud(np.asarray(points["points"], dtype=np.float64),
                                     points["name"] or "")
@@ -235,11 +233,17 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         except Exception as e:  # noqa: BLE001
             return error_response(e)
 
-    def params_of(body) -> PredictParams:
-        return PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
-                             body.past.object_translation, body.horizon, body.samples,
-                             body.steps, body.correction, body.seed, body.sampler,
-                             body.temperature)
+    def forecast(engine: Engine, body, request: Request
+                 ) -> tuple[AsyncIterator, threading.Event]:
+        """The engine's rollout of a request body, run in a thread and stopped (its cancel
+        flag set) when the client disconnects."""
+        cancel = threading.Event()
+        params = PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
+                               body.past.object_translation, body.horizon, body.samples,
+                               body.steps, body.correction, body.seed, body.sampler,
+                               body.temperature)
+        return _until_disconnected(_threaded(engine.rollout(params, cancel), cancel), request,
+                                   cancel), cancel
 
     @app.post("/v1/predict", response_model=PredictResponse, dependencies=BEARER,
               responses=errors(400, 404, 422, 429, 504))
@@ -247,11 +251,9 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                       engine: EngineDep) -> JSONResponse:
         """Forecast ``horizon`` future frames; answers when the whole rollout is done. A
         client that disconnects stops the work at the next diffusion step."""
-        cancel = threading.Event()
         items: list = []
         try:
-            async for item in _until_disconnected(
-                    _threaded(engine.rollout(params_of(body), cancel), cancel), request, cancel):
+            async for item in forecast(engine, body, request)[0]:
                 items.append(item)
         except Exception as e:  # noqa: BLE001 - mapped to a status
             return error_response(e)
@@ -272,9 +274,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         """Stream each window as soon as it exists (NDJSON, or SSE with
         ``Accept: text/event-stream``), then a final summary message."""
         sse = "text/event-stream" in request.headers.get("accept", "")
-        cancel = threading.Event()
-        windows = _until_disconnected(_threaded(engine.rollout(params_of(body), cancel),
-                                                cancel), request, cancel)
+        windows, cancel = forecast(engine, body, request)
         try:
             first = await windows.__anext__()  # errors before the first window get a status
         except Exception as e:  # noqa: BLE001
@@ -323,13 +323,12 @@ async def _mesh_upload(request: Request, settings: Settings) -> MeshFile:
     return MeshFile(data, suffix, name.rsplit(".", 1)[0], settings.max_mesh_vertices)
 
 
-def _first_error(field: str, e: ValueError) -> InvalidArgument:
-    errs = getattr(e, "errors", None)
-    if callable(errs) and errs():
-        first = errs()[0]
-        loc = ".".join(str(p) for p in first.get("loc", ()))
-        return InvalidArgument(loc or field, str(first.get("msg", "invalid")))
-    return InvalidArgument(field, "not valid JSON")
+def _first_invalid(errors, field: str | None = None) -> InvalidArgument:
+    """pydantic's first validation error as an InvalidArgument on its exact path (``body``
+    and ``path`` prefixes dropped), or on ``field`` when it has no path."""
+    first = errors[0] if errors else {}
+    loc = ".".join(str(p) for p in first.get("loc", ()) if p not in ("body", "path"))
+    return InvalidArgument(loc or field, str(first.get("msg", "invalid")))
 
 
 def _threaded(it: Iterator, cancel: threading.Event) -> AsyncIterator:

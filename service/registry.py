@@ -29,14 +29,14 @@ from typing import Protocol
 import redis
 
 from model import binary
-from model.objects import DERIVATION_VERSION, ObjectAsset, SDFGrid, SurfacePoints
+from model.objects import DERIVATION_VERSION, OBJECT_ID_PATTERN, ObjectAsset, SDFGrid, SurfacePoints
 from service import metrics
 from service.derivation import Derived, InProcess, Source, Workers
 from service.errors import StoreUnavailable, UnknownObject
 
 log = logging.getLogger(__name__)
 PREFIX = "interdiff"
-OBJECT_ID = re.compile(r"obj_[0-9a-f]{24}")  # model.objects.content_id's form
+OBJECT_ID = re.compile(OBJECT_ID_PATTERN)
 
 
 @dataclass(frozen=True)
@@ -173,9 +173,8 @@ class Registry:
         asset = derived.asset
         summary = self.summary_of(asset)
         self.store.put(asset, summary)
-        self._keep(derived, summary)
-        for what, value in (("points", derived.points), ("sdf", derived.sdf)):
-            self._put_blob(self._derived_key(asset.object_id, what), value.to_bytes())
+        self._hold(derived, summary)
+        self._cache_derived(derived)
         log.info("registered %s (%s, %d vertices) in the %s store", asset.object_id,
                  asset.kind, len(asset.vertices), self.store.name)
         return summary
@@ -217,17 +216,18 @@ class Registry:
                     self._flights[object_id] = (lock, waiters - 1)
 
     def _load(self, asset: ObjectAsset, summary: dict) -> ObjectGeometry:
-        keys = {w: self._derived_key(asset.object_id, w) for w in ("points", "sdf")}
-        pts = self._get_blob(keys["points"], SurfacePoints.from_bytes)
-        grid = self._get_blob(keys["sdf"], SDFGrid.from_bytes)
+        pts = self._get_blob(self._derived_key(asset.object_id, "points"),
+                             SurfacePoints.from_bytes)
+        grid = self._get_blob(self._derived_key(asset.object_id, "sdf"), SDFGrid.from_bytes)
         if pts is None or grid is None:
             derived = self.deriver.run(asset, self.n_points, self.resolution)
-            pts, grid = derived.points, derived.sdf
-            for key, value in ((keys["points"], pts), (keys["sdf"], grid)):
-                self._put_blob(key, value.to_bytes())
-        return self._keep(Derived(asset, pts, grid), summary)
+            self._cache_derived(derived)
+        else:
+            derived = Derived(asset, pts, grid)
+        return self._hold(derived, summary)
 
-    def _keep(self, d: Derived, summary: dict) -> ObjectGeometry:
+    def _hold(self, d: Derived, summary: dict) -> ObjectGeometry:
+        """Put an object's geometry in the in-process LRU."""
         geo = ObjectGeometry(d.asset, d.points, d.sdf, summary)
         with self._lock:
             self._local[d.asset.object_id] = geo
@@ -251,6 +251,11 @@ class Registry:
         metrics.CACHE.labels("redis", "miss").inc()
         return None
 
+    def _cache_derived(self, d: Derived) -> None:
+        """Cache the derived points and SDF in the store (best effort)."""
+        for what, value in (("points", d.points), ("sdf", d.sdf)):
+            self._put_blob(self._derived_key(d.asset.object_id, what), value.to_bytes())
+
     def _put_blob(self, key: str, data: bytes) -> None:
         try:
             self.store.put_blob(key, data, self.ttl_s)
@@ -262,15 +267,14 @@ class Registry:
     def resave_missing(self) -> list[str]:
         """Save again every object this process holds that the store has lost."""
         with self._lock:
-            held = {i: g for i, g in self._local.items()}
+            held = dict(self._local)
         if not held:
             return []
         lost = self.store.missing(list(held))
         for object_id in lost:
             geo = held[object_id]
             self.store.put(geo.asset, geo.summary)
-            for what, value in (("points", geo.points), ("sdf", geo.sdf)):
-                self._put_blob(self._derived_key(object_id, what), value.to_bytes())
+            self._cache_derived(Derived(geo.asset, geo.points, geo.sdf))
             metrics.RESAVED.inc()
             log.warning("object %s was missing from the %s store; saved it again", object_id,
                         self.store.name)

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from model.hoi import NUM_JOINTS, PAST
-from model.objects import MAX_COORDINATE_M
+from model.objects import MAX_COORDINATE_M, OBJECT_ID_PATTERN
 from service.engine import MAX_COORDINATE_M as MAX_PAST_VALUE
 from service.engine import RolloutSummary
 from service.settings import Settings
@@ -23,7 +23,6 @@ Vec3 = Annotated[list[Value], Field(min_length=3, max_length=3)]
 Quaternion = Annotated[list[Value], Field(min_length=4, max_length=4)]
 Pose = Annotated[list[Vec3], Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS)]
 Point = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
-OBJECT_ID_PATTERN = r"^obj_[0-9a-f]{24}$"  # model.objects.content_id's form
 OBJECT_ID = Field(pattern=OBJECT_ID_PATTERN, max_length=28,
                   description="id returned by POST /v1/objects",
                   examples=["obj_0123456789abcdef01234567"])
