@@ -56,7 +56,7 @@ import trimesh
 from model.data import procedural
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
-from tests.servers import ROOT, RedisServer, Service
+from tests.servers import SHIPPED_ENV, RedisServer, Service
 
 KEY = "reliability-key"
 AUTH = {"authorization": f"Bearer {KEY}"}
@@ -111,10 +111,7 @@ def register_box(c: httpx.Client, scale: float = 1.0) -> str:
 
 def start(tmp: Path, redis_url: str | None, tiny: bool, **env: str) -> Service:
     tmp.mkdir(parents=True, exist_ok=True)
-    shipped = {} if tiny else {
-        "INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "diffusion.pt"),
-        "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints" / "corrector.pt"),
-        "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048"}
+    shipped = {} if tiny else SHIPPED_ENV
     extra = {"INTERDIFF_REDIS_URL": redis_url} if redis_url else {}
     return Service(tmp, INTERDIFF_API_KEYS=KEY, **LIMITS, **shipped, **extra,
                    **env).wait_ready(180)

@@ -29,6 +29,7 @@ import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -41,7 +42,7 @@ from model.hoi import PAST, Motion
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
 from model.objects import ObjectAsset, surface_points
 from model.predictor import Predictor
-from tests.servers import ROOT, Service
+from tests.servers import ROOT, SHIPPED_ENV, Service
 
 GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
          "clients": "at least 3.5x", "first": "at most 0.3", "paper": "at least 60x"}
@@ -76,6 +77,22 @@ def alternate(a, b, repeats: int) -> tuple[float, float]:
     return statistics.median(ta), statistics.median(tb)
 
 
+def throughput(url: str, clients: int, each: int, request: Callable[[httpx.Client], object]
+               ) -> float:
+    """Requests per second of ``clients`` threads, each sending ``request`` ``each`` times."""
+    def client() -> None:
+        with httpx.Client(base_url=url, timeout=600) as c:
+            for _ in range(each):
+                request(c)
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return clients * each / (time.perf_counter() - t0)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -84,10 +101,7 @@ def main() -> int:
     args = ap.parse_args()
     data = args.data
     tmp = Path(tempfile.mkdtemp(prefix="bench-serving-"))
-    s = Service(tmp, INTERDIFF_DIFFUSION_CHECKPOINT=str(ROOT / "checkpoints" / "diffusion.pt"),
-                INTERDIFF_CORRECTOR_CHECKPOINT=str(ROOT / "checkpoints" / "corrector.pt"),
-                INTERDIFF_SDF_RESOLUTION="64", INTERDIFF_SURFACE_POINTS="2048",
-                INTERDIFF_TORCH_THREADS="0").wait_ready(180)
+    s = Service(tmp, **SHIPPED_ENV, INTERDIFF_TORCH_THREADS="0").wait_ready(180)
     rows: list[tuple[str, str, str, str]] = []
     try:
         c = httpx.Client(base_url=s.url, timeout=600)
@@ -128,24 +142,11 @@ def main() -> int:
                         raise RuntimeError(line)
             return first or 0.0, time.perf_counter() - t0
 
-        def throughput(clients: int, each: int) -> float:
-            def client() -> None:
-                with httpx.Client(base_url=s.url, timeout=600) as cc:
-                    for _ in range(each):
-                        stream_once(cc)
-            threads = [threading.Thread(target=client) for _ in range(clients)]
-            t0 = time.perf_counter()
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            return clients * each / (time.perf_counter() - t0)
-
         one_t, many_t = [], []
-        throughput(1, 1)
+        throughput(s.url, 1, 1, stream_once)
         for _ in range(2):
-            one_t.append(throughput(1, 6))
-            many_t.append(throughput(16, 2))
+            one_t.append(throughput(s.url, 1, 6, stream_once))
+            many_t.append(throughput(s.url, 16, 2, stream_once))
         one, many = statistics.median(one_t), statistics.median(many_t)
         rows.append(("16 clients' throughput / one client's", f"{many / one:.2f}x",
                      f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))

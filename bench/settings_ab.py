@@ -17,16 +17,14 @@ import os
 import platform
 import statistics
 import tempfile
-import threading
-import time
 from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
 
-from bench.serving import pasts
+from bench.serving import alternate, pasts, throughput
 from model.data import default_data_root
-from tests.servers import ROOT, Service
+from tests.servers import SHIPPED_ENV, Service
 
 
 def main() -> int:
@@ -43,11 +41,7 @@ def main() -> int:
     objects: dict[str, str] = {}
     try:
         for value in (args.a, args.b):
-            env = {"INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "diffusion.pt"),
-                   "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints" / "corrector.pt"),
-                   "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048",
-                   "INTERDIFF_TORCH_THREADS": "0"}  # the service's defaults, not the tests'
-            env[args.variable] = value
+            env = {**SHIPPED_ENV, "INTERDIFF_TORCH_THREADS": "0", args.variable: value}
             services[value] = Service(Path(tempfile.mkdtemp(prefix="settings-ab-")),
                                       **env).wait_ready(180)
             r = httpx.post(f"{services[value].url}/v1/objects", timeout=120,
@@ -59,40 +53,23 @@ def main() -> int:
             return {"object_id": objects[value], "past": past, "horizon": 100, "steps": 50,
                     "samples": samples}
 
-        def call(value: str, samples: int) -> float:
-            t0 = time.perf_counter()
-            httpx.post(f"{services[value].url}/v1/predict", json=body(value, samples),
-                       timeout=600).raise_for_status()
-            return time.perf_counter() - t0
+        def call(value: str, samples: int):
+            return lambda: httpx.post(f"{services[value].url}/v1/predict",
+                                      json=body(value, samples), timeout=600).raise_for_status()
 
-        def throughput(value: str, clients: int = 16, each: int = 2) -> float:
-            def client() -> None:
-                with httpx.Client(base_url=services[value].url, timeout=600) as c:
-                    for _ in range(each):
-                        c.post("/v1/predict", json=body(value, 1)).raise_for_status()
-            threads = [threading.Thread(target=client) for _ in range(clients)]
-            t0 = time.perf_counter()
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            return clients * each / (time.perf_counter() - t0)
+        def one_request(value: str):
+            return lambda c: c.post("/v1/predict", json=body(value, 1)).raise_for_status()
 
         order = [args.a, args.b]
         rows = []
         for samples in (1, 5):
-            times: dict[str, list[float]] = {v: [] for v in order}
-            for v in order:
-                call(v, samples)
-            for r in range(args.repeats):
-                for v in order if r % 2 == 0 else order[::-1]:
-                    times[v].append(call(v, samples))
+            medians = alternate(call(args.a, samples), call(args.b, samples), args.repeats)
             rows.append((f"100 frames, {samples} sample{'s' if samples > 1 else ''} (s)",
-                         *(statistics.median(times[v]) for v in order)))
+                         *medians))
         rates: dict[str, list[float]] = {v: [] for v in order}
         for r in range(2):
             for v in order if r % 2 == 0 else order[::-1]:
-                rates[v].append(throughput(v))
+                rates[v].append(throughput(services[v].url, 16, 2, one_request(v)))
         rows.append(("16 clients (requests/s)", *(statistics.median(rates[v]) for v in order)))
     finally:
         for s in services.values():

@@ -51,6 +51,13 @@ def tiny_corrector(path: Path) -> Path:
     return path
 
 
+# The service's shipped model and geometry settings (Service's defaults are the tests' tiny
+# model); benchmarks add INTERDIFF_TORCH_THREADS="0" for the service's own thread default.
+SHIPPED_ENV = {"INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "diffusion.pt"),
+               "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints" / "corrector.pt"),
+               "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048"}
+
+
 class Service:
     def __init__(self, tmp: Path, **env: str) -> None:
         self.http_port, self.grpc_port = free_port(), free_port()
