@@ -21,7 +21,6 @@ beside the ratio, with the time and machine.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import platform
@@ -59,6 +58,21 @@ def pasts(data: Path) -> dict[str, dict]:
         out[name] = {"joints": s.joints.tolist(), "object_rotation": s.object_rotation.tolist(),
                      "object_translation": s.object_translation.tolist()}
     return out
+
+
+def encoder_every_step(pred: Predictor):
+    """A runner that runs the encoder at every step, as the published procedure does."""
+    def run(window):
+        job = next(window)
+        job.memory = None  # ``sampling.step`` encodes the condition again when None
+        while job.result is None:
+            sampling.step(pred.net, [job])
+        try:
+            window.send(job.result)
+        except StopIteration as done:
+            return done.value
+        raise RuntimeError("a window coroutine yielded twice")
+    return run
 
 
 def timed(fn) -> float:
@@ -164,10 +178,8 @@ def main() -> int:
         end = int(seq.contact.float().nonzero()[len(seq.contact.nonzero()) // 2])
         past_m = Motion.from_sequences([seq.slice(end - PAST, end)])
         pts = torch.from_numpy(surface_points(ObjectAsset.from_file(mesh)).points)[None]
-        every_step = functools.partial(sampling.sample, cache_encoder=False)
-
         def published() -> None:
-            list(paper.rollout(past_m, pts, 100, steps=1000, sampler=every_step))
+            list(paper.rollout(past_m, pts, 100, steps=1000, run=encoder_every_step(paper)))
 
         reps = max(1, args.repeats // 2)
         pub_t, svc_t = [], []

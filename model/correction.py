@@ -13,6 +13,7 @@ true contacts at a median 22 mm and a 90th percentile of 49 mm from the nearest 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -20,7 +21,7 @@ import torch
 
 from model import rotations
 from model.body import HAND_MARKERS, MARKER_NAMES, NUM_MARKERS, CapsuleBody
-from model.diffusion.sampling import StepInfo
+from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import HUMAN_DIMS, PAST, Motion, heading
@@ -184,8 +185,17 @@ class CorrectionHook:
     applied: list[int] = field(default_factory=list)
     references: list[int] = field(default_factory=list)
 
-    def __call__(self, x0: torch.Tensor, info: StepInfo) -> torch.Tensor:
+    def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return correct_many([(self, x0, info)])[0]
+
+    def batch_key(self) -> int:
+        """Hooks of one corrector correct together (``sampling.BatchedX0Hook``)."""
+        return id(self.corrector)
+
+    @classmethod
+    def apply_many(cls, calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
+                   ) -> list[Hooked]:
+        return correct_many(calls)
 
     def reference_name(self) -> str | None:
         if not self.references:
@@ -193,17 +203,18 @@ class CorrectionHook:
         return NODE_NAMES[max(set(self.references), key=self.references.count)]
 
 
-def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
-                 ) -> list[torch.Tensor]:
+def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
+                 ) -> list[Hooked]:
     """Apply several hooks (e.g. of concurrent requests) in one batched computation.
 
     Each call is (hook, x0 (B_i, T, D), step info); the hooks must share the corrector and
-    the normaliser. Returns each call's x0, the very same tensor where nothing was corrected
-    (not a scheduled step, or every sample already plausible).
+    the normaliser. Returns each call's x0, not applied where nothing was corrected (not a
+    scheduled step, or every sample already plausible).
     """
+    unchanged = [Hooked(x0, False) for _, x0, _ in calls]
     due = [(h, x0, info) for h, x0, info in calls if info.index in h.steps]
     if not due:
-        return [x0 for _, x0, _ in calls]
+        return unchanged
     hook0 = due[0][0]
     assert all(h.corrector is hook0.corrector for h, _, _ in due), \
         "batched hooks must share the corrector"
@@ -225,7 +236,7 @@ def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     markers = body.markers(m.joints)  # (R, T, M, 3), shared by the gate and the corrector
     todo = ~gate | ~plausible(body, fut, points, markers=markers[:, PAST:])
     if not todo.any():
-        return [x0 for _, x0, _ in calls]
+        return unchanged
     rot, trans = hook0.corrector.predict(m.joints, past_rot, past_trans, markers)
     ref = torch.where(relative, choose_reference(contact_counts(body, fut, points,
                                                                 markers[:, PAST:])), 0)
@@ -235,16 +246,16 @@ def correct_many(calls: list[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], t_rows[:, None, None], t_max)
     new = feats.clone()
     new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
-    results: dict[int, torch.Tensor] = {}
+    results: dict[int, Hooked] = {}
     start = 0
     for (h, x0, info), n in zip(due, sizes, strict=True):
         rows_todo = todo[start:start + n]
         if rows_todo.any():
             h.applied.append(info.t)
             h.references = ref[start:start + n][rows_todo].tolist()
-            results[id(x0)] = h.normalize.normalize(new[start:start + n])
+            results[id(x0)] = Hooked(h.normalize.normalize(new[start:start + n]), True)
         start += n
-    return [results.get(id(x0), x0) for _, x0, _ in calls]
+    return [results.get(id(x0), u) for (_, x0, _), u in zip(calls, unchanged, strict=True)]
 
 
 @dataclass(frozen=True)

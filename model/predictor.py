@@ -6,7 +6,8 @@ origin, heading +x), sampled, and moved back, so callers never see the canonical
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import time
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,13 +45,14 @@ class Normalizer:
         return Normalizer(flat.mean(0), flat.std(0).clamp_min(1e-3))
 
 
-# Maps (x0 in normalised canonical features (N, T, D), step info, context) -> corrected x0.
-CorrectionHook = Callable[[torch.Tensor, sampling.StepInfo], torch.Tensor]
-
-
 @dataclass
 class WindowResult:
-    """One predicted window, S samples per input in the caller's world frame (B*S, F)."""
+    """One predicted window, S samples per input in the caller's world frame (B*S, F).
+
+    ``next_past`` (B*S, H) and ``next_points`` (B*S, P, 3): the next window's past (the last
+    H frames of this one, per sample) and object points, so that a rollout does no tensor
+    work of its own between windows.
+    """
 
     future: Motion
     index: int
@@ -58,6 +60,15 @@ class WindowResult:
     corrections: list[int] = field(default_factory=list)
     seconds: float = 0.0
     reference: str | None = None
+    next_past: Motion | None = None
+    next_points: torch.Tensor | None = None
+
+
+# A window as a coroutine: it prepares its reverse process and yields it as a sampling job,
+# is sent the job's output, and returns the window (``Predictor.window``). A runner drives
+# one to its result: ``Predictor.run_here`` on the calling thread, or a batcher's.
+Window = Generator[sampling.Job, sampling.SampleOutput, WindowResult]
+Runner = Callable[[Window], WindowResult]
 
 
 def subsample_points(points: torch.Tensor, count: int, generator: torch.Generator | None
@@ -93,7 +104,61 @@ class Predictor:
                 if k not in ("model", "optimizer", "normalizer", "target", "ema")}
         return Predictor(net, norm, meta, target)
 
-    @torch.no_grad()
+    def window(
+        self,
+        past: Motion,
+        points: torch.Tensor,
+        *,
+        samples: int = 1,
+        steps: int = DEFAULT_STEPS,
+        generator: torch.Generator | None = None,
+        ddim: bool = False,
+        correction: CorrectionMode | None = None,
+        temperature: float = 1.0,
+    ) -> Window:
+        """One window's forecast as a coroutine (see ``Window``; the arguments are
+        ``predict_window``'s). All its tensor work happens inside the runner's calls."""
+        with torch.no_grad():
+            assert past.frames >= PAST, f"need at least {PAST} past frames, got {past.frames}"
+            past = past.frame_slice(past.frames - PAST)
+            frame = canonical_frame(past)
+            past_c = to_canonical(past, frame)
+            past_x = past_c.to_features().repeat_interleave(samples, 0)  # (B*S, H, D)
+            feats = self.normalizer.normalize(past_x)
+            target = self.target.bind(past_x)
+            pts = subsample_points(points, SHAPE_POINTS, generator).repeat_interleave(samples, 0)
+            schedule = respace(self.base_schedule, steps)
+            past_s = past_c.repeat(samples)
+            hook = correction.hook(target, past_s, pts, schedule) if correction else None
+            contact = hand_object_distance(past_s, pts) if self.net.config.contact_inputs \
+                else None
+            shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
+            job = sampling.start(self.net, schedule, Condition(feats, pts, contact), shape,
+                                 generator, x0_hook=hook, ddim=ddim, temperature=temperature)
+        out = yield job
+        with torch.no_grad():
+            m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
+            rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
+                              frame.yaw.repeat_interleave(samples, 0))
+            future = from_canonical(m, rep)
+            next_past = past.repeat(samples).cat(future).frame_slice(-PAST)
+            next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
+        return WindowResult(future, 0, 0, out.hook_steps,
+                            reference=hook.reference_name() if hook else None,
+                            next_past=next_past, next_points=next_points)
+
+    def run_here(self, window: Window) -> WindowResult:
+        """Drive a window on the calling thread (the runner when none is given)."""
+        with torch.no_grad():
+            job = next(window)
+            while job.result is None:
+                sampling.step(self.net, [job])
+            try:
+                window.send(job.result)
+            except StopIteration as done:
+                return done.value
+        raise RuntimeError("a window coroutine yielded twice")
+
     def predict_window(
         self,
         past: Motion,
@@ -103,11 +168,9 @@ class Predictor:
         steps: int = DEFAULT_STEPS,
         generator: torch.Generator | None = None,
         ddim: bool = False,
-        x0_hook: CorrectionHook | None = None,
-        on_step: Callable[[int], None] | None = None,
-        sampler: sampling.Sampler | None = None,
         correction: CorrectionMode | None = None,
         temperature: float = 1.0,
+        run: Runner | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
 
@@ -116,36 +179,16 @@ class Predictor:
             points: (B, P, 3) object-frame surface points of each window's object.
             samples: S samples per past, drawn as one batch.
             steps: reverse steps (the schedule respaced to this many).
+            correction: the interaction correction (None: off).
             temperature: scales the sampler's noise (1: the model's distribution).
+            run: drives the window (``run_here`` when None; a batcher's runner shares the
+                network with other requests).
         Returns:
             WindowResult whose ``future`` is (B*S, F), element-major.
         """
-        assert past.frames >= PAST, f"need at least {PAST} past frames, got {past.frames}"
-        past = past.frame_slice(past.frames - PAST)
-        frame = canonical_frame(past)
-        past_c = to_canonical(past, frame)
-        past_x = past_c.to_features().repeat_interleave(samples, 0)  # (B*S, H, D)
-        feats = self.normalizer.normalize(past_x)
-        target = self.target.bind(past_x)
-        pts = subsample_points(points, SHAPE_POINTS, generator).repeat_interleave(samples, 0)
-        schedule = respace(self.base_schedule, steps)
-        hook = None
-        if correction is not None:
-            assert x0_hook is None, "one x0 hook at a time"
-            hook = correction.hook(target, past_c.repeat(samples), pts, schedule)
-            x0_hook = hook
-        shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
-        contact = hand_object_distance(past_c.repeat(samples), pts) \
-            if self.net.config.contact_inputs else None
-        out = (sampler or sampling.sample)(self.net, schedule, Condition(feats, pts, contact),
-                                           shape,
-                                           generator, x0_hook=x0_hook, ddim=ddim,
-                                           on_step=on_step, temperature=temperature)
-        m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
-        rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
-                          frame.yaw.repeat_interleave(samples, 0))
-        return WindowResult(from_canonical(m, rep), 0, 0, out.hook_steps,
-                            reference=hook.reference_name() if hook else None)
+        return (run or self.run_here)(self.window(
+            past, points, samples=samples, steps=steps, generator=generator, ddim=ddim,
+            correction=correction, temperature=temperature))
 
     def rollout(
         self,
@@ -157,39 +200,31 @@ class Predictor:
         steps: int = DEFAULT_STEPS,
         seed: int = 0,
         ddim: bool = False,
-        hook_factory: Callable[[Motion, torch.Tensor], CorrectionHook | None] | None = None,
-        on_step: Callable[[int], None] | None = None,
-        sampler: sampling.Sampler | None = None,
         correction: CorrectionMode | None = None,
         temperature: float = 1.0,
+        run: Runner | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
 
         The last H generated frames become the next past. Each of the S samples continues
-        its own trajectory. ``hook_factory(past, points)`` may build an x0 hook per window.
+        its own trajectory. Every tensor operation runs inside ``run`` (see
+        ``predict_window``), none on the iterating thread.
         """
-        import time
-
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
         g = torch.Generator().manual_seed(seed)
-        history = past.frame_slice(past.frames - PAST)
-        pts = points
+        history, pts = past, points
         produced, index, per_past = 0, 0, samples
         while produced < horizon:
             start = time.perf_counter()
-            hook = hook_factory(history, pts) if hook_factory else None
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
-                                    ddim=ddim, x0_hook=hook, on_step=on_step, sampler=sampler,
-                                    correction=correction, temperature=temperature)
+                                    ddim=ddim, correction=correction, temperature=temperature,
+                                    run=run)
             take = min(FUTURE, horizon - produced)
-            fut = r.future.frame_slice(0, take)
+            fut = r.future if take == FUTURE else r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,
                                time.perf_counter() - start, r.reference)
-            if per_past > 1:
-                history = history.repeat(per_past)
-                pts = pts.repeat_interleave(per_past, 0)
-                per_past = 1
-            history = history.cat(r.future).frame_slice(-PAST)
+            assert r.next_past is not None and r.next_points is not None
+            history, pts, per_past = r.next_past, r.next_points, 1
             produced += take
             index += 1

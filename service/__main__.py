@@ -1,11 +1,13 @@
 """``python -m service``: HTTP and gRPC in one process, one model instance.
 
 Start-up: both servers listen at once (liveness answers), the model loads and is warmed by
-one real prediction in the background, and only then readiness turns true (HTTP
-/v2/health/ready, gRPC health SERVING). SIGTERM: readiness turns false, new predictions get
-503 / UNAVAILABLE while both ports stay open and in-flight work finishes (at most
-``INTERDIFF_SHUTDOWN_GRACE_S``); then the servers close and the process exits 0. A second
-SIGTERM skips the wait.
+one real prediction, and only then readiness turns true (HTTP /v2/health/ready, gRPC health
+SERVING). SIGTERM: readiness turns false, new predictions get 503 / UNAVAILABLE while both
+ports stay open and in-flight work finishes (at most ``INTERDIFF_SHUTDOWN_GRACE_S``); then the
+servers close and the process exits 0. A second SIGTERM skips the wait.
+
+Threads: uvicorn runs on one of its own, gRPC on its pool, and the main thread runs every
+tensor operation (``service/batcher.py`` says why).
 """
 
 from __future__ import annotations
@@ -79,12 +81,6 @@ def main() -> None:
     grpc_server.start()
     log.info("gRPC listening on %s:%d", settings.host, grpc_port)
 
-    def load() -> None:
-        engine.load_and_warm()
-        if engine.ready.is_set() and not engine.draining.is_set():
-            set_serving(health_servicer, True)
-            log.info("ready")
-
     def drain() -> None:
         if not engine.draining.is_set():
             log.info("draining: refusing new work, finishing in-flight requests (grace %.0f s)",
@@ -92,21 +88,48 @@ def main() -> None:
             engine.draining.set()
             set_serving(health_servicer, False)
 
-    threading.Thread(target=load, name="load", daemon=True).start()
-    # uvicorn re-raises the exit signal once HTTP is down; absorb it so that gRPC too gets its
-    # grace period and the process exits 0 after a clean drain.
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: None)
     config = uvicorn.Config(create_app(settings, engine), host=settings.host,
                             port=settings.http_port, log_level=settings.log_level.lower(),
                             timeout_graceful_shutdown=int(settings.shutdown_grace_s),
                             access_log=False)
-    log.info("HTTP listening on %s:%d", settings.host, settings.http_port)
-    DrainingServer(config, engine, drain, settings.shutdown_grace_s).run()
-    drain()
-    grpc_server.stop(settings.shutdown_grace_s).wait()
-    engine.close()
+    server = DrainingServer(config, engine, drain, settings.shutdown_grace_s)
+
+    exit_code = 0
+
+    def serve_http() -> None:
+        nonlocal exit_code
+        log.info("HTTP listening on %s:%d", settings.host, settings.http_port)
+        try:
+            server.run()
+        except SystemExit as e:  # uvicorn could not start (e.g. the port is taken)
+            exit_code = int(e.code or 1)
+        finally:
+            drain()
+            grpc_server.stop(settings.shutdown_grace_s).wait()
+            engine.close()  # ends the batcher's loop on the main thread
+
+    # uvicorn runs on a thread of its own, so it leaves signals to this (main) thread.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, server.handle_exit)
+    http = threading.Thread(target=serve_http, name="http")
+    http.start()
+    # The main thread loads the model and then runs torch, all of it (service/batcher.py:
+    # libgomp serves the initial thread's team best); the warm-up is sent from another.
+    if engine.load(batcher_thread=False):
+        assert engine.batcher is not None
+
+        def warm() -> None:
+            engine.warm()
+            if engine.ready.is_set() and not engine.draining.is_set():
+                set_serving(health_servicer, True)
+                log.info("ready")
+
+        threading.Thread(target=warm, name="warm-up", daemon=True).start()
+        engine.batcher.serve()
+    while http.is_alive():  # a timeout, so that signals reach their handlers
+        http.join(timeout=0.5)
     log.info("stopped")
+    raise SystemExit(exit_code)
 
 
 if __name__ == "__main__":

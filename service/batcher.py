@@ -1,12 +1,20 @@
-"""Runs the diffusion steps of concurrent requests through one network call.
+"""The service's one torch thread: it runs the diffusion steps of concurrent requests through
+shared network calls, and every other tensor operation a request needs.
 
-Each window a request samples becomes a job: the reverse process as a coroutine
-(``model.diffusion.sampling.reverse_process``) plus the encoder output of its condition. One
-worker thread owns the network: at each tick it takes the waiting jobs' x_t (up to
-``max_rows`` sample rows, rotating so every job progresses), runs ``decode`` once on their
-concatenation, and sends each job its slice of x0. A new job joins at the next tick; when the
-worker is idle it waits up to ``max_wait_s`` for company before the first step. A cancelled
-job, or one past its deadline, leaves at the next step.
+Why one thread. torch runs its CPU kernels on an OpenMP thread team, and libgomp gives each
+thread that starts parallel work a team of its own. Once the process holds more OpenMP
+threads than there are cores (two threads that have run torch, on two cores), libgomp stops
+spin-waiting between parallel regions and every region pays for waking its team: the same
+forecast took 4x as long (``docs/profile.md``). So no request thread runs torch: each window
+of a forecast arrives here as a window coroutine (``model.predictor.Window``), and other
+tensor work (a request's past, its consensus) as a function for ``call``.
+
+The worker: a new window is prepared (the coroutine's first step) and becomes a sampling job;
+at each tick the waiting jobs (up to ``max_rows`` sample rows, rotating so every job
+progresses) take one step together (``model.diffusion.sampling.step``: one network call, the
+hooks batched); a job whose process ends is sent back into its window, which returns the
+result to the waiting request. When idle, the worker waits up to ``max_wait_s`` for company
+before the first step. A cancelled window, or one past its deadline, leaves at the next step.
 """
 
 from __future__ import annotations
@@ -15,109 +23,133 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
-from model.correction import CorrectionHook, correct_many
 from model.diffusion import sampling
-from model.diffusion.schedule import Schedule
 from model.nets.denoiser import InteractionDenoiser
+from model.predictor import Runner, Window, WindowResult
 from service import metrics
-from service.errors import Cancelled, DeadlineExceeded
+from service.errors import Cancelled, DeadlineExceeded, NotReady
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
-@dataclass(eq=False)  # jobs are compared by identity (their fields hold tensors)
-class _Job:
-    condition: Any
-    steps: Generator[sampling.Step, torch.Tensor, sampling.SampleOutput]
-    hook: sampling.X0Hook | None
-    rows: int
-    cancel: threading.Event | None
-    deadline: float | None
+@dataclass(eq=False)  # compared by identity (its job holds tensors)
+class _Task:
+    """A window to forecast, or (``fn``) a function to run on the torch thread."""
+
+    window: Window | None = None
+    fn: Callable[[], Any] | None = None
+    cancel: threading.Event | None = None
+    deadline: float | None = None
     enqueued: float = field(default_factory=time.monotonic)
-    memory: torch.Tensor | None = None
-    pending: sampling.Step | None = None
-    hook_steps: list[int] = field(default_factory=list)
+    job: sampling.Job | None = None
     done: threading.Event = field(default_factory=threading.Event)
-    result: sampling.SampleOutput | None = None
+    result: Any = None
     error: BaseException | None = None
 
-    def finish(self, result: sampling.SampleOutput | None = None,
-               error: BaseException | None = None) -> None:
+    def finish(self, result: Any = None, error: BaseException | None = None) -> None:
         self.result, self.error = result, error
         self.done.set()
 
 
 class Batcher:
-    def __init__(self, net: InteractionDenoiser, max_rows: int, max_wait_s: float) -> None:
+    """``thread=True``: the batcher runs on a thread of its own. False: the caller runs it
+    with ``serve`` on a thread of its choosing (the service's main thread: see above)."""
+
+    def __init__(self, net: InteractionDenoiser, max_rows: int, max_wait_s: float, *,
+                 thread: bool = True) -> None:
         self.net, self.max_rows, self.max_wait_s = net, max_rows, max_wait_s
-        self._incoming: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        self._incoming: queue.SimpleQueue[_Task] = queue.SimpleQueue()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="batcher", daemon=True)
-        self._thread.start()
+        self._stopped = threading.Event()
+        self._owner: threading.Thread | None = None
+        if thread:
+            threading.Thread(target=self.serve, name="torch", daemon=True).start()
+
+    def serve(self) -> None:
+        """Run the worker on the calling thread until ``close``."""
+        self._owner = threading.current_thread()
+        try:
+            self._loop()
+        finally:
+            self._stopped.set()
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5)
+        if self._owner is not None and self._owner is not threading.current_thread():
+            self._stopped.wait(timeout=5)
+        while True:  # nothing waits forever on a closed batcher
+            try:
+                self._incoming.get_nowait().finish(error=NotReady("the service is stopping"))
+            except queue.Empty:
+                return
 
-    def sampler(self, cancel: threading.Event | None = None,
-                deadline: float | None = None) -> sampling.Sampler:
-        """A function with ``sampling.sample``'s signature that runs through this batcher."""
-
-        def run(denoiser, schedule: Schedule, condition, shape, generator=None, *,
-                x0_hook=None, ddim=False, cache_encoder=True,
-                on_step: Callable[[int], None] | None = None,
-                temperature: float = 1.0) -> sampling.SampleOutput:
-            assert denoiser is self.net, "the batcher serves one network"
-            steps = sampling.reverse_process(schedule, shape, generator, ddim=ddim,
-                                             on_step=on_step, temperature=temperature)
-            job = _Job(condition, steps, x0_hook, shape[0], cancel, deadline)
-            self._incoming.put(job)
-            job.done.wait()
-            if job.error is not None:
-                raise job.error
-            assert job.result is not None
-            return job.result
-
+    def runner(self, cancel: threading.Event | None = None,
+               deadline: float | None = None) -> Runner:
+        """A runner (``model.predictor.Runner``) that forecasts windows on this thread,
+        sharing its network calls with other requests."""
+        def run(window: Window) -> WindowResult:
+            return self._submit(_Task(window=window, cancel=cancel, deadline=deadline))
         return run
+
+    def call(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` on the torch thread (between steps) and return its result."""
+        if threading.current_thread() is self._owner:
+            return fn()
+        return self._submit(_Task(fn=fn))
+
+    def _submit(self, task: _Task) -> Any:
+        if self._stop.is_set():
+            raise NotReady("the service is stopping")
+        self._incoming.put(task)
+        task.done.wait()
+        if task.error is not None:
+            raise task.error
+        return task.result
 
     # The worker thread.
 
-    def _start(self, job: _Job, active: list[_Job]) -> None:
-        metrics.QUEUE_WAIT.observe(time.monotonic() - job.enqueued)
+    def _start(self, task: _Task, active: list[_Task]) -> None:
         try:
             with torch.no_grad():
-                job.memory = self.net.encode(job.condition)
-                job.pending = next(job.steps)
-            active.append(job)
+                if task.fn is not None:
+                    task.finish(result=task.fn())
+                    return
+                metrics.QUEUE_WAIT.observe(time.monotonic() - task.enqueued)
+                assert task.window is not None
+                task.job = next(task.window)
+            active.append(task)
         except BaseException as e:  # noqa: BLE001 - handed to the waiting request
-            job.finish(error=e)
+            task.finish(error=e)
 
-    def _expired(self, job: _Job, now: float) -> BaseException | None:
-        if job.cancel is not None and job.cancel.is_set():
+    def _expired(self, task: _Task, now: float) -> BaseException | None:
+        if task.cancel is not None and task.cancel.is_set():
             return Cancelled("cancelled by the client")
-        if job.deadline is not None and now > job.deadline:
+        if task.deadline is not None and now > task.deadline:
             return DeadlineExceeded("the deadline passed before the forecast was done")
         return None
 
     def _loop(self) -> None:
-        active: list[_Job] = []
+        active: list[_Task] = []
         while not self._stop.is_set():
             try:
                 self._round(active)
             except BaseException as e:  # noqa: BLE001 - never let the worker die silently
-                log.exception("batcher round failed; failing its jobs")
-                for job in active:
-                    job.finish(error=e)
+                log.exception("batcher round failed; failing its windows")
+                for task in active:
+                    task.finish(error=e)
                 active.clear()
+        for task in active:
+            task.finish(error=NotReady("the service is stopping"))
 
-    def _round(self, active: list[_Job]) -> None:
-        """Admit new jobs, drop expired ones, run one step for a batch of the rest."""
+    def _round(self, active: list[_Task]) -> None:
+        """Admit new tasks, drop expired windows, run one step for a batch of the rest."""
         if not active:
             try:
                 self._start(self._incoming.get(timeout=0.1), active)
@@ -136,84 +168,51 @@ class Batcher:
             except queue.Empty:
                 break
         now = time.monotonic()
-        for job in list(active):
-            err = self._expired(job, now)
+        for task in list(active):
+            err = self._expired(task, now)
             if err is not None:
-                active.remove(job)
-                job.finish(error=err)
+                active.remove(task)
+                task.finish(error=err)
         if not active:
             return
-        chosen: list[_Job] = []
+        chosen: list[_Task] = []
         rows = 0
-        for job in active:
-            if chosen and rows + job.rows > self.max_rows:
+        for task in active:
+            assert task.job is not None
+            if chosen and rows + task.job.rows > self.max_rows:
                 continue
-            chosen.append(job)
-            rows += job.rows
+            chosen.append(task)
+            rows += task.job.rows
         self._tick(chosen, rows)
-        for job in chosen:  # rotate so that jobs left out this tick go first next time
-            if job in active:
-                active.remove(job)
-                if not job.done.is_set():
-                    active.append(job)
+        for task in chosen:  # rotate so that windows left out this tick go first next time
+            if task in active:
+                active.remove(task)
+                if not task.done.is_set():
+                    active.append(task)
 
-    def _tick(self, jobs: list[_Job], rows: int) -> None:
+    def _tick(self, tasks: list[_Task], rows: int) -> None:
         t0 = time.perf_counter()
+        jobs = [t.job for t in tasks if t.job is not None]
         try:
-            pending = [j.pending for j in jobs]
-            memory = [j.memory for j in jobs]
-            assert all(p is not None for p in pending) and all(m is not None for m in memory)
             with torch.no_grad():
-                x = torch.cat([p[0] for p in pending if p is not None])
-                t = torch.cat([p[1] for p in pending if p is not None])
-                mem = torch.cat([m for m in memory if m is not None])
-                x0 = self.net.decode(x, t, mem)
-        except BaseException as e:  # noqa: BLE001
-            log.exception("batched network call failed")
-            for j in jobs:
-                j.finish(error=e)
+                sampling.step(self.net, jobs)
+        except BaseException as e:  # noqa: BLE001 - e.g. the network or the correction
+            log.exception("batched step failed")
+            for t in tasks:
+                t.finish(error=e)
             return
         metrics.BATCH_ROWS.observe(rows)
-        metrics.STEPS.inc(len(jobs))
+        metrics.STEPS.inc(len(tasks))
         metrics.STEP_SECONDS.inc(time.perf_counter() - t0)
-        parts = list(torch.split(x0, [j.rows for j in jobs]))
-        try:
-            with torch.no_grad():
-                parts = self._apply_hooks(jobs, parts)
-        except BaseException as e:  # noqa: BLE001 - e.g. the correction failed
-            log.exception("correction failed")
-            for j in jobs:
-                j.finish(error=e)
-            return
-        for j, part in zip(jobs, parts, strict=True):
+        for t in tasks:
+            if t.job is None or t.job.result is None:
+                continue
+            assert t.window is not None
             try:
                 with torch.no_grad():
-                    j.pending = j.steps.send(part)
+                    t.window.send(t.job.result)
+                t.finish(error=RuntimeError("a window coroutine yielded twice"))
             except StopIteration as done:
-                done.value.hook_steps = j.hook_steps
-                j.finish(result=done.value)
+                t.finish(result=done.value)
             except BaseException as e:  # noqa: BLE001
-                j.finish(error=e)
-
-    def _apply_hooks(self, jobs: list[_Job], parts: list[torch.Tensor]) -> list[torch.Tensor]:
-        """Each job's x0 hook; interaction corrections of all jobs in one batched call."""
-        infos = []
-        for j in jobs:
-            assert j.pending is not None
-            infos.append(j.pending[2])
-        out = list(parts)
-        batched: list[int] = []
-        calls: list[tuple[CorrectionHook, torch.Tensor, sampling.StepInfo]] = []
-        for k, j in enumerate(jobs):
-            if isinstance(j.hook, CorrectionHook):
-                batched.append(k)
-                calls.append((j.hook, parts[k], infos[k]))
-            elif j.hook is not None:
-                out[k] = j.hook(parts[k], infos[k])
-        if calls:
-            for k, new in zip(batched, correct_many(calls), strict=True):
-                out[k] = new
-        for k, j in enumerate(jobs):
-            if out[k] is not parts[k]:
-                j.hook_steps.append(infos[k].t)
-        return out
+                t.finish(error=e)

@@ -7,6 +7,7 @@ Transport-neutral: the HTTP app and the gRPC servicer turn their requests into
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import secrets
 import threading
@@ -150,7 +151,15 @@ class Engine:
     # Life cycle.
 
     def load_and_warm(self) -> None:
-        """Load the checkpoint once, run one real prediction, then report ready."""
+        """Load and warm up in the calling thread, the batcher on a thread of its own (for
+        in-process use; the service runs the batcher on its main thread: ``load``, then
+        ``warm`` from another thread while the main thread runs ``batcher.serve``)."""
+        if self.load():
+            self.warm()
+
+    def load(self, *, batcher_thread: bool = True) -> bool:
+        """Load the checkpoints once and build the batcher; False (and ``load_error``) if
+        they cannot be loaded."""
         try:
             s = self.settings
             if s.torch_threads:
@@ -162,29 +171,42 @@ class Engine:
                 log.info("corrector %s loaded", s.corrector_checkpoint)
             else:
                 log.warning("no corrector at %s: correction is off", s.corrector_checkpoint)
-            self.batcher = Batcher(self.predictor.net, s.max_batch, s.max_wait_ms / 1000)
-            self._warm()
-            log.info("model %s loaded and warm in %.1f s", s.diffusion_checkpoint,
+            self.batcher = Batcher(self.predictor.net, s.max_batch, s.max_wait_ms / 1000,
+                                   thread=batcher_thread)
+            log.info("model %s loaded in %.1f s", s.diffusion_checkpoint,
                      time.perf_counter() - t0)
-            self.ready.set()
+            return True
         except Exception as e:
             self.load_error = f"{type(e).__name__}: {e}"
             log.exception("model failed to load")
+            return False
+
+    def warm(self) -> None:
+        """One real prediction through the batcher, then report ready (the batcher must be
+        serving)."""
+        try:
+            t0 = time.perf_counter()
+            self._warm()
+            log.info("warm in %.1f s", time.perf_counter() - t0)
+            self.ready.set()
+        except Exception as e:
+            self.load_error = f"{type(e).__name__}: {e}"
+            log.exception("the warm-up prediction failed")
 
     def _warm(self) -> None:
         """One default request on a carried box, its geometry derived by the worker (which
         starts the fork server), so the first caller meets warm code paths."""
         assert self.predictor is not None and self.batcher is not None
         s = self.settings
-        seq = procedural.carry(frames=PAST)
         box = PointCloud(procedural.box_points((0.3, 0.33, 0.3)), "warm-up box")
         derived = self.registry.deriver.run(box, s.surface_points, s.sdf_resolution)
-        pts = torch.from_numpy(derived.points.points)[None]
-        past = Motion.from_sequences([seq])
+        past, pts = self.batcher.call(lambda: (
+            Motion.from_sequences([procedural.carry(frames=PAST)]),
+            torch.from_numpy(derived.points.points)[None]))
         mode = CorrectionMode(self.corrector) if self.corrector and s.default_correction \
             else None
         list(self.predictor.rollout(past, pts, s.default_horizon, samples=s.default_samples,
-                                    steps=s.default_steps, sampler=self.batcher.sampler(),
+                                    steps=s.default_steps, run=self.batcher.runner(),
                                     correction=mode))
 
     def close(self) -> None:
@@ -314,36 +336,46 @@ class Engine:
         self._admit()
         try:
             geo = self.registry.geometry(p.object_id)
-            assert self.predictor is not None and self.batcher is not None
-            as_t = lambda a: torch.tensor(a, dtype=torch.float32)[None]  # noqa: E731
-            past = Motion(as_t(p.joints), quat_to_matrix(as_t(p.object_rotation)),
-                          as_t(p.object_translation))
-            pts = torch.from_numpy(geo.points.points)[None]
+            predictor, batcher = self.predictor, self.batcher
+            assert predictor is not None and batcher is not None
+            # Every tensor operation runs on the batcher's torch thread (see service/batcher).
+            past, pts = batcher.call(lambda: _past_of(p, geo.points.points))
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
                                      bool(p.correction), p.seed, sampler=p.sampler,
                                      temperature=p.temperature)
             mode = CorrectionMode(self.corrector) if p.correction and self.corrector else None
             t0 = time.perf_counter()
             parts: list[Motion] = []
-            for w in self.predictor.rollout(past, pts, p.horizon, samples=p.samples,
-                                            steps=p.steps, seed=p.seed,
-                                            sampler=self.batcher.sampler(cancel, deadline),
-                                            correction=mode, ddim=p.sampler == "ddim",
-                                            temperature=p.temperature):
-                if not _finite(w.future):
+            for w in predictor.rollout(past, pts, p.horizon, samples=p.samples, steps=p.steps,
+                                       seed=p.seed, run=batcher.runner(cancel, deadline),
+                                       correction=mode, ddim=p.sampler == "ddim",
+                                       temperature=p.temperature):
+                frames = batcher.call(functools.partial(_frames_if_finite, w.future))
+                if frames is None:
                     raise OutOfRange("past", "the forecast is not finite: the past lies "
                                      "outside the range the model was trained on")
                 summary.windows += 1
                 parts.append(w.future)
-                yield WindowOut(w.index, w.first_frame, frames_of(w.future),
+                yield WindowOut(w.index, w.first_frame, frames,
                                 {"index": w.index, "first_frame": w.first_frame,
                                  "frames": w.future.frames, "corrected_steps": w.corrections,
                                  "reference": w.reference, "compute_seconds": w.seconds})
-            summary.consensus_sample = medoid(Motion.concat(parts, 1))
+            summary.consensus_sample = batcher.call(lambda: medoid(Motion.concat(parts, 1)))
             summary.compute_seconds = time.perf_counter() - t0
             yield summary
         finally:
             self._release()
+
+
+def _past_of(p: ValidRequest, points: np.ndarray) -> tuple[Motion, torch.Tensor]:
+    """A checked request's past (1, H) and its object's points (1, P, 3) as tensors."""
+    as_t = lambda a: torch.tensor(a, dtype=torch.float32)[None]  # noqa: E731
+    return (Motion(as_t(p.joints), quat_to_matrix(as_t(p.object_rotation)),
+                   as_t(p.object_translation)), torch.from_numpy(points)[None])
+
+
+def _frames_if_finite(m: Motion) -> list[list[dict]] | None:
+    return frames_of(m) if _finite(m) else None
 
 
 def _finite(m: Motion) -> bool:

@@ -13,7 +13,8 @@ QUEUE_WAIT = Histogram("interdiff_queue_wait_seconds", "Wait of a window before 
 BATCH_ROWS = Histogram("interdiff_batch_rows", "Sample rows per batched network call",
                        buckets=(1, 2, 4, 8, 16, 32, 64, 128))
 STEPS = Counter("interdiff_diffusion_steps_total", "Diffusion steps run (per window)")
-STEP_SECONDS = Counter("interdiff_diffusion_step_seconds_total", "Time in network calls")
+STEP_SECONDS = Counter("interdiff_diffusion_step_seconds_total",
+                       "Time in batched steps (the network and the hooks)")
 IN_FLIGHT = Gauge("interdiff_requests_in_flight", "Prediction requests admitted")
 CACHE = Counter("interdiff_cache_total", "Object geometry cache lookups", ["cache", "result"])
 REDIS_ERRORS = Counter("interdiff_redis_errors_total", "Failed Redis calls")

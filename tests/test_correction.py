@@ -111,7 +111,7 @@ def test_plausible_sample_left_alone():
     hook, m, norm = _hook(True, scheduled_steps(cosine()))
     x0 = norm.normalize(m.to_features())
     out = hook(x0, sampling.StepInfo(index=0, t=0, num_train_timesteps=1000))
-    assert out is x0 and hook.applied == []
+    assert not out.applied and out.x0 is x0 and hook.applied == []
 
 
 class Fixed:
@@ -178,7 +178,9 @@ def test_batched_corrections_equal_one_by_one():
         alone = [correct_many([(hook_a, x_a, infos[0])])[0],
                  correct_many([(hook_b, x_b, infos[1])])[0]]
     for t, a in zip(together, alone, strict=True):
-        torch.testing.assert_close(t, a, atol=1e-5, rtol=1e-5)
-    assert not torch.equal(together[0], x_a)  # corrected
+        assert t.applied == a.applied
+        torch.testing.assert_close(t.x0, a.x0, atol=1e-5, rtol=1e-5)
+    assert together[0].applied and not torch.equal(together[0].x0, x_a)  # corrected
     not_due = sampling.StepInfo(1, 7, 1000)  # t = 7 is not a scheduled noise level
-    assert correct_many([(hook_a, x_a, not_due)])[0] is x_a
+    skipped = correct_many([(hook_a, x_a, not_due)])[0]
+    assert not skipped.applied and skipped.x0 is x_a

@@ -64,7 +64,7 @@ def test_sampler_contract(steps, ddim):
 
     def hook(x0, info):
         calls.append(info.t)
-        return x0 + 0.0  # a new tensor: counts as applied
+        return sampling.Hooked(x0 + 0.0, True)
 
     with torch.no_grad():
         a = sampling.sample(net, respace(cosine(), steps), cond, shape,
@@ -85,7 +85,7 @@ def test_hook_at_selected_steps_only():
     sched = respace(cosine(), 50)
 
     def hook(x0, info):
-        return x0 * 1.0 if info.t < 500 else x0  # unchanged object: not applied
+        return sampling.Hooked(x0 * 1.0, info.t < 500)
 
     with torch.no_grad():
         out = sampling.sample(net, sched, cond, (2, PAST + FUTURE, FEATURE_DIMS),
@@ -151,13 +151,14 @@ def test_rollout_horizon_and_joins():
     m = _procedural_windows(2)
     pts = torch.randn(2, 64, 3)
     pasts = []
+    window = pred.window
 
-    def factory(past, points):
+    def spy(past, points, **kw):
         pasts.append(past)
-        return None
+        return window(past, points, **kw)
 
-    windows = list(pred.rollout(m.frame_slice(0, PAST), pts, 60, samples=3, steps=5,
-                                hook_factory=factory))
+    pred.window = spy
+    windows = list(pred.rollout(m.frame_slice(0, PAST), pts, 60, samples=3, steps=5))
     assert [w.future.frames for w in windows] == [25, 25, 10]
     assert [w.first_frame for w in windows] == [0, 25, 50]
     assert all(w.future.joints.shape[0] == 6 for w in windows)  # B * S, element-major

@@ -36,6 +36,18 @@ def _cond(seed: int, b: int = 2) -> Condition:
 SHAPE = (2, PAST + FUTURE, FEATURE_DIMS)
 
 
+def _window(net, steps: int, seed: int, threads: list | None = None):
+    """A window coroutine over one plain reverse process (its result: the sample's x0);
+    ``threads`` records the thread that prepares and finishes it."""
+    if threads is not None:
+        threads.append(threading.current_thread())
+    out = yield sampling.start(net, respace(cosine(), steps), _cond(seed), SHAPE,
+                               torch.Generator().manual_seed(seed))
+    if threads is not None:
+        threads.append(threading.current_thread())
+    return out.x0
+
+
 def test_batched_steps_equal_unbatched(net):
     """Concurrent requests run through shared network calls and get their own answers."""
     b = Batcher(net, max_rows=64, max_wait_s=0.05)
@@ -50,9 +62,10 @@ def test_batched_steps_equal_unbatched(net):
         net.decode = counting
         results = {}
 
+        where: list[threading.Thread] = []
+
         def run(k: int, steps: int) -> None:
-            results[k] = b.sampler()(net, respace(cosine(), steps), _cond(k), SHAPE,
-                                     torch.Generator().manual_seed(k)).x0
+            results[k] = b.runner()(_window(net, steps, k, where))
 
         threads = [threading.Thread(target=run, args=(k, 10 + 5 * k)) for k in range(3)]
         for t in threads:
@@ -65,6 +78,8 @@ def test_batched_steps_equal_unbatched(net):
         b.close()
     assert max(batched_calls) > 2  # at least one call carried rows of several requests
     assert len(batched_calls) < 10 + 15 + 20  # fewer calls than running them one by one
+    # Each window was prepared and finished on the batcher's thread, none on its caller's.
+    assert {t.name for t in where} == {"torch"} and len(where) == 6
     with torch.no_grad():
         for k in range(3):
             alone = sampling.sample(net, respace(cosine(), 10 + 5 * k), _cond(k), SHAPE,
@@ -80,13 +95,14 @@ def test_batcher_cancel_and_deadline(net):
         cancel = threading.Event()
         cancel.set()
         with pytest.raises(Cancelled):
-            b.sampler(cancel)(net, respace(cosine(), 1000), _cond(0), SHAPE)
+            b.runner(cancel)(_window(net, 1000, 0))
         with pytest.raises(DeadlineExceeded):
-            b.sampler(None, time.monotonic() + 0.05)(net, respace(cosine(), 1000), _cond(0),
-                                                     SHAPE)
-        # The worker still serves after dropping jobs.
-        out = b.sampler()(net, respace(cosine(), 3), _cond(1), SHAPE)
-        assert out.x0.shape == SHAPE
+            b.runner(None, time.monotonic() + 0.05)(_window(net, 1000, 0))
+        # The worker still serves after dropping jobs, and runs functions on its thread.
+        assert b.runner()(_window(net, 3, 1)).shape == SHAPE
+        assert b.call(lambda: threading.current_thread().name) == "torch"
+        with pytest.raises(ZeroDivisionError):
+            b.call(lambda: 1 / 0)
     finally:
         b.close()
 
@@ -145,8 +161,7 @@ def test_cancelling_one_of_several_jobs_leaves_the_others_running(net):
 
         def run(k: int) -> None:
             try:
-                results[k] = b.sampler(cancels[k])(net, respace(cosine(), 300), _cond(k),
-                                                   SHAPE).x0.shape
+                results[k] = b.runner(cancels[k])(_window(net, 300, k)).shape
             except Cancelled as e:
                 results[k] = e
 
