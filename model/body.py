@@ -113,6 +113,7 @@ def _marker_table() -> tuple[tuple[str, str, float, tuple[float, float, float]],
 
 
 MARKERS = _marker_table()
+MOVED = 1e-6  # m: a marker pushed less than this far was on the union's surface already
 MARKER_NAMES = tuple(m[0] for m in MARKERS)
 NUM_MARKERS = len(MARKERS)
 assert NUM_MARKERS == 67, NUM_MARKERS
@@ -157,6 +158,10 @@ class CapsuleBody:
         assert self._radii.shape == (len(_BONES),)
         self._start = [JOINT[b[1]] for b in _BONES]
         self._end = [b[2] for b in _BONES]
+        # The marker table as tensors: each marker's bone, place along it, direction.
+        self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
+        self._marker_s = torch.tensor([m[2] for m in MARKERS])
+        self._marker_dir = torch.tensor([m[3] for m in MARKERS])
 
     def _points(self, joints: torch.Tensor, scale: torch.Tensor) -> dict[str, torch.Tensor]:
         pts = {name: joints[..., i, :] for name, i in JOINT.items()}
@@ -166,43 +171,51 @@ class CapsuleBody:
             pts[name] = pts[root] + d * length * scale[..., None]
         return pts
 
-    def _scale(self, joints: torch.Tensor) -> torch.Tensor:
-        b, t = joints.shape[:2]
+    def scale(self, joints: torch.Tensor) -> torch.Tensor:
+        """(B, T, J, 3) -> (B,): each body's size relative to the reference adult (1 when
+        the config does not scale), from the mean skeleton over the frames given."""
         if not self.config.scale_with_size:
-            return joints.new_ones(b, t)
-        s = skeleton_size(joints) / self.config.reference_size  # (B,)
-        return s[:, None].expand(b, t)
+            return joints.new_ones(joints.shape[0])
+        return skeleton_size(joints) / self.config.reference_size
 
-    def capsules(self, joints: torch.Tensor) -> Capsules:
-        """(B, T, J, 3) -> capsules with a, b (B, T, K, 3) and r (B, T, K)."""
+    def capsules(self, joints: torch.Tensor, scale: torch.Tensor | None = None) -> Capsules:
+        """(B, T, J, 3) -> capsules with a, b (B, T, K, 3) and r (B, T, K).
+
+        ``scale`` (B,): the bodies' sizes (``scale``), when known from other frames (a
+        forecast's past); by default from these joints.
+        """
         assert joints.ndim == 4 and joints.shape[-2:] == (22, 3), joints.shape
-        scale = self._scale(joints)
+        rows, frames = joints.shape[:2]
+        scale = (self.scale(joints) if scale is None else scale)[:, None].expand(rows, frames)
         pts = self._points(joints, scale)
         a = joints[..., self._start, :]
         b = torch.stack([pts[n] for n in self._end], dim=-2)
         r = self._radii.to(joints) * scale[..., None]
         return Capsules(a, b, r)
 
-    def signed_distance(self, joints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    def signed_distance(self, joints: torch.Tensor, points: torch.Tensor,
+                        scale: torch.Tensor | None = None) -> torch.Tensor:
         """Signed distance of points (B, T, N, 3) to the body of joints (B, T, J, 3) -> (B, T, N).
 
         Negative inside. The union of capsules: the minimum over capsules of the distance to
         each capsule's segment minus its radius, exact outside the body; differentiable.
+        ``scale``: as for ``capsules``.
         """
-        c = self.capsules(joints)
+        c = self.capsules(joints, scale)
         return capsule_sdf(c, points)
 
-    def markers(self, joints: torch.Tensor) -> torch.Tensor:
-        """(B, T, J, 3) -> (B, T, M, 3) marker positions on the body surface."""
-        c = self.capsules(joints)
+    def markers(self, joints: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, J, 3) -> (B, T, M, 3) marker positions on the body surface (``scale``: as
+        for ``capsules``)."""
+        c = self.capsules(joints, scale)
         yaw = heading(joints)  # (B, T)
         fwd = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
         up = torch.zeros_like(fwd)
         up[..., 2] = 1.0
         left = torch.linalg.cross(up, fwd)
-        bone = torch.tensor([BONE[m[1]] for m in MARKERS], device=joints.device)
-        s = torch.tensor([m[2] for m in MARKERS], dtype=joints.dtype, device=joints.device)
-        local = torch.tensor([m[3] for m in MARKERS], dtype=joints.dtype, device=joints.device)
+        bone = self._marker_bone.to(joints.device)
+        s = self._marker_s.to(joints)
+        local = self._marker_dir.to(joints)
         d = (local[:, 0, None] * fwd[..., None, :] + local[:, 1, None] * left[..., None, :]
              + local[:, 2, None] * up[..., None, :])  # (B, T, M, 3)
         a, b, r = c.a[..., bone, :], c.b[..., bone, :], c.r[..., bone]
@@ -215,10 +228,18 @@ class CapsuleBody:
         base = a + s.clamp(max=1.0)[:, None] * (b - a)
         m = base + r[..., None] * direction
         # A marker that falls inside a neighbouring capsule moves onto that capsule's surface
-        # along its normal, repeated until it lies on the union's surface.
-        for _ in range(2):
-            depth, normal = _deepest(c, m)
-            m = m - depth.clamp(max=0.0)[..., None] * normal
+        # along its normal, and once more if that put it inside another. A marker the first
+        # pass leaves alone (or moves by less than a micrometre: it sat on its own capsule's
+        # surface, within rounding) lies outside every capsule, so the second pass looks only
+        # at the markers the first one moved.
+        depth, normal = _deepest(c, m)
+        m = m - depth.clamp(max=0.0)[..., None] * normal
+        moved = (depth < -MOVED).nonzero(as_tuple=True)  # index tensors over (B, T, M)
+        if moved[0].numel():
+            bt = moved[:-1]
+            sub = Capsules(c.a[bt], c.b[bt], c.r[bt])  # (n, K, ...): each moved marker's body
+            depth, normal = _deepest(sub, m[moved][:, None])
+            m = m.index_put(moved, m[moved] - depth[:, 0].clamp(max=0.0)[:, None] * normal[:, 0])
         return m
 
     def surface_samples(self, joints: torch.Tensor, count: int,
@@ -258,15 +279,46 @@ class CapsuleBody:
         return mesh
 
 
+def _segments(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each point's nearest position along each capsule's segment, t in [0, 1], and its
+    distance to the segment: capsules (..., K, *), points (..., N, 3) -> (..., N, K) twice.
+
+    By dot products (two batched matrix products) rather than by the (..., N, K, 3) offsets,
+    which is 2-3x cheaper; the coordinates are taken relative to the first capsule's start so
+    that the squared terms stay small (rounding: below a micrometre for bodies); distances
+    below a micrometre read as one, which keeps the gradient finite on the segment itself.
+    """
+    lead, n, k = points.shape[:-2], points.shape[-2], c.a.shape[-2]
+    origin = c.a[..., :1, :]
+    a = (c.a - origin).expand(*lead, k, 3).reshape(-1, k, 3)
+    ab = (c.b - c.a).expand(*lead, k, 3).reshape(-1, k, 3)
+    p = (points - origin).reshape(-1, n, 3)
+    proj = torch.bmm(p, ab.transpose(1, 2)) - (a * ab).sum(-1)[:, None]  # (L, N, K): ap . ab
+    ab2 = (ab * ab).sum(-1).clamp_min(1e-12)[:, None]
+    t = (proj / ab2).clamp(0.0, 1.0)
+    ap2 = ((p * p).sum(-1)[:, :, None] - 2 * torch.bmm(p, a.transpose(1, 2))
+           + (a * a).sum(-1)[:, None])  # |p - a|^2
+    sq = ap2 - t * (2 * proj - t * ab2)  # |p - a - t ab|^2
+    return t.reshape(*lead, n, k), sq.clamp_min(1e-12).sqrt().reshape(*lead, n, k)
+
+
 def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Union SDF at points (..., N, 3) and the outward normal of the capsule that decides it."""
-    ab = c.b - c.a
-    ap = points[..., :, None, :] - c.a[..., None, :, :]  # (..., N, K, 3)
-    denom = (ab * ab).sum(-1).clamp_min(1e-12)[..., None, :]
-    t = ((ap * ab[..., None, :, :]).sum(-1) / denom).clamp(0.0, 1.0)
-    offset = ap - t[..., None] * ab[..., None, :, :]  # from the segment to the point
-    length = offset.norm(dim=-1)
-    d = length - c.r[..., None, :]
+    """Union SDF at points (..., N, 3) and the outward normal of the capsule that decides it.
+
+    ``_segments`` ranks the capsules; the two best are measured again exactly (by their
+    offsets), so that a near tie is decided as precisely as the direct formula would.
+    """
+    _, length = _segments(c, points)
+    best = (length - c.r[..., None, :]).topk(2, dim=-1, largest=False).indices  # (..., N, 2)
+    shape = (*points.shape[:-1], c.a.shape[-2], 3)
+    idx = best[..., None].expand(*best.shape, 3)
+    a = c.a[..., None, :, :].expand(shape).gather(-2, idx)  # (..., N, 2, 3)
+    ab = (c.b - c.a)[..., None, :, :].expand(shape).gather(-2, idx)
+    r = c.r[..., None, :].expand(shape[:-1]).gather(-1, best)  # (..., N, 2)
+    ap = points[..., None, :] - a
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
+    offset = ap - t[..., None] * ab  # from each segment to the point
+    d = offset.norm(dim=-1) - r
     k = d.argmin(dim=-1, keepdim=True)  # (..., N, 1)
     off = offset.gather(-2, k[..., None].expand(*k.shape, 3)).squeeze(-2)
     normal = off / off.norm(dim=-1, keepdim=True).clamp_min(1e-9)
@@ -275,13 +327,8 @@ def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
-    ab = c.b - c.a  # (..., K, 3)
-    ap = points[..., :, None, :] - c.a[..., None, :, :]  # (..., N, K, 3)
-    denom = (ab * ab).sum(-1).clamp_min(1e-12)[..., None, :]
-    t = ((ap * ab[..., None, :, :]).sum(-1) / denom).clamp(0.0, 1.0)  # (..., N, K)
-    closest = c.a[..., None, :, :] + t[..., None] * ab[..., None, :, :]
-    d = (points[..., :, None, :] - closest).norm(dim=-1) - c.r[..., None, :]
-    return d.min(dim=-1).values
+    _, length = _segments(c, points)
+    return (length - c.r[..., None, :]).min(dim=-1).values
 
 
 PARENTS = SMPL_PARENTS  # re-exported for viewers that draw the skeleton

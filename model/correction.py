@@ -89,14 +89,18 @@ class Corrector:
         return Corrector(net, meta=meta)
 
     def predict(self, joints: torch.Tensor, past_rot: torch.Tensor, past_trans: torch.Tensor,
-                markers: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                markers: torch.Tensor | None = None, nodes: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Every node's forecast of the object, back in the canonical frame.
 
         Args:
             joints: (B, T, J, 3) the human over the whole window (past and current estimate).
             past_rot, past_trans: (B, H, 3, 3), (B, H, 3) the past object motion.
+            markers: (B, T, M, 3) the body's markers, when the caller has them.
+            nodes: (B,) one node per row: return only its forecast.
         Returns:
-            (B, N, T, 3, 3) rotations and (B, N, T, 3) translations.
+            (B, N, T, 3, 3) rotations and (B, N, T, 3) translations; with ``nodes``,
+            (B, T, 3, 3) and (B, T, 3).
         """
         t = joints.shape[1]
         f = reference_frames(joints, self.body, markers)
@@ -108,6 +112,9 @@ class Corrector:
         rt = torch.cat([rt, rt[:, :, -1:].expand(-1, -1, pad, -1)], 2)
         x = torch.cat([rotations.matrix_to_6d(rr), rt], -1)  # (B, N, T, 9)
         y = self.net(x, f.origin)
+        if nodes is not None:
+            rows = torch.arange(y.shape[0])
+            y, f = y[rows, nodes], Frames(f.origin[rows, nodes], f.rotation[rows, nodes])
         return from_reference(rotations.sixd_to_matrix(y[..., :6]), y[..., 6:], f)
 
 
@@ -128,11 +135,14 @@ def second_half_steps(schedule: Schedule) -> frozenset[int]:
 
 
 def contact_counts(body: CapsuleBody, m: Motion, points: torch.Tensor,
-                   markers: torch.Tensor | None = None) -> torch.Tensor:
-    """(B, M): in how many frames of m each marker is within CONTACT of the object."""
-    markers = body.markers(m.joints) if markers is None else markers
-    d = marker_object_distance(markers, object_points_world(m, points))
-    return (d < CONTACT).sum(1)
+                   markers: torch.Tensor | None = None,
+                   distance: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, M): in how many frames of m each marker is within CONTACT of the object.
+    ``markers`` (B, T, M, 3), or their ``distance`` to the object (B, T, M): when known."""
+    if distance is None:
+        markers = body.markers(m.joints) if markers is None else markers
+        distance = marker_object_distance(markers, object_points_world(m, points))
+    return (distance < CONTACT).sum(1)
 
 
 def choose_reference(counts: torch.Tensor) -> torch.Tensor:
@@ -145,13 +155,18 @@ def choose_reference(counts: torch.Tensor) -> torch.Tensor:
 
 
 def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = EPSILON1,
-              eps2: float = CONTACT, markers: torch.Tensor | None = None) -> torch.Tensor:
-    """(B,) bool: penetration below eps1 and, in every frame, some marker within eps2."""
+              eps2: float = CONTACT, markers: torch.Tensor | None = None,
+              scale: torch.Tensor | None = None, distance: torch.Tensor | None = None
+              ) -> torch.Tensor:
+    """(B,) bool: penetration below eps1 and, in every frame, some marker within eps2.
+    ``markers`` (B, T, M, 3) or their ``distance`` to the object (B, T, M), and ``scale``
+    (B,), the body's size: when the caller has them."""
     wp = object_points_world(m, points)
-    depth = (-body.signed_distance(m.joints, wp)).clamp(min=0).mean((1, 2))
-    markers = body.markers(m.joints) if markers is None else markers
-    near = marker_object_distance(markers, wp).min(-1).values < eps2
-    return (depth < eps1) & near.all(1)
+    depth = (-body.signed_distance(m.joints, wp, scale)).clamp(min=0).mean((1, 2))
+    if distance is None:
+        markers = body.markers(m.joints, scale) if markers is None else markers
+        distance = marker_object_distance(markers, wp)
+    return (depth < eps1) & (distance.min(-1).values < eps2).all(1)
 
 
 def blend(x0: torch.Tensor, corrected: torch.Tensor, t: float | torch.Tensor,
@@ -184,6 +199,17 @@ class CorrectionHook:
     relative: bool = True
     applied: list[int] = field(default_factory=list)
     references: list[int] = field(default_factory=list)
+    _past_body: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+
+    def past_body(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The body's size (B,) and markers (B, H, M, 3) over the past, computed once: the
+        past is known, so the corrector and the gate use it as it is, and the body's size
+        as the past shows it (the estimate's own bones are only an estimate)."""
+        if self._past_body is None:
+            body = self.corrector.body
+            scale = body.scale(self.past.joints)
+            self._past_body = scale, body.markers(self.past.joints, scale)
+        return self._past_body
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return correct_many([(self, x0, info)])[0]
@@ -212,50 +238,52 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     scheduled step, or every sample already plausible).
     """
     unchanged = [Hooked(x0, False) for _, x0, _ in calls]
-    due = [(h, x0, info) for h, x0, info in calls if info.index in h.steps]
+    due = [k for k, (h, _, info) in enumerate(calls) if info.index in h.steps]
     if not due:
         return unchanged
-    hook0 = due[0][0]
-    assert all(h.corrector is hook0.corrector for h, _, _ in due), \
+    hooks = [calls[k][0] for k in due]
+    assert all(h.corrector is hooks[0].corrector for h in hooks), \
         "batched hooks must share the corrector"
-    body = hook0.corrector.body
-    sizes = [x0.shape[0] for _, x0, _ in due]
+    body = hooks[0].corrector.body
+    sizes = [calls[k][1].shape[0] for k in due]
     # Each hook's own map (a residual target is bound to its pasts) to features and back.
-    feats = torch.cat([h.normalize.denormalize(x0) for h, x0, _ in due])
+    feats = torch.cat([calls[k][0].normalize.denormalize(calls[k][1]) for k in due])
     per_row = lambda values: torch.cat([torch.full((n,), v) for n, v in zip(sizes, values,  # noqa: E731
                                                                             strict=True)])
-    gate = per_row([h.gate for h, _, _ in due]).bool()
-    relative = per_row([h.relative for h, _, _ in due]).bool()
-    t_rows = per_row([float(info.t) for _, _, info in due])
-    t_max = due[0][2].num_train_timesteps
-    points = torch.cat([h.points for h, _, _ in due])
-    past_rot = torch.cat([h.past.object_rotation for h, _, _ in due])
-    past_trans = torch.cat([h.past.object_translation for h, _, _ in due])
-    m = Motion.from_features(feats)
-    fut = m.frame_slice(PAST)
-    markers = body.markers(m.joints)  # (R, T, M, 3), shared by the gate and the corrector
-    todo = ~gate | ~plausible(body, fut, points, markers=markers[:, PAST:])
+    gate = per_row([h.gate for h in hooks]).bool()
+    relative = per_row([h.relative for h in hooks]).bool()
+    t_rows = per_row([float(calls[k][2].t) for k in due])
+    t_max = calls[due[0]][2].num_train_timesteps
+    points = torch.cat([h.points for h in hooks])
+    past = Motion.concat([h.past for h in hooks], 0)
+    scale = torch.cat([h.past_body()[0] for h in hooks])
+    fut = Motion.from_features(feats[:, PAST:])
+    # Only the future is estimated: the past's markers and the body's size are the hooks'.
+    markers = body.markers(fut.joints, scale)  # (R, F, M, 3), shared by gate and corrector
+    distance = marker_object_distance(markers, object_points_world(fut, points))
+    todo = ~gate | ~plausible(body, fut, points, scale=scale, distance=distance)
     if not todo.any():
         return unchanged
-    rot, trans = hook0.corrector.predict(m.joints, past_rot, past_trans, markers)
     ref = torch.where(relative, choose_reference(contact_counts(body, fut, points,
-                                                                markers[:, PAST:])), 0)
-    rows = torch.arange(feats.shape[0])
-    corrected = torch.cat([rotations.matrix_to_6d(rot[rows, ref]), trans[rows, ref]], -1)
+                                                                distance=distance)), 0)
+    rot, trans = hooks[0].corrector.predict(
+        torch.cat([past.joints, fut.joints], 1), past.object_rotation, past.object_translation,
+        torch.cat([torch.cat([h.past_body()[1] for h in hooks]), markers], 1), nodes=ref)
+    corrected = torch.cat([rotations.matrix_to_6d(rot), trans], -1)
     obj = slice(HUMAN_DIMS, None)
     mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], t_rows[:, None, None], t_max)
     new = feats.clone()
     new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
-    results: dict[int, Hooked] = {}
+    out = list(unchanged)
     start = 0
-    for (h, x0, info), n in zip(due, sizes, strict=True):
+    for k, h, n in zip(due, hooks, sizes, strict=True):
         rows_todo = todo[start:start + n]
         if rows_todo.any():
-            h.applied.append(info.t)
+            h.applied.append(calls[k][2].t)
             h.references = ref[start:start + n][rows_todo].tolist()
-            results[id(x0)] = Hooked(h.normalize.normalize(new[start:start + n]), True)
+            out[k] = Hooked(h.normalize.normalize(new[start:start + n]), True)
         start += n
-    return [results.get(id(x0), u) for (_, x0, _), u in zip(calls, unchanged, strict=True)]
+    return out
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from model.diffusion.schedule import cosine, respace
 from model.diffusion.target import Target
 from model.geometry import hand_object_distance
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
-from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser
+from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDecoder
 
 SHAPE_POINTS = 256  # points the shape encoder sees per window (a seeded subset)
 DEFAULT_STEPS = 50
@@ -85,16 +85,19 @@ class Predictor:
     it diffuses: ``model.diffusion.target``), ready to forecast."""
 
     def __init__(self, net: InteractionDenoiser, normalizer: Normalizer,
-                 meta: dict | None = None, target: Target | None = None) -> None:
+                 meta: dict | None = None, target: Target | None = None, *,
+                 traced: bool = False) -> None:
         self.base_schedule = cosine(net.config.num_train_timesteps)
         self.network = net.eval()  # the module; ``net`` is it as the sampler calls it
-        self.net = denoiser(net, self.base_schedule)
+        self.net = denoiser(TracedDecoder(net) if traced else net, self.base_schedule)
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
 
     @staticmethod
-    def load(path: str | Path) -> Predictor:
+    def load(path: str | Path, *, traced: bool = False) -> Predictor:
+        """A checkpoint's predictor; ``traced``: its decoder run as a TorchScript graph
+        (``model.nets.denoiser.TracedDecoder``), as the service serves it."""
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         net = InteractionDenoiser(DenoiserConfig(**ckpt["config"]))
         net.load_state_dict(ckpt["model"])
@@ -102,7 +105,7 @@ class Predictor:
         target = Target.from_dict(ckpt["target"]) if "target" in ckpt else None
         meta = {k: v for k, v in ckpt.items()
                 if k not in ("model", "optimizer", "normalizer", "target", "ema")}
-        return Predictor(net, norm, meta, target)
+        return Predictor(net, norm, meta, target, traced=traced)
 
     def window(
         self,

@@ -30,7 +30,6 @@ from typing import Any, TypeVar
 import torch
 
 from model.diffusion import sampling
-from model.nets.denoiser import InteractionDenoiser
 from model.predictor import Runner, Window, WindowResult
 from service import metrics
 from service.errors import Cancelled, DeadlineExceeded, NotReady
@@ -62,7 +61,7 @@ class Batcher:
     """``thread=True``: the batcher runs on a thread of its own. False: the caller runs it
     with ``serve`` on a thread of its choosing (the service's main thread: see above)."""
 
-    def __init__(self, net: InteractionDenoiser, max_rows: int, max_wait_s: float, *,
+    def __init__(self, net: sampling.Denoiser, max_rows: int, max_wait_s: float, *,
                  thread: bool = True) -> None:
         self.net, self.max_rows, self.max_wait_s = net, max_rows, max_wait_s
         self._incoming: queue.SimpleQueue[_Task] = queue.SimpleQueue()

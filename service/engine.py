@@ -165,7 +165,7 @@ class Engine:
             if s.torch_threads:
                 torch.set_num_threads(s.torch_threads)
             t0 = time.perf_counter()
-            self.predictor = Predictor.load(s.diffusion_checkpoint)
+            self.predictor = Predictor.load(s.diffusion_checkpoint, traced=s.torchscript)
             if s.corrector_checkpoint is not None and s.corrector_checkpoint.exists():
                 self.corrector = Corrector.load(s.corrector_checkpoint)
                 log.info("corrector %s loaded", s.corrector_checkpoint)

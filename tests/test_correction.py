@@ -18,7 +18,7 @@ from model.correction import (
 from model.data import procedural
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
-from model.hoi import PAST, Motion, canonical_frame, to_canonical
+from model.hoi import HUMAN_DIMS, PAST, Motion, canonical_frame, to_canonical
 from model.nets.dct import dct, dct_matrix, idct
 from model.nets.stgnn import CorrectorConfig, InteractionPredictor
 from model.predictor import Normalizer
@@ -184,3 +184,32 @@ def test_batched_corrections_equal_one_by_one():
     not_due = sampling.StepInfo(1, 7, 1000)  # t = 7 is not a scheduled noise level
     skipped = correct_many([(hook_a, x_a, not_due)])[0]
     assert not skipped.applied and skipped.x0 is x_a
+
+
+def test_correction_from_the_known_past_equals_the_whole_window_formula():
+    """The hook computes the past's markers and the body's size once and estimates only the
+    future; where the estimate's past frames are the past itself, that is the corrector run
+    over the whole window (markers of every frame, the reference chosen from the future's
+    contacts, the chosen node's forecast blended in)."""
+    hook, m, norm = _hook(False, scheduled_steps(cosine()))
+    torch.nn.init.normal_(hook.corrector.net.out.lin.weight, std=0.05)  # a non-trivial net
+    g = torch.Generator().manual_seed(3)
+    feats = m.to_features()
+    feats[:, PAST:] += 0.01 * torch.randn(feats[:, PAST:].shape, generator=g)
+    est = Motion.from_features(feats)
+    info = sampling.StepInfo(0, 250, 1000)
+    with torch.no_grad():
+        out = hook(norm.normalize(feats), info)
+        body = hook.corrector.body
+        scale = body.scale(hook.past.joints)
+        markers = body.markers(est.joints, scale)
+        rot, trans = hook.corrector.predict(est.joints, hook.past.object_rotation,
+                                            hook.past.object_translation, markers)
+        ref = choose_reference(contact_counts(body, est.frame_slice(PAST), hook.points,
+                                              markers[:, PAST:]))
+        expected = feats.clone()
+        expected[:, PAST:, HUMAN_DIMS:] = blend(
+            feats[:, PAST:, HUMAN_DIMS:], torch.cat([rotations.matrix_to_6d(rot[0, ref[0], PAST:]),
+                                             trans[0, ref[0], PAST:]], -1)[None], 250, 1000)
+    assert out.applied and int(ref[0]) > 0  # a marker reference: the relative path
+    torch.testing.assert_close(norm.denormalize(out.x0), expected, atol=1e-5, rtol=1e-5)

@@ -208,3 +208,27 @@ def test_qna_option_is_local_and_trains():
     out.square().mean().backward()
     assert out.shape == (2, PAST + FUTURE, FEATURE_DIMS)
     assert net.qna[0].query.grad is not None
+
+
+@pytest.mark.parametrize("shipped", [False, True])
+def test_traced_decoder_gives_the_same_forecast(shipped):
+    """The service runs the decoder as a frozen TorchScript graph; the forecast is the eager
+    one to rounding, for batch sizes other than the one it was traced at."""
+    from pathlib import Path
+
+    if shipped:
+        path = Path(__file__).resolve().parents[1] / "checkpoints" / "diffusion.pt"
+        eager, traced = Predictor.load(path), Predictor.load(path, traced=True)
+    else:
+        pred = _predictor()
+        eager = pred
+        traced = Predictor(pred.network, pred.normalizer, traced=True)
+    m = _procedural_windows(2)
+    pts = torch.randn(2, 64, 3) * 0.2
+    kw = {"samples": 3, "steps": 8, "seed": 5}
+    a = Motion.concat([w.future for w in eager.rollout(m.frame_slice(0, PAST), pts, 40, **kw)], 1)
+    b = Motion.concat([w.future for w in traced.rollout(m.frame_slice(0, PAST), pts, 40, **kw)],
+                      1)
+    assert a.joints.shape == (6, 40, 22, 3)
+    torch.testing.assert_close(b.joints, a.joints, atol=1e-4, rtol=0)
+    torch.testing.assert_close(b.object_translation, a.object_translation, atol=1e-4, rtol=0)

@@ -9,6 +9,7 @@ D features per frame, P points, W width.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 
 import torch
@@ -161,3 +162,40 @@ class InteractionDenoiser(nn.Module):
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
         return self.decode(x_t, t, self.encode(cond))
+
+
+class _Decode(nn.Module):
+    def __init__(self, net: InteractionDenoiser) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        return self.net.decode(x_t, t, memory)
+
+
+class TracedDecoder:
+    """The network with its decoder traced and frozen by TorchScript, for serving: the step
+    the sampler repeats, 0.64x eager's time for one row and 0.86x for sixteen on the 2-core
+    CPU, the same answer to rounding (``bench/denoiser.py``, ``docs/profile.md``). The
+    encoder (once per window) stays eager. Weights are frozen into the graph: wrap a trained
+    network. torch 2.13 marks ``torch.jit`` deprecated (it still works); the service's
+    ``INTERDIFF_TORCHSCRIPT=false`` runs eager torch instead."""
+
+    def __init__(self, net: InteractionDenoiser, example_rows: int = 5) -> None:
+        c = net.config
+        self.config, self.network, self.encode = c, net, net.encode
+        with torch.no_grad():
+            cond = Condition(torch.zeros(example_rows, c.past, c.features),
+                             torch.zeros(example_rows, 64, 3),
+                             torch.zeros(example_rows, c.past, c.contact_inputs)
+                             if c.contact_inputs else None)
+            example = (torch.zeros(example_rows, c.past + c.future, c.features),
+                       torch.zeros(example_rows, dtype=torch.long), net.encode(cond))
+            with warnings.catch_warnings():  # shape checks traced as constants; jit's notice
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self._decode = torch.jit.freeze(torch.jit.trace(_Decode(net.eval()).eval(),
+                                                                example))
+
+    def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        return self._decode(x_t, t, memory)
