@@ -25,25 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model.correction import CorrectionMode, Corrector  # noqa: E402
-from model.data import default_data_root, omomo  # noqa: E402
-from model.hoi import PAST, Motion  # noqa: E402
-from model.objects import ObjectAsset, surface_points  # noqa: E402
+from model.data import default_data_root, examples  # noqa: E402
 from model.predictor import Predictor  # noqa: E402
-
-
-def real_pasts(data: Path) -> dict[str, tuple[Motion, torch.Tensor]]:
-    """A past while the box is held and one while nobody touches it, with mesh points."""
-    seq = omomo.load_sequence(data / "omomo" / "sequences" / "sub8_largebox_000.pt")
-    asset = ObjectAsset.from_file(data / "omomo" / "objects" / "largebox" / "largebox.obj")
-    pts = torch.from_numpy(surface_points(asset).points)[None]
-    assert seq.contact is not None
-    held = int(seq.contact.float().nonzero()[len(seq.contact.nonzero()) // 2])
-    free = int((~seq.contact).float().nonzero()[0])
-    free = max(free, PAST)
-    out = {}
-    for name, end in (("held", held), ("not held", free)):
-        out[name] = (Motion.from_sequences([seq.slice(end - PAST, end)]), pts)
-    return out
 
 
 def main() -> None:
@@ -58,7 +41,7 @@ def main() -> None:
     torch.set_num_threads(1)
     models = {"old": Predictor.load(args.old), "new": Predictor.load(args.new)}
     mode = CorrectionMode(Corrector.load(args.corrector))
-    pasts = real_pasts(args.data)
+    pasts = examples.in_process(args.data)
     print(f"{time.strftime('%Y-%m-%d %H:%M')} UTC, {platform.machine()} "
           f"{platform.processor() or 'CPU'}, 1 torch thread; {args.horizon} frames, 50 steps, "
           f"correction on; old = {args.old}, new = {args.new}\n")

@@ -1,12 +1,16 @@
 """Load benchmark: N concurrent clients against a real service process.
 
-    python bench/load.py [--clients 1 4 16] [--requests 32] [--horizon 100]
+    python bench/load.py [--clients 1 4 16] [--requests 32] [--horizon 100] [--samples 1]
+                         [--past held|"not held"]
 
-For each batch setting (the batcher with INTERDIFF_MAX_BATCH=32, and without it: 1) the
-script starts ``python -m service`` on free ports, registers an OMOMO object, and for each
-N drives N client threads that together send ``--requests`` streaming predictions over HTTP
-(NDJSON). It prints p50 / p95 latency, time to the first window, throughput and errors.
-Bounded: every request has a timeout and the loop ends after the fixed request count.
+What users send (``model.data.examples``): the OMOMO large box registered from its mesh, a
+real past of ``sub8_largebox_000`` (while the box is held, by default), correction on. For
+each batch setting (the batcher with INTERDIFF_MAX_BATCH=32, and without it: 1) the script
+starts ``python -m service`` on free ports and for each N drives N client threads that
+together send ``--requests`` streaming predictions over HTTP (NDJSON). It prints p50 / p95
+latency, time to the first window, throughput and errors. Bounded: every request has a
+timeout and the loop ends after the fixed request count. The ratios of issue 10 (correction,
+samples, clients, first window, the published procedure) come from ``bench/serving.py``.
 """
 
 from __future__ import annotations
@@ -26,8 +30,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model.data import default_data_root, omomo  # noqa: E402
-from tests.servers import Service  # noqa: E402
+from model.data import default_data_root, examples  # noqa: E402
+from tests.servers import SHIPPED_ENV, Service  # noqa: E402
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -85,27 +89,25 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=0, help="0: the server default")
     ap.add_argument("--batches", type=int, nargs="+", default=[32, 1])
     ap.add_argument("--correction", default="true")
+    ap.add_argument("--samples", type=int, default=1)
+    ap.add_argument("--past", choices=("held", "not held"), default="held")
     args = ap.parse_args()
-    data = default_data_root() / "omomo"
-    seq = omomo.load_sequence(data / "sequences" / "sub8_largebox_001.pt")
-    past = {"joints": seq.joints[:10].tolist(),
-            "object_rotation": seq.object_rotation[:10].tolist(),
-            "object_translation": seq.object_translation[:10].tolist()}
+    data = default_data_root()
+    past = examples.past_json(examples.pasts(data)[args.past])
+    mesh = examples.mesh_path(data)
     rows = []
     for batch in args.batches:
         with tempfile.TemporaryDirectory() as tmp:
             env = {k: v for k, v in os.environ.items() if k.startswith("INTERDIFF_")}
-            env.update({"INTERDIFF_MAX_BATCH": str(batch), "INTERDIFF_QUEUE_SIZE": "64",
-                        "INTERDIFF_TORCH_THREADS": os.environ.get("INTERDIFF_TORCH_THREADS", "2"),
-                        "INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints/diffusion.pt"),
-                        "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints/corrector.pt"),
-                        "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048"})
+            env.update({**SHIPPED_ENV, "INTERDIFF_MAX_BATCH": str(batch),
+                        "INTERDIFF_QUEUE_SIZE": "64"})
             svc = Service(Path(tmp), **env).wait_ready(180)
             try:
-                pts = np.load(data / "objects" / "largebox" / "sample_points.npy").tolist()
-                oid = httpx.post(f"{svc.url}/v1/objects", json={"points": pts},
-                                 timeout=60).json()["object_id"]
-                body = {"object_id": oid, "past": past, "horizon": args.horizon, "seed": 0,
+                r = httpx.post(f"{svc.url}/v1/objects", timeout=120,
+                               files={"file": (mesh.name, mesh.read_bytes())})
+                r.raise_for_status()
+                body = {"object_id": r.json()["object_id"], "past": past,
+                        "horizon": args.horizon, "seed": 0, "samples": args.samples,
                         "correction": args.correction == "true"}
                 if args.steps:
                     body["steps"] = args.steps
@@ -116,8 +118,10 @@ def main() -> None:
                     print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
             finally:
                 svc.stop()
-    print(f"horizon {args.horizon}, correction {args.correction}, {args.requests} requests "
-          f"per row, machine: {os.cpu_count()} cores")
+    print(f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, horizon {args.horizon}, "
+          f"correction {args.correction}, {args.samples} sample(s), past {args.past}, object "
+          f"registered from its mesh, {args.requests} requests per row, machine: "
+          f"{os.cpu_count()} cores")
     print("| max batch | clients | p50 (s) | p95 (s) | first window p50 (s) | "
           "first window p95 (s) | throughput (req/s) | errors |")
     print("|---|---|---|---|---|---|---|---|")

@@ -35,29 +35,14 @@ from pathlib import Path
 import httpx
 import torch
 
-from model.data import default_data_root, omomo
+from model.data import default_data_root, examples
 from model.diffusion import sampling
-from model.hoi import PAST, Motion
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
-from model.objects import ObjectAsset, surface_points
 from model.predictor import Predictor
 from tests.servers import ROOT, SHIPPED_ENV, Service
 
 GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
          "clients": "at least 3.5x", "first": "at most 0.3", "paper": "at least 60x"}
-
-
-def pasts(data: Path) -> dict[str, dict]:
-    seq = omomo.load_sequence(data / "omomo" / "sequences" / "sub8_largebox_000.pt")
-    assert seq.contact is not None
-    held = int(seq.contact.float().nonzero()[len(seq.contact.nonzero()) // 2])
-    free = max(int((~seq.contact).float().nonzero()[0]), PAST)
-    out = {}
-    for name, end in (("held", held), ("not held", free)):
-        s = seq.slice(end - PAST, end)
-        out[name] = {"joints": s.joints.tolist(), "object_rotation": s.object_rotation.tolist(),
-                     "object_translation": s.object_translation.tolist()}
-    return out
 
 
 def encoder_every_step(pred: Predictor):
@@ -119,10 +104,10 @@ def main() -> int:
     rows: list[tuple[str, str, str, str]] = []
     try:
         c = httpx.Client(base_url=s.url, timeout=600)
-        mesh = data / "omomo" / "objects" / "largebox" / "largebox.obj"
+        mesh = examples.mesh_path(data)
         oid = c.post("/v1/objects", files={"file": (mesh.name, mesh.read_bytes())}).json()[
             "object_id"]
-        ps = pasts(data)
+        ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
 
         def predict(past: dict, **kw):
             def call() -> None:
@@ -174,10 +159,7 @@ def main() -> int:
         torch.manual_seed(0)
         paper = Predictor(InteractionDenoiser(CONFIGS["paper"]).eval(), shipped.normalizer,
                           {}, shipped.target)
-        seq = omomo.load_sequence(data / "omomo" / "sequences" / "sub8_largebox_000.pt")
-        end = int(seq.contact.float().nonzero()[len(seq.contact.nonzero()) // 2])
-        past_m = Motion.from_sequences([seq.slice(end - PAST, end)])
-        pts = torch.from_numpy(surface_points(ObjectAsset.from_file(mesh)).points)[None]
+        past_m, pts = examples.in_process(data)["held"]
         def published() -> None:
             list(paper.rollout(past_m, pts, 100, steps=1000, run=encoder_every_step(paper)))
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import httpx
 
-from bench.serving import alternate, pasts, throughput
-from model.data import default_data_root
+from bench.serving import alternate, throughput
+from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
 
 
@@ -35,8 +35,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     data = default_data_root()
-    mesh = data / "omomo" / "objects" / "largebox" / "largebox.obj"
-    past = pasts(data)["held"]
+    mesh = examples.mesh_path(data)
+    past = examples.past_json(examples.pasts(data)["held"])
     services: dict[str, Service] = {}
     objects: dict[str, str] = {}
     try:

@@ -19,9 +19,8 @@ from pathlib import Path
 
 import torch
 
-from bench.checkpoints import real_pasts
 from model.correction import CorrectionMode, Corrector
-from model.data import default_data_root
+from model.data import default_data_root, examples
 from model.predictor import Predictor
 from service.engine import Engine
 from service.settings import Settings
@@ -31,7 +30,7 @@ from tests.servers import ROOT
 def main() -> None:
     p = Predictor.load(ROOT / "checkpoints" / "diffusion.pt")
     mode = CorrectionMode(Corrector.load(ROOT / "checkpoints" / "corrector.pt"))
-    past, pts = real_pasts(default_data_root())["held"]
+    past, pts = examples.in_process(default_data_root())["held"]
 
     def median_s() -> float:
         times = []

@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> None:
     be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
     be.add_argument("--configs", nargs="+", default=["default", "paper"])
     be.add_argument("--repeats", type=int, default=3)
+    be.add_argument("--real-only", action="store_true",
+                    help="only the real requests (shipped checkpoints, OMOMO pasts)")
+    be.add_argument("--data", type=Path, default=None, help="the shared data (real requests)")
     # KEY=VALUE overrides may stand before or after the options.
     args, extra = parser.parse_known_args(argv)
     stray = [e for e in extra if e.startswith("-") or "=" not in e]

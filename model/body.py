@@ -157,19 +157,17 @@ class CapsuleBody:
         self._radii = torch.tensor(self.config.radii, dtype=torch.float32)
         assert self._radii.shape == (len(_BONES),)
         self._start = [JOINT[b[1]] for b in _BONES]
-        self._end = [b[2] for b in _BONES]
+        # Capsule ends index the joints followed by the end segments' tips.
+        tips = list(END_SEGMENTS)
+        self._end = [JOINT[b[2]] if b[2] in JOINT else len(JOINT) + tips.index(b[2])
+                     for b in _BONES]
+        self._tip_root = [JOINT[root] for root, _, _ in END_SEGMENTS.values()]
+        self._tip_towards = [JOINT[towards] for _, towards, _ in END_SEGMENTS.values()]
+        self._tip_length = torch.tensor([length for _, _, length in END_SEGMENTS.values()])
         # The marker table as tensors: each marker's bone, place along it, direction.
         self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
         self._marker_s = torch.tensor([m[2] for m in MARKERS])
         self._marker_dir = torch.tensor([m[3] for m in MARKERS])
-
-    def _points(self, joints: torch.Tensor, scale: torch.Tensor) -> dict[str, torch.Tensor]:
-        pts = {name: joints[..., i, :] for name, i in JOINT.items()}
-        for name, (root, towards, length) in END_SEGMENTS.items():
-            d = pts[root] - pts[towards]
-            d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-            pts[name] = pts[root] + d * length * scale[..., None]
-        return pts
 
     def scale(self, joints: torch.Tensor) -> torch.Tensor:
         """(B, T, J, 3) -> (B,): each body's size relative to the reference adult (1 when
@@ -187,27 +185,31 @@ class CapsuleBody:
         assert joints.ndim == 4 and joints.shape[-2:] == (22, 3), joints.shape
         rows, frames = joints.shape[:2]
         scale = (self.scale(joints) if scale is None else scale)[:, None].expand(rows, frames)
-        pts = self._points(joints, scale)
-        a = joints[..., self._start, :]
-        b = torch.stack([pts[n] for n in self._end], dim=-2)
+        root = joints[..., self._tip_root, :]
+        d = root - joints[..., self._tip_towards, :]
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        tips = root + d * (self._tip_length.to(joints) * scale[..., None])[..., None]
+        ends = torch.cat([joints, tips], -2)
         r = self._radii.to(joints) * scale[..., None]
-        return Capsules(a, b, r)
+        return Capsules(joints[..., self._start, :], ends[..., self._end, :], r)
 
     def signed_distance(self, joints: torch.Tensor, points: torch.Tensor,
-                        scale: torch.Tensor | None = None) -> torch.Tensor:
+                        scale: torch.Tensor | None = None, *,
+                        capsules: Capsules | None = None) -> torch.Tensor:
         """Signed distance of points (B, T, N, 3) to the body of joints (B, T, J, 3) -> (B, T, N).
 
         Negative inside. The union of capsules: the minimum over capsules of the distance to
         each capsule's segment minus its radius, exact outside the body; differentiable.
-        ``scale``: as for ``capsules``.
+        ``scale``: as for ``capsules``; ``capsules``: these joints' capsules, when known.
         """
-        c = self.capsules(joints, scale)
+        c = self.capsules(joints, scale) if capsules is None else capsules
         return capsule_sdf(c, points)
 
-    def markers(self, joints: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, T, J, 3) -> (B, T, M, 3) marker positions on the body surface (``scale``: as
-        for ``capsules``)."""
-        c = self.capsules(joints, scale)
+    def markers(self, joints: torch.Tensor, scale: torch.Tensor | None = None, *,
+                capsules: Capsules | None = None) -> torch.Tensor:
+        """(B, T, J, 3) -> (B, T, M, 3) marker positions on the body surface (``scale`` and
+        ``capsules``: as for ``signed_distance``)."""
+        c = self.capsules(joints, scale) if capsules is None else capsules
         yaw = heading(joints)  # (B, T)
         fwd = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
         up = torch.zeros_like(fwd)

@@ -20,12 +20,14 @@ from typing import Protocol
 import torch
 
 from model import rotations
-from model.body import HAND_MARKERS, MARKER_NAMES, NUM_MARKERS, CapsuleBody
+from model.body import HAND_MARKERS, MARKER_NAMES, NUM_MARKERS, CapsuleBody, Capsules
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import HUMAN_DIMS, PAST, Motion, heading
-from model.nets.stgnn import CorrectorConfig, InteractionPredictor
+from model.nets.stgnn import OBJ_CHANNELS, CorrectorConfig, InteractionPredictor
+from model.nets.tracing import frozen_trace
+from model.timing import section
 
 EPSILON1 = 0.002  # m: mean penetration depth of object points below which a sample is fine
 CONTACT = 0.05  # m: a marker this close to the object's points is in contact
@@ -72,21 +74,26 @@ def from_reference(rel_rot: torch.Tensor, rel_trans: torch.Tensor, f: Frames
 
 
 class Corrector:
-    """The trained interaction predictor with the body it was trained with."""
+    """The trained interaction predictor with the body it was trained with; ``traced``: the
+    network run as a frozen TorchScript graph (``model.nets.tracing``), as the service does."""
 
     def __init__(self, net: InteractionPredictor, body: CapsuleBody | None = None,
-                 meta: dict | None = None) -> None:
+                 meta: dict | None = None, *, traced: bool = False) -> None:
         self.net = net.eval()
         self.body = body or CapsuleBody()
         self.meta = meta or {}
+        c = net.config
+        self._forward = frozen_trace(net, (torch.zeros(2, c.nodes, c.frames, OBJ_CHANNELS),
+                                           torch.zeros(2, c.nodes, c.frames, 3))) \
+            if traced else net
 
     @staticmethod
-    def load(path) -> Corrector:
+    def load(path, *, traced: bool = False) -> Corrector:
         ck = torch.load(path, map_location="cpu", weights_only=False)
         net = InteractionPredictor(CorrectorConfig(**ck["config"]))
         net.load_state_dict(ck["model"])
         meta = {k: v for k, v in ck.items() if k not in ("model", "optimizer")}
-        return Corrector(net, meta=meta)
+        return Corrector(net, meta=meta, traced=traced)
 
     def predict(self, joints: torch.Tensor, past_rot: torch.Tensor, past_trans: torch.Tensor,
                 markers: torch.Tensor | None = None, nodes: torch.Tensor | None = None
@@ -111,7 +118,7 @@ class Corrector:
         rr = torch.cat([rr, rr[:, :, -1:].expand(-1, -1, pad, -1, -1)], 2)
         rt = torch.cat([rt, rt[:, :, -1:].expand(-1, -1, pad, -1)], 2)
         x = torch.cat([rotations.matrix_to_6d(rr), rt], -1)  # (B, N, T, 9)
-        y = self.net(x, f.origin)
+        y = self._forward(x, f.origin)
         if nodes is not None:
             rows = torch.arange(y.shape[0])
             y, f = y[rows, nodes], Frames(f.origin[rows, nodes], f.rotation[rows, nodes])
@@ -156,13 +163,14 @@ def choose_reference(counts: torch.Tensor) -> torch.Tensor:
 
 def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = EPSILON1,
               eps2: float = CONTACT, markers: torch.Tensor | None = None,
-              scale: torch.Tensor | None = None, distance: torch.Tensor | None = None
-              ) -> torch.Tensor:
+              scale: torch.Tensor | None = None, distance: torch.Tensor | None = None,
+              capsules: Capsules | None = None) -> torch.Tensor:
     """(B,) bool: penetration below eps1 and, in every frame, some marker within eps2.
-    ``markers`` (B, T, M, 3) or their ``distance`` to the object (B, T, M), and ``scale``
-    (B,), the body's size: when the caller has them."""
+    ``markers`` (B, T, M, 3) or their ``distance`` to the object (B, T, M), ``scale`` (B,),
+    the body's size, and its ``capsules``: when the caller has them."""
     wp = object_points_world(m, points)
-    depth = (-body.signed_distance(m.joints, wp, scale)).clamp(min=0).mean((1, 2))
+    depth = (-body.signed_distance(m.joints, wp, scale, capsules=capsules)).clamp(min=0) \
+        .mean((1, 2))
     if distance is None:
         markers = body.markers(m.joints, scale) if markers is None else markers
         distance = marker_object_distance(markers, wp)
@@ -259,21 +267,28 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     scale = torch.cat([h.past_body()[0] for h in hooks])
     fut = Motion.from_features(feats[:, PAST:])
     # Only the future is estimated: the past's markers and the body's size are the hooks'.
-    markers = body.markers(fut.joints, scale)  # (R, F, M, 3), shared by gate and corrector
-    distance = marker_object_distance(markers, object_points_world(fut, points))
-    todo = ~gate | ~plausible(body, fut, points, scale=scale, distance=distance)
-    if not todo.any():
-        return unchanged
-    ref = torch.where(relative, choose_reference(contact_counts(body, fut, points,
-                                                                distance=distance)), 0)
-    rot, trans = hooks[0].corrector.predict(
-        torch.cat([past.joints, fut.joints], 1), past.object_rotation, past.object_translation,
-        torch.cat([torch.cat([h.past_body()[1] for h in hooks]), markers], 1), nodes=ref)
-    corrected = torch.cat([rotations.matrix_to_6d(rot), trans], -1)
-    obj = slice(HUMAN_DIMS, None)
-    mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], t_rows[:, None, None], t_max)
-    new = feats.clone()
-    new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
+    with section("correction: body and markers"):
+        capsules = body.capsules(fut.joints, scale)
+        markers = body.markers(fut.joints, capsules=capsules)  # (R, F, M, 3)
+        distance = marker_object_distance(markers, object_points_world(fut, points))
+    with section("correction: gate"):
+        todo = ~gate | ~plausible(body, fut, points, scale=scale, distance=distance,
+                                  capsules=capsules)
+        if not todo.any():
+            return unchanged
+    with section("correction: corrector"):
+        ref = torch.where(relative, choose_reference(contact_counts(body, fut, points,
+                                                                    distance=distance)), 0)
+        rot, trans = hooks[0].corrector.predict(
+            torch.cat([past.joints, fut.joints], 1), past.object_rotation,
+            past.object_translation,
+            torch.cat([torch.cat([h.past_body()[1] for h in hooks]), markers], 1), nodes=ref)
+    with section("correction: blend"):
+        corrected = torch.cat([rotations.matrix_to_6d(rot), trans], -1)
+        obj = slice(HUMAN_DIMS, None)
+        mixed = blend(feats[:, PAST:, obj], corrected[:, PAST:], t_rows[:, None, None], t_max)
+        new = feats.clone()
+        new[:, PAST:, obj] = torch.where(todo[:, None, None], mixed, feats[:, PAST:, obj])
     out = list(unchanged)
     start = 0
     for k, h, n in zip(due, hooks, sizes, strict=True):

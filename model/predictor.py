@@ -21,6 +21,7 @@ from model.diffusion.target import Target
 from model.geometry import hand_object_distance
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDecoder
+from model.timing import section
 
 SHAPE_POINTS = 256  # points the shape encoder sees per window (a seeded subset)
 DEFAULT_STEPS = 50
@@ -121,7 +122,7 @@ class Predictor:
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
-        with torch.no_grad():
+        with torch.no_grad(), section("window: prepare"):
             assert past.frames >= PAST, f"need at least {PAST} past frames, got {past.frames}"
             past = past.frame_slice(past.frames - PAST)
             frame = canonical_frame(past)
@@ -139,7 +140,7 @@ class Predictor:
             job = sampling.start(self.net, schedule, Condition(feats, pts, contact), shape,
                                  generator, x0_hook=hook, ddim=ddim, temperature=temperature)
         out = yield job
-        with torch.no_grad():
+        with torch.no_grad(), section("window: finish"):
             m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
             rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                               frame.yaw.repeat_interleave(samples, 0))

@@ -25,6 +25,7 @@ from model.data import procedural
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
 from model.predictor import Predictor
 from model.rotations import matrix_to_quat, quat_to_matrix
+from model.timing import section
 from service import metrics
 from service.batcher import Batcher
 from service.derivation import MeshFile, PointCloud, Source, Workers
@@ -167,7 +168,7 @@ class Engine:
             t0 = time.perf_counter()
             self.predictor = Predictor.load(s.diffusion_checkpoint, traced=s.torchscript)
             if s.corrector_checkpoint is not None and s.corrector_checkpoint.exists():
-                self.corrector = Corrector.load(s.corrector_checkpoint)
+                self.corrector = Corrector.load(s.corrector_checkpoint, traced=s.torchscript)
                 log.info("corrector %s loaded", s.corrector_checkpoint)
             else:
                 log.warning("no corrector at %s: correction is off", s.corrector_checkpoint)
@@ -375,7 +376,8 @@ def _past_of(p: ValidRequest, points: np.ndarray) -> tuple[Motion, torch.Tensor]
 
 
 def _frames_if_finite(m: Motion) -> list[list[dict]] | None:
-    return frames_of(m) if _finite(m) else None
+    with section("frames to lists"):
+        return frames_of(m) if _finite(m) else None
 
 
 def _finite(m: Motion) -> bool:

@@ -42,7 +42,9 @@ class Settings(BaseSettings):
                                      "(applies only when a corrector is loaded)")
     max_past_frames: int = Field(300, description="most past frames a request may send")
     max_batch: int = Field(32, description="most sample rows in one batched network call")
-    max_wait_ms: float = Field(5.0, description="how long the batcher waits to fill a batch")
+    max_wait_ms: float = Field(0.0, description="how long an idle batcher waits for company "
+                               "before a window's first step (windows join running batches "
+                               "at every step anyway)")
     queue_size: int = Field(64, description="requests admitted at once; more get 429")
     max_request_bytes: int = Field(4 * 1024 * 1024, description="largest JSON request body")
     max_mesh_bytes: int = Field(20 * 1024 * 1024, description="largest mesh upload")
@@ -58,9 +60,9 @@ class Settings(BaseSettings):
         default_factory=list, description="comma-separated API keys; empty: no auth")
     shutdown_grace_s: float = Field(20.0, description="SIGTERM: time for in-flight work")
     torch_threads: int = Field(0, description="torch CPU threads (0: torch's default)")
-    torchscript: bool = Field(True, description="run the diffusion decoder as a frozen "
-                              "TorchScript graph (faster on the CPU, the same answer to "
-                              "rounding; false: eager torch)")
+    torchscript: bool = Field(True, description="run the diffusion decoder and the corrector's "
+                              "network as frozen TorchScript graphs (faster on the CPU, the "
+                              "same answer to rounding; false: eager torch)")
     malloc_arenas: int = Field(2, description="glibc malloc arenas (0: glibc's default of 8 "
                                "per core, which lets RSS creep under many threads)")
     log_level: str = Field("INFO", description="logging level")

@@ -213,3 +213,21 @@ def test_correction_from_the_known_past_equals_the_whole_window_formula():
                                              trans[0, ref[0], PAST:]], -1)[None], 250, 1000)
     assert out.applied and int(ref[0]) > 0  # a marker reference: the relative path
     torch.testing.assert_close(norm.denormalize(out.x0), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_traced_corrector_predicts_as_the_eager_one():
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "corrector.pt"
+    eager, traced = Corrector.load(path), Corrector.load(path, traced=True)
+    m = Motion.concat([_canonical(procedural.carry(frames=35, heading=0.5 * k))
+                       for k in range(3)], 0)
+    with torch.no_grad():
+        for nodes in (None, torch.tensor([0, 5, 30])):
+            a = eager.predict(m.joints, m.object_rotation[:, :PAST],
+                              m.object_translation[:, :PAST], nodes=nodes)
+            b = traced.predict(m.joints, m.object_rotation[:, :PAST],
+                               m.object_translation[:, :PAST], nodes=nodes)
+            for x, y in zip(a, b, strict=True):
+                torch.testing.assert_close(y, x, atol=1e-5, rtol=1e-5)
+    assert a[1].shape == (3, 35, 3)  # one node per row

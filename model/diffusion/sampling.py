@@ -17,11 +17,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Generator, Hashable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol
 
 import torch
 
 from model.diffusion.schedule import Schedule
+from model.timing import section
 
 
 class Denoiser(Protocol):
@@ -55,7 +56,6 @@ class X0Hook(Protocol):
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked: ...
 
 
-@runtime_checkable
 class BatchedX0Hook(X0Hook, Protocol):
     """An x0 hook whose calls for several jobs (concurrent requests) run as one computation.
 
@@ -79,7 +79,7 @@ def apply_hooks(calls: Sequence[tuple[X0Hook | None, torch.Tensor, StepInfo]]
     for k, (hook, x0, info) in enumerate(calls):
         if hook is None:
             out[k] = Hooked(x0, False)
-        elif isinstance(hook, BatchedX0Hook):
+        elif hasattr(type(hook), "apply_many"):  # a BatchedX0Hook (isinstance is slower)
             groups.setdefault((type(hook), hook.batch_key()), []).append(k)
         else:
             out[k] = hook(x0, info)
@@ -188,20 +188,24 @@ def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
     assert all(p is not None and j.result is None for p, j in zip(pending, jobs, strict=True))
     x = torch.cat([p[0] for p in pending if p is not None])
     t = torch.cat([p[1] for p in pending if p is not None])
-    memory = [j.memory if j.memory is not None else denoiser.encode(j.condition) for j in jobs]
-    x0 = denoiser.decode(x, t, memory[0] if len(jobs) == 1 else torch.cat(memory))
+    with section("denoiser"):
+        memory = [j.memory if j.memory is not None else denoiser.encode(j.condition)
+                  for j in jobs]
+        x0 = denoiser.decode(x, t, memory[0] if len(jobs) == 1 else torch.cat(memory))
     parts = torch.split(x0, [j.rows for j in jobs])
     infos = [p[2] for p in pending if p is not None]
-    hooked = apply_hooks([(j.hook, part, info)
-                          for j, part, info in zip(jobs, parts, infos, strict=True)])
-    for j, h, info in zip(jobs, hooked, infos, strict=True):
-        if h.applied:
-            j.hook_steps.append(info.t)
-        try:
-            j.pending = j.steps.send(h.x0)
-        except StopIteration as done:
-            j.pending, j.result = None, done.value
-            j.result.hook_steps = j.hook_steps
+    with section("hooks"):
+        hooked = apply_hooks([(j.hook, part, info)
+                              for j, part, info in zip(jobs, parts, infos, strict=True)])
+    with section("sampler update"):
+        for j, h, info in zip(jobs, hooked, infos, strict=True):
+            if h.applied:
+                j.hook_steps.append(info.t)
+            try:
+                j.pending = j.steps.send(h.x0)
+            except StopIteration as done:
+                j.pending, j.result = None, done.value
+                j.result.hook_steps = j.hook_steps
 
 
 def sample(

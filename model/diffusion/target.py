@@ -99,7 +99,15 @@ class BoundTarget:
     past: torch.Tensor  # (B, H, D) canonical past features
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        return self.target.encode(x, self.past)
+        return (x - self._reference(x.shape[1]) - self.target.mean) / self.target.std
 
     def denormalize(self, y: torch.Tensor) -> torch.Tensor:
-        return self.target.decode(y, self.past)
+        return y * self.target.std + self.target.mean + self._reference(y.shape[1])
+
+    def _reference(self, frames: int) -> torch.Tensor:
+        """The past's reference over ``frames`` frames, computed once per length (a hook
+        maps x0 back and forth at many steps of one window)."""
+        cache = self.__dict__.setdefault("_references", {})  # frozen: not via setattr
+        if frames not in cache:
+            cache[frames] = self.target.reference(self.past, frames)
+        return cache[frames]

@@ -9,7 +9,6 @@ D features per frame, P points, W width.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import asdict, dataclass
 
 import torch
@@ -17,6 +16,7 @@ from torch import nn
 
 from model.hoi import FEATURE_DIMS, FUTURE, PAST
 from model.nets.pointnet import PointNet
+from model.nets.tracing import frozen_trace
 
 CONTACT_SCALE = 0.3  # m: contact distances enter the encoder in units of 30 cm
 
@@ -176,14 +176,12 @@ class _Decode(nn.Module):
 class TracedDecoder:
     """The network with its decoder traced and frozen by TorchScript, for serving: the step
     the sampler repeats, 0.64x eager's time for one row and 0.86x for sixteen on the 2-core
-    CPU, the same answer to rounding (``bench/denoiser.py``, ``docs/profile.md``). The
-    encoder (once per window) stays eager. Weights are frozen into the graph: wrap a trained
-    network. torch 2.13 marks ``torch.jit`` deprecated (it still works); the service's
-    ``INTERDIFF_TORCHSCRIPT=false`` runs eager torch instead."""
+    CPU, the same answer to rounding (``bench/denoiser.py``). The encoder (once per window)
+    stays eager."""
 
     def __init__(self, net: InteractionDenoiser, example_rows: int = 5) -> None:
         c = net.config
-        self.config, self.network, self.encode = c, net, net.encode
+        self.config, self.network, self.encode = c, net.eval(), net.encode
         with torch.no_grad():
             cond = Condition(torch.zeros(example_rows, c.past, c.features),
                              torch.zeros(example_rows, 64, 3),
@@ -191,11 +189,7 @@ class TracedDecoder:
                              if c.contact_inputs else None)
             example = (torch.zeros(example_rows, c.past + c.future, c.features),
                        torch.zeros(example_rows, dtype=torch.long), net.encode(cond))
-            with warnings.catch_warnings():  # shape checks traced as constants; jit's notice
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                warnings.simplefilter("ignore", DeprecationWarning)
-                self._decode = torch.jit.freeze(torch.jit.trace(_Decode(net.eval()).eval(),
-                                                                example))
+        self._decode = frozen_trace(_Decode(net), example)
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         return self._decode(x_t, t, memory)

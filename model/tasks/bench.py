@@ -1,18 +1,25 @@
-"""``python -m model bench``: the cost of one 25-frame window.
+"""``python -m model bench``: the cost of one 25-frame window, and of real requests.
 
 For each network config (untrained weights: the cost does not depend on their values) and
 each step count: seconds per window at batch 1 and 8, the share of time in the encoder, the
 decoder and the rest of the sampler, the same window with the encoder recomputed at every
 step (as a ratio), and the peak resident memory of a fresh process running that config.
+
+Then what users send, in this process (``--real-only``: only this): the shipped checkpoints
+as the service runs them (TorchScript), the OMOMO pasts of ``model.data.examples`` (the box
+held, and not), the box's mesh-derived points, 100 frames, 50 steps; without correction, with
+it, and with it at 5 samples, the calls interleaved; medians and the issue-10 ratios.
 """
 
 from __future__ import annotations
 
 import json
 import platform
+import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -135,7 +142,50 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+@torch.no_grad()
+def time_real_requests(data: Path, repeats: int) -> list[tuple[str, float, float, float]]:
+    """(past, seconds without correction, with, with at 5 samples) medians, interleaved."""
+    from model.correction import CorrectionMode, Corrector
+    from model.data import examples
+    from model.predictor import Predictor
+
+    root = Path(__file__).resolve().parents[2] / "checkpoints"
+    pred = Predictor.load(root / "diffusion.pt", traced=True)
+    mode = CorrectionMode(Corrector.load(root / "corrector.pt", traced=True))
+    kinds = {"without correction": (1, None), "with correction": (1, mode),
+             "with correction, 5 samples": (5, mode)}
+    out = []
+    for name, (past, pts) in examples.in_process(data).items():
+        times: dict[str, list[float]] = {k: [] for k in kinds}
+        for r in range(repeats + 1):
+            for k in (list(kinds) if r % 2 == 0 else list(kinds)[::-1]):
+                samples, correction = kinds[k]
+                t0 = time.perf_counter()
+                list(pred.rollout(past, pts, 100, samples=samples, seed=r,
+                                  correction=correction))
+                if r > 0:  # the first round warms up
+                    times[k].append(time.perf_counter() - t0)
+        out.append((name, *(statistics.median(times[k]) for k in kinds)))
+    return out
+
+
 def main(args) -> None:
+    if not args.real_only:
+        configs(args)
+    from model.data import default_data_root
+
+    rows = time_real_requests(args.data or default_data_root(), max(args.repeats, 3))
+    print(f"\nreal requests ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, "
+          f"{torch.get_num_threads()} torch threads): 100 frames, 50 steps, TorchScript")
+    print("| past | no correction (s) | correction (s) | 5 samples (s) | correction / none | "
+          "5 samples / 1 |")
+    print("|---|---|---|---|---|---|")
+    for name, none, corr, five in rows:
+        print(f"| {name} | {none:.3f} | {corr:.3f} | {five:.3f} | {corr / none:.2f}x | "
+              f"{five / corr:.2f}x |")
+
+
+def configs(args) -> None:
     rows = run(args.configs, args.repeats)
     print(f"machine: {platform.processor() or platform.machine()}, "
           f"{torch.get_num_threads()} torch threads, torch {torch.__version__}")

@@ -1,0 +1,124 @@
+"""Where a served forecast's time goes, per window: the breakdown of the served path.
+
+    python -m bench.profile [--requests 6] [--out docs/profile.md]
+
+The service's own threads, in this process: the engine with its batcher on the main thread
+(as ``python -m service`` runs it) and a client thread that sends what users send through
+``Engine.rollout`` (the OMOMO large box registered from its mesh, the past of
+``sub8_largebox_000`` while the box is held, 100 frames, 50 steps, correction on, 1 and 5
+samples) and encodes each window as the HTTP stream does (``json.dumps``). The code's named
+sections (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body
+and markers``, ``gate``, ``corrector``, ``blend``; ``sampler update``; ``window: prepare`` /
+``finish``; ``frames to lists``) are timed on the torch thread; "hand-offs and waits" is the
+request's wall time less all of those and the JSON: the batcher's queue and bookkeeping and
+the threads' hand-offs. (The torch profiler adds more to each of this code's small
+operations than they cost: a window took 3-4x as long under it.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import torch
+
+from model import timing
+from model.data import default_data_root, examples
+from service.derivation import MeshFile
+from service.engine import Engine, PredictParams, WindowOut
+from service.settings import Settings
+
+LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
+          "correction: corrector", "correction: blend", "sampler update", "window: prepare",
+          "window: finish", "frames to lists")
+TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",
+       "frames to lists")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--requests", type=int, default=6)
+    ap.add_argument("--data", type=Path, default=default_data_root())
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    engine = Engine(Settings(object_dir=Path(tempfile.mkdtemp(prefix="bench-profile-"))))
+    assert engine.load(batcher_thread=False) and engine.batcher is not None
+    results: dict[int, dict[str, float]] = {}
+    failure: list[BaseException] = []
+
+    def client() -> None:
+        try:
+            engine.warm()
+            mesh = examples.mesh_path(args.data)
+            oid = engine.register(MeshFile(mesh.read_bytes(), "obj", "largebox", 200_000))[
+                "object_id"]
+            # Even reading the take is torch work: on the torch thread (service/batcher.py).
+            held = engine.batcher.call(
+                lambda: examples.past_json(examples.pasts(args.data)["held"]))
+            for samples in (1, 5):
+                params = PredictParams(oid, held["joints"], held["object_rotation"],
+                                       held["object_translation"], horizon=100,
+                                       samples=samples, steps=50, correction=True, seed=1)
+
+                def one(params: PredictParams = params) -> float:
+                    spent = 0.0
+                    for item in engine.rollout(params):
+                        t0 = time.perf_counter()
+                        if isinstance(item, WindowOut):
+                            json.dumps({"type": "window", "frames": item.frames,
+                                        "diagnostics": item.diagnostics},
+                                       separators=(",", ":"), allow_nan=False)
+                        spent += time.perf_counter() - t0
+                    return spent
+
+                one()  # warm
+                with timing.collect() as got:
+                    t0 = time.perf_counter()
+                    json_s = sum(one() for _ in range(args.requests))
+                    wall = time.perf_counter() - t0
+                windows = 4 * args.requests
+                row = {k: got.get(k, 0.0) / windows * 1000 for k in LABELS}
+                row["JSON"] = json_s / windows * 1000
+                row["wall"] = wall / windows * 1000
+                row["hand-offs and waits"] = row["wall"] - sum(row[k] for k in TOP) \
+                    - row["JSON"]
+                results[samples] = row
+        except BaseException as e:  # noqa: BLE001 - reported by the main thread
+            failure.append(e)
+        finally:
+            engine.close()
+
+    threading.Thread(target=client, name="client").start()
+    engine.batcher.serve()
+    if failure:
+        raise failure[0]
+    names = (*TOP[:2], *LABELS[2:6], *TOP[2:], "JSON", "hand-offs and waits")
+    lines = [f"Profile of the served path, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
+             f"{platform.node()} ({platform.machine()}, {len(os.sched_getaffinity(0))} cores), "
+             f"torch {torch.__version__}, shipped checkpoints (TorchScript on), held past, "
+             f"mesh-registered box, 100 frames, 50 steps, correction on; "
+             f"`python -m bench.profile --requests {args.requests}`", "",
+             "| per window (ms) | 1 sample | share | 5 samples | share |", "|---|---|---|---|---|"]
+    for k in names:
+        a, b = results[1][k], results[5][k]
+        label = f"  within hooks: {k.split(': ')[1]}" if k.startswith("correction") else k
+        lines.append(f"| {label} | {a:.1f} | {a / results[1]['wall']:.0%} | {b:.1f} | "
+                     f"{b / results[5]['wall']:.0%} |")
+    lines.append(f"| whole window (wall) | {results[1]['wall']:.1f} | 100% | "
+                 f"{results[5]['wall']:.1f} | 100% |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
