@@ -47,6 +47,7 @@ GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
 
 def encoder_every_step(pred: Predictor):
     """A runner that runs the encoder at every step, as the published procedure does."""
+    @torch.no_grad()
     def run(window):
         job = next(window)
         job.memory = None  # ``sampling.step`` encodes the condition again when None

@@ -1,59 +1,103 @@
-"""Does a warmed-up Engine slow down forecasts in its own process? (a probe for the profile)
+"""Which thread runs torch decides how fast a forecast is: the probe behind service/batcher.py.
 
-    python -m bench.thread_probe            # torch's default threads
-    OMP_WAIT_POLICY=PASSIVE python -m bench.thread_probe
+    python -m bench.thread_probe [--rounds 2]
 
-Times one 100-frame forecast with correction (1 sample, the held past of
-``bench/checkpoints.py``, 50 steps) through ``Predictor.rollout`` directly: alone in a fresh
-process, after a second thread has run torch and exited, and after an ``Engine`` has loaded
-and warmed up (its batcher thread alive). Prints the median of 3 of each, in that order.
+One 100-frame forecast with correction (1 sample, the held past of ``model.data.examples``,
+the shipped checkpoints as served, 50 steps), median of 3 after a warm-up, in a fresh
+process per case (OpenMP thread teams outlive the work that made them):
+
+- ``main``: on the process's main thread, nothing else running torch;
+- ``thread``: on a second thread while the main thread waits;
+- ``batcher thread``: sent from the main thread to a ``Batcher`` on a thread of its own;
+- ``batcher main``: sent from a second thread to a ``Batcher`` serving on the main thread
+  (how ``python -m service`` runs).
+
+The cases alternate over ``--rounds`` rounds so the machine's drift falls on all of them.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
+import platform
 import statistics
-import tempfile
+import subprocess
+import sys
 import threading
 import time
-from pathlib import Path
+from datetime import UTC, datetime
 
-import torch
-
-from model.correction import CorrectionMode, Corrector
-from model.data import default_data_root, examples
-from model.predictor import Predictor
-from service.engine import Engine
-from service.settings import Settings
-from tests.servers import ROOT
+CASES = ("main", "thread", "batcher thread", "batcher main")
 
 
-def main() -> None:
-    p = Predictor.load(ROOT / "checkpoints" / "diffusion.pt")
-    mode = CorrectionMode(Corrector.load(ROOT / "checkpoints" / "corrector.pt"))
-    past, pts = examples.in_process(default_data_root())["held"]
+def one_case(case: str) -> float:
+    import torch
 
-    def median_s() -> float:
-        times = []
-        for _ in range(3):
+    from model.correction import CorrectionMode, Corrector
+    from model.data import default_data_root, examples
+    from model.predictor import Predictor
+    from service.batcher import Batcher
+    from tests.servers import ROOT
+
+    p = Predictor.load(ROOT / "checkpoints" / "diffusion.pt", traced=True)
+    mode = CorrectionMode(Corrector.load(ROOT / "checkpoints" / "corrector.pt", traced=True))
+    batcher = Batcher(p.net, 32, 0.0, thread=case == "batcher thread") \
+        if case.startswith("batcher") else None
+    result: list[float] = []
+
+    def forecast() -> None:
+        prepare = batcher.call if batcher is not None else (lambda fn: fn())
+        past, pts = prepare(lambda: examples.in_process(default_data_root())["held"])
+        run = batcher.runner() if batcher is not None else None
+
+        def once() -> float:
             t0 = time.perf_counter()
-            list(p.rollout(past, pts, 100, samples=1, correction=mode))
-            times.append(time.perf_counter() - t0)
-        return statistics.median(times)
+            list(p.rollout(past, pts, 100, correction=mode, run=run))
+            return time.perf_counter() - t0
 
-    print(f"torch threads: {torch.get_num_threads()}")
-    list(p.rollout(past, pts, 25, correction=mode))  # warm-up
-    print(f"alone: {median_s():.3f} s")
-    other = threading.Thread(target=lambda: list(p.rollout(past, pts, 25)))
-    other.start()
-    other.join()
-    print(f"after a second thread ran torch and exited: {median_s():.3f} s")
-    engine = Engine(Settings(object_dir=Path(tempfile.mkdtemp())))
-    try:
-        engine.load_and_warm()
-        print(f"after an Engine loaded and warmed up: {median_s():.3f} s")
-    finally:
-        engine.close()
+        once()
+        result.append(statistics.median(once() for _ in range(3)))
+        if batcher is not None:
+            batcher.close()
+
+    with torch.no_grad():
+        if case == "main" or case == "batcher thread":
+            forecast()
+        elif case == "thread":
+            t = threading.Thread(target=forecast)
+            t.start()
+            t.join()
+        else:
+            threading.Thread(target=forecast).start()
+            assert batcher is not None
+            batcher.serve()
+    return result[0]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--case", choices=CASES, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.case:
+        print(one_case(args.case))
+        return 0
+    times: dict[str, list[float]] = {c: [] for c in CASES}
+    for r in range(args.rounds):
+        for case in (CASES if r % 2 == 0 else CASES[::-1]):
+            out = subprocess.run([sys.executable, "-m", "bench.thread_probe", "--case", case],
+                                 capture_output=True, text=True, check=True)
+            times[case].append(float(out.stdout.strip().splitlines()[-1]))
+    base = statistics.median(times["main"])
+    print(f"Thread probe, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()} "
+          f"({platform.machine()}, {len(os.sched_getaffinity(0))} cores); "
+          f"`python -m bench.thread_probe --rounds {args.rounds}`\n")
+    print("| where torch runs | 100 frames with correction (s) | / main |\n|---|---|---|")
+    for case in CASES:
+        t = statistics.median(times[case])
+        print(f"| {case} | {t:.3f} | {t / base:.2f} |")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -176,7 +176,7 @@ class _Decode(nn.Module):
 class TracedDecoder:
     """The network with its decoder traced and frozen by TorchScript, for serving: the step
     the sampler repeats, 0.64x eager's time for one row and 0.86x for sixteen on the 2-core
-    CPU, the same answer to rounding (``bench/denoiser.py``). The encoder (once per window)
+    CPU, the same answer to rounding (``bench/cpu_trials.py``). The encoder (once per window)
     stays eager."""
 
     def __init__(self, net: InteractionDenoiser, example_rows: int = 5) -> None:

@@ -1,5 +1,5 @@
 """Networks served as frozen TorchScript graphs: the steps the sampler repeats cost less on
-the CPU without Python's call overhead per module (``bench/denoiser.py``)."""
+the CPU without Python's call overhead per module (``bench/cpu_trials.py``)."""
 
 from __future__ import annotations
 
