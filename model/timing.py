@@ -1,8 +1,8 @@
 """Named sections of the forecast's code, timed only while someone collects them.
 
 ``with section("denoiser"): ...`` costs one check when nothing collects; inside
-``collect()`` each section adds its wall time to the totals (per thread that runs it; the
-service runs all of them on its torch thread). ``bench/profile.py`` prints the breakdown.
+``collect()`` each section adds its wall time to the totals (the service runs all of them
+on its torch thread). ``bench/window_profile.py`` prints the breakdown.
 The torch profiler would attribute the same time, but it adds more to each small operation
 than this code's operations cost (a window took 3-4x as long under it).
 """

@@ -1,6 +1,6 @@
 """Where a served forecast's time goes, per window: the breakdown of the served path.
 
-    python -m bench.profile [--requests 6] [--out docs/profile.md]
+    python -m bench.window_profile [--requests 6] [--out docs/profile.md]
 
 The service's own threads, in this process: the engine with its batcher on the main thread
 (as ``python -m service`` runs it) and a client thread that sends what users send through
@@ -104,7 +104,7 @@ def main() -> int:
              f"{platform.node()} ({platform.machine()}, {len(os.sched_getaffinity(0))} cores), "
              f"torch {torch.__version__}, shipped checkpoints (TorchScript on), held past, "
              f"mesh-registered box, 100 frames, 50 steps, correction on; "
-             f"`python -m bench.profile --requests {args.requests}`", "",
+             f"`python -m bench.window_profile --requests {args.requests}`", "",
              "| per window (ms) | 1 sample | share | 5 samples | share |", "|---|---|---|---|---|"]
     for k in names:
         a, b = results[1][k], results[5][k]
