@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Generator, Hashable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import torch
 
@@ -80,7 +80,7 @@ def apply_hooks(calls: Sequence[tuple[X0Hook | None, torch.Tensor, StepInfo]]
         if hook is None:
             out[k] = Hooked(x0, False)
         elif hasattr(type(hook), "apply_many"):  # a BatchedX0Hook (isinstance is slower)
-            groups.setdefault((type(hook), hook.batch_key()), []).append(k)
+            groups.setdefault((type(hook), cast(BatchedX0Hook, hook).batch_key()), []).append(k)
         else:
             out[k] = hook(x0, info)
     for (cls, _), members in groups.items():
