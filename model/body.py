@@ -114,6 +114,11 @@ def _marker_table() -> tuple[tuple[str, str, float, tuple[float, float, float]],
 
 MARKERS = _marker_table()
 MOVED = 1e-6  # m: a marker pushed less than this far was on the union's surface already
+# The fixed surface pattern of each capsule (``CapsuleBody.surface_grid``): rings at these
+# places along the segment, this many points around, and the two poles.
+_RING_T = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])
+_RING_ANGLES = torch.arange(8) * (2 * torch.pi / 8)
+SURFACE_PER_CAPSULE = len(_RING_T) * len(_RING_ANGLES) + 2
 MARKER_NAMES = tuple(m[0] for m in MARKERS)
 NUM_MARKERS = len(MARKERS)
 assert NUM_MARKERS == 67, NUM_MARKERS
@@ -244,6 +249,31 @@ class CapsuleBody:
             m = m.index_put(moved, m[moved] - depth[:, 0].clamp(max=0.0)[:, None] * normal[:, 0])
         return m
 
+    def surface_grid(self, joints: torch.Tensor, scale: torch.Tensor | None = None
+                     ) -> torch.Tensor:
+        """(B, T, J, 3) -> (B, T, K * SURFACE_PER_CAPSULE, 3): a fixed pattern of points on
+        every capsule's surface (rings along the segment, and each end's pole), capsule by
+        capsule in ``BONE_NAMES`` order, so ``surface_capsule`` names each point's capsule.
+        Points of one capsule may lie inside a neighbour (where capsules overlap)."""
+        c = self.capsules(joints, scale)
+        axis = c.b - c.a
+        u = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-9)  # (B, T, K, 3)
+        # Any direction not along the bone gives the ring's frame.
+        ref = torch.zeros_like(u)
+        ref[..., 2] = 1.0
+        ref = torch.where((u[..., 2:].abs() > 0.9), torch.roll(ref, 1, -1), ref)
+        v = torch.linalg.cross(u, ref)
+        v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        w = torch.linalg.cross(u, v)
+        t = _RING_T.to(joints)[:, None].expand(-1, _RING_ANGLES.shape[0]).reshape(-1)  # (R,)
+        ang = _RING_ANGLES.to(joints).repeat(_RING_T.shape[0])
+        radial = (ang.cos()[:, None] * v[..., None, :] + ang.sin()[:, None] * w[..., None, :])
+        rings = (c.a[..., None, :] + t[:, None] * axis[..., None, :]
+                 + c.r[..., None, None] * radial)  # (B, T, K, R, 3)
+        poles = torch.stack([c.a - c.r[..., None] * u, c.b + c.r[..., None] * u], -2)
+        pts = torch.cat([rings, poles], -2)  # (B, T, K, S, 3)
+        return pts.reshape(*pts.shape[:2], -1, 3)
+
     def surface_samples(self, joints: torch.Tensor, count: int,
                         generator: torch.Generator | None = None) -> torch.Tensor:
         """``count`` points on the body surface of one frame (J, 3) -> (count, 3)."""
@@ -331,6 +361,11 @@ def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
     _, length = _segments(c, points)
     return (length - c.r[..., None, :]).min(dim=-1).values
+
+
+def surface_capsule() -> torch.Tensor:
+    """(K * SURFACE_PER_CAPSULE,) the capsule index of each ``surface_grid`` point."""
+    return torch.arange(len(_BONES)).repeat_interleave(SURFACE_PER_CAPSULE)
 
 
 PARENTS = SMPL_PARENTS  # re-exported for viewers that draw the skeleton

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from model.body import CapsuleBody
+from model.body import BONE, CapsuleBody, surface_capsule
 from model.hoi import JOINT, Motion
 from model.objects import SDFGrid
 
@@ -56,3 +56,66 @@ def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
     nearest object surface point, clipped at HAND_REACH (the denoiser's contact input)."""
     wrists = m.joints[:, :, [JOINT[j] for j in HAND_JOINTS]]  # (B, T, 2, 3)
     return marker_object_distance(wrists, object_points_world(m, points)).clamp(max=HAND_REACH)
+
+
+# Plausibility: penetration both ways, the ground, foot skating. Shape letters as above; N
+# body surface points (``CapsuleBody.surface_grid``).
+
+HAND_CAPSULES = ("l_hand", "r_hand")
+FOOT_JOINTS = ("l_foot", "r_foot")
+# A foot joint this low is on the ground (OMOMO's foot joints stand at about 0.05 m), and one
+# on the ground that moves faster than this across it skates. On all 45 OMOMO takes the
+# ground truth skates in 5.9 % of its foot-contact frames with these two values.
+FOOT_CONTACT_HEIGHT = 0.07  # m
+SKATE_SPEED = 0.3  # m/s
+
+
+def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
+                     scale: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The body's surface inside the object, by the object's SDF grid (trilinear,
+    differentiable in the motion).
+
+    Returns:
+        depth (B, T): the deepest body point inside the object (m; 0 when none is),
+        share (B, T): the share of body surface points inside,
+        hand_share (B, T): the share of the hands' surface points inside.
+    """
+    pts = body.surface_grid(m.joints, scale)  # (B, T, N, 3), world
+    local = torch.einsum("btji,btnj->btni", m.object_rotation,
+                         pts - m.object_translation[:, :, None])  # R^T (x - t)
+    d = sdf.query(local)  # (B, T, N)
+    inside = d < 0
+    hands = torch.isin(surface_capsule(), torch.tensor([BONE[n] for n in HAND_CAPSULES]))
+    return ((-d).clamp(min=0).amax(-1), inside.float().mean(-1),
+            inside[..., hands].float().mean(-1))
+
+
+def object_into_body(body: CapsuleBody, m: Motion, points: torch.Tensor,
+                     scale: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The object's surface points inside the body (the capsules' signed distance).
+
+    Returns depth (B, T): the deepest object point inside (m; 0 when none is), and share
+    (B, T): the share of object points inside.
+    """
+    d = body.signed_distance(m.joints, object_points_world(m, points), scale)  # (B, T, P)
+    return (-d).clamp(min=0).amax(-1), (d < 0).float().mean(-1)
+
+
+def ground_penetration(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None
+                       ) -> torch.Tensor:
+    """(B, T): how far the body's lowest point lies below the floor z = 0 (m; 0 above it)."""
+    c = body.capsules(m.joints, scale)
+    lowest = (torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin(-1)
+    return (-lowest).clamp(min=0)
+
+
+def foot_skating(m: Motion, fps: float) -> torch.Tensor:
+    """(B,): the share of foot-on-the-ground frames (a foot joint below FOOT_CONTACT_HEIGHT)
+    in which that foot slides faster than SKATE_SPEED across the ground; 0 without contact.
+    Needs at least two frames (speeds are frame-to-frame)."""
+    feet = m.joints[:, :, [JOINT[j] for j in FOOT_JOINTS]]  # (B, T, 2, 3)
+    speed = (feet[:, 1:, :, :2] - feet[:, :-1, :, :2]).norm(dim=-1) * fps  # (B, T-1, 2)
+    down = feet[:, 1:, :, 2] < FOOT_CONTACT_HEIGHT
+    skating = (down & (speed > SKATE_SPEED)).float().sum((1, 2))
+    return skating / down.float().sum((1, 2)).clamp_min(1)

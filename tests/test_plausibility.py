@@ -1,0 +1,110 @@
+"""Plausibility measures on constructed cases with known answers (issue 11): the body inside
+an object by its SDF grid, the object inside the body, the ground, foot skating."""
+
+import pytest
+import torch
+import trimesh
+
+from model.body import BONE, SURFACE_PER_CAPSULE, BodyConfig, CapsuleBody, surface_capsule
+from model.data import procedural
+from model.geometry import (
+    FOOT_CONTACT_HEIGHT,
+    body_into_object,
+    foot_skating,
+    ground_penetration,
+    object_into_body,
+)
+from model.hoi import JOINT, Motion
+from model.objects import ObjectAsset, sdf_grid
+
+BODY = CapsuleBody(BodyConfig(scale_with_size=False))  # the reference radii, exactly
+HALF = 0.25  # m: half the side of the test cube
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((2 * HALF,) * 3)), resolution=48)
+
+
+def _pose(frames: int = 2) -> torch.Tensor:
+    """One standing pose held still for ``frames`` frames: (1, T, J, 3)."""
+    first = Motion.from_sequences([procedural.untouched(frames=1)]).joints
+    return first.expand(1, frames, -1, -1).clone()
+
+
+def _placed(joints: torch.Tensor, at: torch.Tensor) -> Motion:
+    """The cube (identity rotation) centred on ``at`` (3,) in every frame."""
+    b, t = joints.shape[:2]
+    return Motion(joints, torch.eye(3).expand(b, t, 3, 3).clone(), at.expand(b, t, 3).clone())
+
+
+def test_surface_grid_lies_on_each_capsule():
+    j = _pose()
+    pts = BODY.surface_grid(j)
+    c = BODY.capsules(j)
+    assert pts.shape == (1, 2, len(BONE) * SURFACE_PER_CAPSULE, 3)
+    k = surface_capsule()
+    a, b, r = c.a[:, :, k], c.b[:, :, k], c.r[:, :, k]
+    t = (((pts - a) * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1)).clamp(0, 1)
+    dist = (pts - a - t[..., None] * (b - a)).norm(dim=-1)
+    torch.testing.assert_close(dist, r, atol=1e-5, rtol=0)  # each point on its own capsule
+
+
+def test_body_into_object_known_depths(cube):
+    j = _pose()
+    c = BODY.capsules(j)
+    hand = BONE["l_hand"]
+    pole = c.b[0, 0, hand] + c.r[0, 0, hand] * (c.b[0, 0, hand] - c.a[0, 0, hand]) / (
+        c.b[0, 0, hand] - c.a[0, 0, hand]).norm()  # the left hand's fingertip pole
+    # The cube centred on the fingertip: that pole is HALF deep, so is the deepest point.
+    depth, share, hand_share = body_into_object(BODY, _placed(j, pole), cube)
+    torch.testing.assert_close(depth, torch.full_like(depth, HALF), atol=cube.cell, rtol=0)
+    assert (hand_share >= 0.5).all() and (share > 0).all() and (share < 0.2).all()
+    # Far from the body: nothing inside.
+    depth, share, hand_share = body_into_object(BODY, _placed(j, torch.tensor([9.0, 9, 9])),
+                                                cube)
+    assert (depth == 0).all() and (share == 0).all() and (hand_share == 0).all()
+
+
+def test_object_into_body_known_depth():
+    j = _pose()
+    c = BODY.capsules(j)
+    chest = BONE["chest"]
+    mid = 0.5 * (c.a[0, 0, chest] + c.b[0, 0, chest])  # on the chest capsule's segment
+    # Object points: one on the segment (as deep as the union is there), one far outside.
+    pts = torch.stack([torch.zeros(3), torch.tensor([5.0, 0, 0])])[None]
+    depth, share = object_into_body(BODY, _placed(j, mid), pts)
+    expected = -BODY.signed_distance(j[:, :1], mid.view(1, 1, 1, 3))[0, 0, 0]
+    assert expected >= c.r[0, 0, chest] - 1e-6  # at least the chest's radius deep
+    torch.testing.assert_close(depth[0, 0], expected, atol=1e-5, rtol=0)
+    torch.testing.assert_close(share, torch.full_like(share, 0.5))
+
+
+def test_ground_penetration_of_a_body_through_the_floor():
+    j = _pose()
+    c = BODY.capsules(j)
+    lowest = (torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin(-1)  # (1, T)
+    raised = j.clone()
+    raised[..., 2] -= lowest[..., None] - 0.01  # the lowest point 1 cm above the floor
+    assert (ground_penetration(BODY, Motion(raised, torch.eye(3).expand(1, 2, 3, 3),
+                                            torch.zeros(1, 2, 3))) == 0).all()
+    sunk = j.clone()
+    sunk[..., 2] -= lowest[..., None] + 0.05  # the lowest point 5 cm below the floor
+    got = ground_penetration(BODY, Motion(sunk, torch.eye(3).expand(1, 2, 3, 3),
+                                          torch.zeros(1, 2, 3)))
+    torch.testing.assert_close(got, torch.full_like(got, 0.05), atol=1e-6, rtol=0)
+
+
+def test_foot_skating():
+    j = _pose(frames=10)
+    feet = [JOINT["l_foot"], JOINT["r_foot"]]
+    moving = j.clone()
+    moving[..., feet, 2] = FOOT_CONTACT_HEIGHT - 0.02  # both feet on the ground
+    still = moving.clone()
+    moving[:, :, feet, 0] += torch.arange(10.0)[:, None] * 0.05  # 1.5 m/s at 30 fps
+    lifted = moving.clone()
+    lifted[..., feet, 2] = 0.3
+    eye, zero = torch.eye(3).expand(1, 10, 3, 3), torch.zeros(1, 10, 3)
+    assert foot_skating(Motion(moving, eye, zero), 30.0).item() == 1.0
+    assert foot_skating(Motion(still, eye, zero), 30.0).item() == 0.0
+    assert foot_skating(Motion(lifted, eye, zero), 30.0).item() == 0.0  # not on the ground
