@@ -9,10 +9,11 @@ The service's own threads, in this process: the engine with its batcher on the m
 samples) and encodes each window as the HTTP stream does (``json.dumps``). The code's named
 sections (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body
 and markers``, ``gate``, ``corrector``, ``blend``; ``sampler update``; ``window: prepare`` /
-``finish``; ``frames to lists``) are timed on the torch thread; "hand-offs and waits" is the
-request's wall time less all of those and the JSON: the batcher's queue and bookkeeping and
-the threads' hand-offs. (The torch profiler adds more to each of this code's small
-operations than they cost: a window took 3-4x as long under it.)
+``finish``; ``frames to lists``; ``plausibility``, the window's diagnostics) are timed on
+the torch thread; "hand-offs and waits" is the request's wall time less all of those and
+the JSON: the batcher's queue and bookkeeping and the threads' hand-offs. (The torch
+profiler adds more to each of this code's small operations than they cost: a window took
+3-4x as long under it.)
 """
 
 from __future__ import annotations
@@ -37,9 +38,9 @@ from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
           "correction: corrector", "correction: blend", "sampler update", "window: prepare",
-          "window: finish", "frames to lists")
+          "window: finish", "frames to lists", "plausibility")
 TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",
-       "frames to lists")
+       "frames to lists", "plausibility")
 
 
 def main() -> int:

@@ -211,18 +211,21 @@ class CapsuleBody:
         return capsule_sdf(c, points)
 
     def markers(self, joints: torch.Tensor, scale: torch.Tensor | None = None, *,
-                capsules: Capsules | None = None) -> torch.Tensor:
+                capsules: Capsules | None = None,
+                only: list[int] | None = None) -> torch.Tensor:
         """(B, T, J, 3) -> (B, T, M, 3) marker positions on the body surface (``scale`` and
-        ``capsules``: as for ``signed_distance``)."""
+        ``capsules``: as for ``signed_distance``; ``only``: these markers, in this order,
+        each as the whole set would place it)."""
         c = self.capsules(joints, scale) if capsules is None else capsules
         yaw = heading(joints)  # (B, T)
         fwd = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
         up = torch.zeros_like(fwd)
         up[..., 2] = 1.0
         left = torch.linalg.cross(up, fwd)
-        bone = self._marker_bone.to(joints.device)
-        s = self._marker_s.to(joints)
-        local = self._marker_dir.to(joints)
+        pick = slice(None) if only is None else only
+        bone = self._marker_bone[pick].to(joints.device)
+        s = self._marker_s[pick].to(joints)
+        local = self._marker_dir[pick].to(joints)
         d = (local[:, 0, None] * fwd[..., None, :] + local[:, 1, None] * left[..., None, :]
              + local[:, 2, None] * up[..., None, :])  # (B, T, M, 3)
         a, b, r = c.a[..., bone, :], c.b[..., bone, :], c.r[..., bone]

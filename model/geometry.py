@@ -5,9 +5,11 @@ Shape letters: B batch, T frames, M markers, P object points.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from model.body import BONE, CapsuleBody, surface_capsule
+from model.body import BONE, HAND_MARKERS, CapsuleBody, surface_capsule
 from model.hoi import JOINT, Motion
 from model.objects import SDFGrid
 
@@ -119,3 +121,39 @@ def foot_skating(m: Motion, fps: float) -> torch.Tensor:
     down = feet[:, 1:, :, 2] < FOOT_CONTACT_HEIGHT
     skating = (down & (speed > SKATE_SPEED)).float().sum((1, 2))
     return skating / down.float().sum((1, 2)).clamp_min(1)
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """A window's plausibility per sample (S,): what a caller needs to judge a forecast.
+
+    body_depth / object_depth: the deepest body point inside the object / object point
+    inside the body (m); hand_inside / object_inside: the share of the hands' surface points
+    inside the object / of the object's points inside the body, averaged over the frames;
+    ground: the deepest the body goes below z = 0 (m); contact_marker: per sample, the index
+    of the hand marker most often within ``contact`` of the object, -1 if none ever is.
+    """
+
+    body_depth: torch.Tensor
+    hand_inside: torch.Tensor
+    object_depth: torch.Tensor
+    object_inside: torch.Tensor
+    ground: torch.Tensor
+    contact_marker: torch.Tensor
+
+
+def plausibility(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
+                 contact: float) -> Plausibility:
+    """The measures above for the S samples of one window: m (S, F) in the frame whose floor
+    is z = 0, the object's points (S, P, 3) and SDF grid; ``contact`` (m): how near a hand
+    marker must come to the object's points to touch it."""
+    body_depth, _, hand_inside = body_into_object(body, m, sdf)
+    object_depth, object_inside = object_into_body(body, m, points)
+    hand = list(HAND_MARKERS)
+    d = marker_object_distance(body.markers(m.joints, only=hand),
+                               object_points_world(m, points))  # (S, F, H)
+    frames = (d < contact).sum(1)  # (S, H): frames in contact per hand marker
+    best = frames.argmax(-1)
+    marker = torch.where(frames.amax(-1) > 0, torch.tensor(hand)[best], -1)
+    return Plausibility(body_depth.amax(-1), hand_inside.mean(-1), object_depth.amax(-1),
+                        object_inside.mean(-1), ground_penetration(body, m).amax(-1), marker)

@@ -19,10 +19,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from model.body import MARKER_NAMES, CapsuleBody
 from model.consensus import medoid
-from model.correction import CorrectionMode, Corrector
+from model.correction import CONTACT, CorrectionMode, Corrector
 from model.data import procedural
+from model.geometry import plausibility
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
+from model.objects import SDFGrid
 from model.predictor import Predictor
 from model.rotations import matrix_to_quat, quat_to_matrix
 from model.timing import section
@@ -37,6 +40,7 @@ log = logging.getLogger(__name__)
 
 
 MAX_COORDINATE_M = 1000.0  # every number of a past: positions in metres, quaternions
+DIAGNOSTIC_POINTS = 256  # object points (a fixed subset) for the penetration diagnostics
 
 
 @dataclass(frozen=True)
@@ -142,6 +146,7 @@ class Engine:
         self.registry.keep(settings.store_check_s)
         self.predictor: Predictor | None = None
         self.corrector: Corrector | None = None
+        self.body = CapsuleBody()  # the body of the diagnostics (the corrector's, the default)
         self.batcher: Batcher | None = None
         self.ready = threading.Event()
         self.draining = threading.Event()
@@ -341,6 +346,7 @@ class Engine:
             assert predictor is not None and batcher is not None
             # Every tensor operation runs on the batcher's torch thread (see service/batcher).
             past, pts = batcher.call(lambda: _past_of(p, geo.points.points))
+            diag_points = pts[:, :DIAGNOSTIC_POINTS]
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
                                      bool(p.correction), p.seed, sampler=p.sampler,
                                      temperature=p.temperature)
@@ -351,16 +357,19 @@ class Engine:
                                        seed=p.seed, run=batcher.runner(cancel, deadline),
                                        correction=mode, ddim=p.sampler == "ddim",
                                        temperature=p.temperature):
-                frames = batcher.call(functools.partial(_frames_if_finite, w.future))
-                if frames is None:
+                out = batcher.call(functools.partial(_window_out, w.future, diag_points,
+                                                     geo.sdf, self.body))
+                if out is None:
                     raise OutOfRange("past", "the forecast is not finite: the past lies "
                                      "outside the range the model was trained on")
+                frames, checks = out
                 summary.windows += 1
                 parts.append(w.future)
                 yield WindowOut(w.index, w.first_frame, frames,
                                 {"index": w.index, "first_frame": w.first_frame,
                                  "frames": w.future.frames, "corrected_steps": w.corrections,
-                                 "reference": w.reference, "compute_seconds": w.seconds})
+                                 "reference": w.reference, "compute_seconds": w.seconds,
+                                 "plausibility": checks})
             summary.consensus_sample = batcher.call(lambda: medoid(Motion.concat(parts, 1)))
             summary.compute_seconds = time.perf_counter() - t0
             yield summary
@@ -375,9 +384,32 @@ def _past_of(p: ValidRequest, points: np.ndarray) -> tuple[Motion, torch.Tensor]
                    as_t(p.object_translation)), torch.from_numpy(points)[None])
 
 
-def _frames_if_finite(m: Motion) -> list[list[dict]] | None:
+def _window_out(m: Motion, points: torch.Tensor, sdf: SDFGrid, body: CapsuleBody
+                ) -> tuple[list[list[dict]], list[dict]] | None:
+    """A finished window's frames as lists and its plausibility per sample; None if the
+    forecast is not finite."""
+    if not _finite(m):
+        return None
     with section("frames to lists"):
-        return frames_of(m) if _finite(m) else None
+        frames = frames_of(m)
+    with section("plausibility"):
+        checks = plausibility_of(m, points, sdf, body)
+    return frames, checks
+
+
+def plausibility_of(m: Motion, points: torch.Tensor, sdf: SDFGrid, body: CapsuleBody
+                    ) -> list[dict]:
+    """(S, F) samples in the caller's world (floor z = 0) -> per sample: penetration both
+    ways, the ground, and the hand's contact (``model.geometry.plausibility``)."""
+    p = plausibility(body, m, points.expand(m.joints.shape[0], -1, -1), sdf, CONTACT)
+    mm = lambda x: [round(float(v) * 1000, 2) for v in x]  # noqa: E731
+    pct = lambda x: [round(float(v) * 100, 2) for v in x]  # noqa: E731
+    return [{"body_into_object_mm": a, "hand_inside_object_pct": b,
+             "object_into_body_mm": c, "object_inside_body_pct": d, "ground_penetration_mm": e,
+             "hand_contact": k >= 0, "contact_marker": MARKER_NAMES[k] if k >= 0 else None}
+            for a, b, c, d, e, k in zip(mm(p.body_depth), pct(p.hand_inside),
+                                        mm(p.object_depth), pct(p.object_inside),
+                                        mm(p.ground), p.contact_marker.tolist(), strict=True)]
 
 
 def _finite(m: Motion) -> bool:

@@ -41,7 +41,10 @@ def _diagnostics(d: dict) -> pb.WindowDiagnostics:
     return pb.WindowDiagnostics(index=d["index"], first_frame=d["first_frame"],
                                 frames=d["frames"], corrected_steps=d["corrected_steps"],
                                 reference=d["reference"] or "",
-                                compute_seconds=d["compute_seconds"])
+                                compute_seconds=d["compute_seconds"],
+                                plausibility=[pb.SamplePlausibility(
+                                    **{**p, "contact_marker": p["contact_marker"] or ""})
+                                    for p in d["plausibility"]])
 
 
 def _summary(s: RolloutSummary) -> pb.Summary:

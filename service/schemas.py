@@ -87,6 +87,21 @@ class FrameOut(BaseModel):
     object_translation: list[float]
 
 
+class SamplePlausibility(BaseModel):
+    """One sample's plausibility over a window, in the caller's frame (floor at z = 0)."""
+
+    body_into_object_mm: float = Field(description="deepest body surface point inside the "
+                                       "object (its SDF grid)")
+    hand_inside_object_pct: float = Field(description="share of the hands' surface points "
+                                          "inside the object, mean over the frames")
+    object_into_body_mm: float = Field(description="deepest object point inside the body")
+    object_inside_body_pct: float = Field(description="share of the object's points inside "
+                                          "the body, mean over the frames")
+    ground_penetration_mm: float = Field(description="deepest body point below z = 0")
+    hand_contact: bool = Field(description="a hand marker touches the object in some frame")
+    contact_marker: str | None = Field(description="the hand marker most often in contact")
+
+
 class WindowDiagnostics(BaseModel):
     index: int
     first_frame: int
@@ -94,6 +109,7 @@ class WindowDiagnostics(BaseModel):
     corrected_steps: list[int]
     reference: str | None
     compute_seconds: float
+    plausibility: list[SamplePlausibility] = Field(description="[sample]")
 
 
 class PredictResponse(BaseModel):

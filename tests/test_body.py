@@ -96,3 +96,9 @@ def test_surface_samples_and_mesh(joints):
     assert body.signed_distance(joints[:, :1], pts[None, None]).abs().max() < 1e-4
     mesh = body.mesh(joints[0, 0])
     assert len(mesh.faces) > 1000 and mesh.bounds[1][2] > 1.6
+
+
+def test_a_subset_of_markers_is_placed_as_in_the_whole_set(joints):
+    body = CapsuleBody()
+    only = [3, 40, 12, 66]
+    torch.testing.assert_close(body.markers(joints, only=only), body.markers(joints)[:, :, only])

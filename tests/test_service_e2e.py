@@ -12,11 +12,15 @@ import grpc
 import httpx
 import numpy as np
 import pytest
+import torch
 import trimesh
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from model.body import CapsuleBody
 from model.data import procedural
+from model.geometry import ground_penetration
+from model.hoi import Motion
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
 from tests.servers import RedisServer, Service
@@ -123,6 +127,7 @@ def test_predict_http(service):
                                       "steps": 10, "correction": False}).json()
     assert off["summary"]["correction"] is False
     assert all(not w["corrected_steps"] and w["reference"] is None for w in off["windows"])
+    _check_plausibility(out)
     again = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
                                         "samples": 3, "steps": 10, "seed": 5}).json()
     assert again["frames"] == out["frames"]  # reproducible under a seed
@@ -136,6 +141,26 @@ def test_predict_http(service):
     for bad, field in (({"sampler": "euler"}, "sampler"), ({"temperature": 1.5}, "temperature")):
         r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), **bad})
         assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+def _check_plausibility(out: dict) -> None:
+    """Each window carries each sample's plausibility, and it describes the frames returned:
+    the ground penetration recomputed here from them is the one reported."""
+    body = CapsuleBody()
+    for w in out["windows"]:
+        checks = w["plausibility"]
+        assert len(checks) == len(out["frames"])
+        for s, check in enumerate(checks):
+            assert check.keys() == {"body_into_object_mm", "hand_inside_object_pct",
+                                    "object_into_body_mm", "object_inside_body_pct",
+                                    "ground_penetration_mm", "hand_contact", "contact_marker"}
+            assert 0 <= check["hand_inside_object_pct"] <= 100
+            assert check["hand_contact"] == (check["contact_marker"] is not None)
+            frames = out["frames"][s][w["first_frame"]:w["first_frame"] + w["frames"]]
+            joints = torch.tensor([f["joints"] for f in frames])[None]
+            ground = ground_penetration(body, Motion(joints, torch.eye(3).expand(
+                1, len(frames), 3, 3), torch.zeros(1, len(frames), 3))).amax() * 1000
+            assert abs(check["ground_penetration_mm"] - float(ground)) < 0.05
 
 
 def test_stream_ndjson_first_window_before_the_last(service):
@@ -166,7 +191,10 @@ def test_stream_sse(service):
         text = r.read().decode()
     events = [b.split("\n") for b in text.strip().split("\n\n")]
     assert [e[0] for e in events] == ["event: window", "event: window", "event: summary"]
-    assert json.loads(events[1][1][len("data: "):])["first_frame"] == 25
+    window = json.loads(events[1][1][len("data: "):])
+    assert window["first_frame"] == 25
+    assert len(window["diagnostics"]["plausibility"]) == 1  # one sample
+    assert "ground_penetration_mm" in window["diagnostics"]["plausibility"][0]
 
 
 def _bad(past=None, **kw):
@@ -265,6 +293,9 @@ def test_grpc_end_to_end(service):
     stream = list(stub.PredictStream(req))
     assert [m.WhichOneof("message") for m in stream] == ["window", "window", "summary"]
     assert stream[1].window.diagnostics.first_frame == 25
+    checks = stream[1].window.diagnostics.plausibility
+    assert len(checks) == 3 and all(c.hand_contact == (c.contact_marker != "") for c in checks)
+    assert len(resp.windows[0].plausibility) == 3
     assert stream[-1].summary.consensus_sample == resp.summary.consensus_sample
     point = stub.Predict(pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()),
                                            horizon=25, samples=2, steps=8, sampler="ddim",

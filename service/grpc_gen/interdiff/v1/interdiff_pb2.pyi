@@ -44,21 +44,41 @@ class Sample(_message.Message):
     frames: _containers.RepeatedCompositeFieldContainer[Frame]
     def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ...) -> None: ...
 
+class SamplePlausibility(_message.Message):
+    __slots__ = ("body_into_object_mm", "hand_inside_object_pct", "object_into_body_mm", "object_inside_body_pct", "ground_penetration_mm", "hand_contact", "contact_marker")
+    BODY_INTO_OBJECT_MM_FIELD_NUMBER: _ClassVar[int]
+    HAND_INSIDE_OBJECT_PCT_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_INTO_BODY_MM_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_INSIDE_BODY_PCT_FIELD_NUMBER: _ClassVar[int]
+    GROUND_PENETRATION_MM_FIELD_NUMBER: _ClassVar[int]
+    HAND_CONTACT_FIELD_NUMBER: _ClassVar[int]
+    CONTACT_MARKER_FIELD_NUMBER: _ClassVar[int]
+    body_into_object_mm: float
+    hand_inside_object_pct: float
+    object_into_body_mm: float
+    object_inside_body_pct: float
+    ground_penetration_mm: float
+    hand_contact: bool
+    contact_marker: str
+    def __init__(self, body_into_object_mm: _Optional[float] = ..., hand_inside_object_pct: _Optional[float] = ..., object_into_body_mm: _Optional[float] = ..., object_inside_body_pct: _Optional[float] = ..., ground_penetration_mm: _Optional[float] = ..., hand_contact: _Optional[bool] = ..., contact_marker: _Optional[str] = ...) -> None: ...
+
 class WindowDiagnostics(_message.Message):
-    __slots__ = ("index", "first_frame", "frames", "corrected_steps", "reference", "compute_seconds")
+    __slots__ = ("index", "first_frame", "frames", "corrected_steps", "reference", "compute_seconds", "plausibility")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     FIRST_FRAME_FIELD_NUMBER: _ClassVar[int]
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     CORRECTED_STEPS_FIELD_NUMBER: _ClassVar[int]
     REFERENCE_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    PLAUSIBILITY_FIELD_NUMBER: _ClassVar[int]
     index: int
     first_frame: int
     frames: int
     corrected_steps: _containers.RepeatedScalarFieldContainer[int]
     reference: str
     compute_seconds: float
-    def __init__(self, index: _Optional[int] = ..., first_frame: _Optional[int] = ..., frames: _Optional[int] = ..., corrected_steps: _Optional[_Iterable[int]] = ..., reference: _Optional[str] = ..., compute_seconds: _Optional[float] = ...) -> None: ...
+    plausibility: _containers.RepeatedCompositeFieldContainer[SamplePlausibility]
+    def __init__(self, index: _Optional[int] = ..., first_frame: _Optional[int] = ..., frames: _Optional[int] = ..., corrected_steps: _Optional[_Iterable[int]] = ..., reference: _Optional[str] = ..., compute_seconds: _Optional[float] = ..., plausibility: _Optional[_Iterable[_Union[SamplePlausibility, _Mapping]]] = ...) -> None: ...
 
 class Window(_message.Message):
     __slots__ = ("diagnostics", "samples")
