@@ -1,0 +1,193 @@
+"""Physics guidance at sampling time (issue 11): through the sampler's x0 hook, a few gradient
+steps on the x0 estimate's future frames that lower the body's penetration into the object
+(by the object's SDF grid), the object's into the body (the capsules' signed distance), the
+body's below the floor, and the gap between hand and object while the hand holds it.
+
+The schedule is the corrector's (``correction.scheduled_steps``: late steps only) and each
+term's weight fades with the noise level as the corrector's blend does (x (1 - t/T)). The
+past frames are never changed. With every weight zero the hook is the identity (and says it
+did not apply). It composes with the interaction corrector: ``Both`` runs the corrector's
+hook first, then this one. Shape letters: B rows (windows x samples), T = H + F frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+
+from model.body import HAND_MARKERS, CapsuleBody
+from model.correction import (
+    CONTACT,
+    HOOK_POINTS,
+    CorrectionHook,
+    CorrectionMode,
+    correct_many,
+    scheduled_steps,
+)
+from model.diffusion.sampling import Hooked, StepInfo
+from model.diffusion.schedule import Schedule
+from model.geometry import marker_object_distance, object_points_world
+from model.hoi import PAST, Motion
+from model.objects import SDFGrid
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Each term's weight (the energies are mean squared depths and gaps, in m^2)."""
+
+    body_into_object: float = 1.0
+    object_into_body: float = 1.0
+    ground: float = 1.0
+    contact: float = 1.0
+
+    def any(self) -> bool:
+        return any(w != 0 for w in (self.body_into_object, self.object_into_body, self.ground,
+                                    self.contact))
+
+
+def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
+           holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None
+           ) -> torch.Tensor:
+    """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
+    z = 0): each term the mean over frames and points of squared penetration depths (m^2;
+    the body's surface points inside the object, the object's points inside the body, the
+    body's capsules below the floor) or, for rows that ``holding`` (B,) marks, of the
+    nearest hand marker's gap to the object beyond CONTACT."""
+    total = m.joints.new_zeros(m.joints.shape[0])
+    if weights.body_into_object:
+        pts = body.surface_grid(m.joints, scale)  # (B, F, N, 3)
+        local = torch.einsum("btji,btnj->btni", m.object_rotation,
+                             pts - m.object_translation[:, :, None])
+        total = total + weights.body_into_object * (
+            (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
+    wp = object_points_world(m, points)  # (B, F, P, 3)
+    if weights.object_into_body:
+        d = body.signed_distance(m.joints, wp, scale)
+        total = total + weights.object_into_body * ((-d).clamp(min=0) ** 2).mean((1, 2))
+    if weights.ground:
+        c = body.capsules(m.joints, scale)
+        below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
+        total = total + weights.ground * (below ** 2).mean((1, 2))
+    if weights.contact and bool(holding.any()):
+        hand = list(HAND_MARKERS)
+        gap = marker_object_distance(body.markers(m.joints, scale, only=hand), wp)
+        gap = (gap.amin(-1) - CONTACT).clamp(min=0)  # (B, F): the nearest hand marker's
+        total = total + weights.contact * (gap ** 2).mean(1) * holding
+    return total
+
+
+class _Normalizer(Protocol):
+    def normalize(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
+@dataclass
+class GuidanceHook:
+    """Maps the sampler's x0 estimate (normalised canonical features) to a guided one."""
+
+    normalize: _Normalizer
+    past: Motion  # (B, H) canonical past
+    points: torch.Tensor  # (B, P, 3) object points
+    sdf: SDFGrid
+    steps: frozenset[int]
+    weights: Weights = field(default_factory=Weights)
+    iterations: int = 3
+    # Each iteration takes the Gauss-Newton step that would bring the row's energy this
+    # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad.
+    rate: float = 0.5
+    body: CapsuleBody = field(default_factory=CapsuleBody)
+    applied: list[int] = field(default_factory=list)
+    _past_state: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+
+    def past_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The body's size (B,) and whether a hand holds the object at the past's last frame
+        (B,): computed once per window."""
+        if self._past_state is None:
+            scale = self.body.scale(self.past.joints)
+            last = self.past.frame_slice(PAST - 1)
+            near = marker_object_distance(
+                self.body.markers(last.joints, scale, only=list(HAND_MARKERS)),
+                object_points_world(last, self.points)).amin((-1, -2))  # (B,)
+            self._past_state = scale, (near < CONTACT).float()
+        return self._past_state
+
+    def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
+        if info.index not in self.steps or not self.weights.any():
+            return Hooked(x0, False)
+        fade = 1 - info.t / info.num_train_timesteps
+        scale, holding = self.past_state()
+        feats = self.normalize.denormalize(x0)
+        fut = feats[:, PAST:].detach()
+        with torch.enable_grad():
+            for _ in range(self.iterations):
+                fut = fut.requires_grad_(True)
+                e = energy(self.body, Motion.from_features(fut), self.points, self.sdf,
+                           holding, self.weights, scale)  # (B,)
+                (grad,) = torch.autograd.grad(e.sum(), fut)
+                size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
+                fut = (fut - self.rate * fade * size[:, None, None] * grad).detach()
+        out = x0.clone()  # the past frames as they were, bit for bit
+        out[:, PAST:] = self.normalize.normalize(torch.cat([feats[:, :PAST], fut], 1))[:, PAST:]
+        self.applied.append(info.t)
+        return Hooked(out, True)
+
+    def reference_name(self) -> str | None:
+        return None
+
+
+@dataclass(frozen=True)
+class GuidanceMode:
+    """Guidance for one object (its SDF grid), the predictor's ``correction`` argument."""
+
+    sdf: SDFGrid
+    weights: Weights = field(default_factory=Weights)
+
+    def hook(self, normalizer: _Normalizer, past: Motion, points: torch.Tensor,
+             schedule: Schedule) -> GuidanceHook:
+        return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf,
+                            scheduled_steps(schedule), self.weights)
+
+
+@dataclass
+class BothHook:
+    """The corrector's hook, then guidance's, at each step; the corrections of concurrent
+    requests still run as one batched computation (``sampling.BatchedX0Hook``)."""
+
+    correction: CorrectionHook
+    guidance: GuidanceHook
+
+    def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
+        return BothHook.apply_many([(self, x0, info)])[0]
+
+    def batch_key(self) -> int:
+        return self.correction.batch_key()
+
+    @classmethod
+    def apply_many(cls, calls: Sequence[tuple[BothHook, torch.Tensor, StepInfo]]
+                   ) -> list[Hooked]:
+        firsts = correct_many([(h.correction, x0, info) for h, x0, info in calls])
+        out = []
+        for (h, _, info), first in zip(calls, firsts, strict=True):
+            second = h.guidance(first.x0, info)
+            out.append(Hooked(second.x0, first.applied or second.applied))
+        return out
+
+    def reference_name(self) -> str | None:
+        return self.correction.reference_name()
+
+
+@dataclass(frozen=True)
+class Both:
+    """The interaction corrector first, then guidance."""
+
+    correction: CorrectionMode
+    guidance: GuidanceMode
+
+    def hook(self, normalizer: _Normalizer, past: Motion, points: torch.Tensor,
+             schedule: Schedule) -> BothHook:
+        return BothHook(self.correction.hook(normalizer, past, points, schedule),
+                        self.guidance.hook(normalizer, past, points, schedule))

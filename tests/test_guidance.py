@@ -1,0 +1,146 @@
+"""Physics guidance (issue 11) on constructed cases: each term's gradient points out of the
+object (or the floor, or towards the held object), guidance lowers its energy, never changes
+the past frames, and with zero weights is no guidance, bit for bit."""
+
+import pytest
+import torch
+import trimesh
+
+from model.body import BONE, BodyConfig, CapsuleBody
+from model.correction import CONTACT
+from model.data import procedural
+from model.diffusion import sampling
+from model.diffusion.schedule import cosine, respace
+from model.guidance import GuidanceHook, Weights, energy
+from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
+from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+from model.objects import ObjectAsset, sdf_grid
+from model.predictor import Normalizer
+
+BODY = CapsuleBody(BodyConfig(scale_with_size=False))
+HALF = 0.2
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((2 * HALF,) * 3)), resolution=40)
+
+
+def _cube_points() -> torch.Tensor:
+    return torch.from_numpy(procedural.box_points((2 * HALF,) * 3, count=200))[None]
+
+
+def _still(frames: int) -> torch.Tensor:
+    first = Motion.from_sequences([procedural.untouched(frames=1)]).joints
+    return first.expand(1, frames, -1, -1).clone()
+
+
+def _at(joints: torch.Tensor, centre: torch.Tensor) -> tuple[torch.Tensor, Motion]:
+    """The cube centred on ``centre`` (3,), its translation a leaf to differentiate."""
+    t = centre.expand(1, joints.shape[1], 3).clone().requires_grad_(True)
+    return t, Motion(joints, torch.eye(3).expand(1, joints.shape[1], 3, 3), t)
+
+
+def _only(**w) -> Weights:
+    return Weights(**{k: w.get(k, 0.0) for k in ("body_into_object", "object_into_body",
+                                                 "ground", "contact")})
+
+
+def test_body_into_object_gradient_pushes_the_object_off_the_hand(cube):
+    j = _still(3)
+    c = BODY.capsules(j)
+    hand = c.b[0, 0, BONE["l_hand"]]
+    centre = hand + torch.tensor([0.05, 0.0, 0.0])  # the hand tip inside, off-centre
+    t, m = _at(j, centre)
+    e = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(body_into_object=1.0)).sum()
+    (g,) = torch.autograd.grad(e, t)
+    assert e > 0
+    step = -g[0, 0]  # descent moves the object: away from the hand
+    assert torch.dot(step, centre - hand) > 0
+
+
+def test_object_into_body_gradient_pushes_the_object_out_of_the_chest(cube):
+    j = _still(3)
+    c = BODY.capsules(j)
+    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
+    # In front of the chest: the cube's back face lies inside the chest capsule, in front of
+    # its axis, so out is forwards.
+    centre = chest + torch.tensor([HALF + 0.05, 0.0, 0.0])
+    t, m = _at(j, centre)
+    e = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(object_into_body=1.0)).sum()
+    (g,) = torch.autograd.grad(e, t)
+    assert e > 0 and -g[0, 0, 0] > 0  # forwards, out of the body
+
+
+def test_ground_gradient_lifts_a_body_below_the_floor(cube):
+    j = _still(3)
+    j[..., 2] -= 0.1
+    j.requires_grad_(True)
+    m = Motion(j, torch.eye(3).expand(1, 3, 3, 3), torch.full((1, 3, 3), 5.0))
+    e = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(ground=1.0)).sum()
+    (g,) = torch.autograd.grad(e, j)
+    assert e > 0 and (-g[..., 2]).sum() > 0 and (g[..., 2] <= 0).all()  # only upwards
+
+
+def test_contact_gradient_pulls_the_held_object_to_the_hand(cube):
+    j = _still(3)
+    hand = BODY.capsules(j).b[0, 0, BONE["l_hand"]]
+    centre = hand + torch.tensor([0.0, HALF + CONTACT + 0.2, 0.0])  # 20 cm beyond contact
+    t, m = _at(j, centre)
+    held = energy(BODY, m, _cube_points(), cube, torch.ones(1), _only(contact=1.0)).sum()
+    (g,) = torch.autograd.grad(held, t)
+    assert held > 0 and torch.dot(-g[0, 0], hand - centre) > 0
+    free = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(contact=1.0))
+    assert (free == 0).all()  # no pull on an object the hand does not hold
+
+
+def _window(penetrating: bool):
+    """A canonical-ish window: a still person, the cube in front of the chest (inside it when
+    ``penetrating``), as normalised features with their normaliser."""
+    j = _still(PAST + FUTURE)
+    c = BODY.capsules(j)
+    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
+    centre = chest + torch.tensor([HALF + 0.05 if penetrating else 0.6, 0.0, 0.0])
+    m = Motion(j, torch.eye(3).expand(1, PAST + FUTURE, 3, 3),
+               centre.expand(1, PAST + FUTURE, 3).clone())
+    feats = m.to_features()
+    norm = Normalizer(feats.reshape(-1, FEATURE_DIMS).mean(0), torch.ones(FEATURE_DIMS))
+    return m, norm, norm.normalize(feats)
+
+
+def test_guidance_lowers_its_energy_and_keeps_the_past(cube):
+    m, norm, x0 = _window(penetrating=True)
+    steps = frozenset({0})
+    hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, steps,
+                        _only(object_into_body=1.0), body=BODY)
+    out = hook(x0, sampling.StepInfo(0, 0, 1000))
+    assert out.applied and hook.applied == [0]
+    assert torch.equal(out.x0[:, :PAST], x0[:, :PAST])  # the past, bit for bit
+    before = Motion.from_features(norm.denormalize(x0)[:, PAST:])
+    after = Motion.from_features(norm.denormalize(out.x0)[:, PAST:])
+    w = _only(object_into_body=1.0)
+    e0 = energy(BODY, before, _cube_points(), cube, torch.zeros(1), w)
+    e1 = energy(BODY, after, _cube_points(), cube, torch.zeros(1), w)
+    assert e1 < 0.5 * e0
+    # Not a scheduled step: untouched.
+    skipped = hook(x0, sampling.StepInfo(1, 20, 1000))
+    assert not skipped.applied and skipped.x0 is x0
+
+
+def test_zero_weights_are_no_guidance_bit_for_bit(cube):
+    m, norm, x0 = _window(penetrating=True)
+    zero = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0}),
+                        Weights(0.0, 0.0, 0.0, 0.0), body=BODY)
+    out = zero(x0, sampling.StepInfo(0, 0, 1000))
+    assert not out.applied and out.x0 is x0
+    torch.manual_seed(0)
+    net = InteractionDenoiser(CONFIGS["tiny"]).eval()
+    cond = Condition(x0[:, :PAST], _cube_points()[:, :64])
+    sched = respace(cosine(), 10)
+    hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube,
+                        frozenset(range(10)), Weights(0.0, 0.0, 0.0, 0.0), body=BODY)
+    with torch.no_grad():
+        a = sampling.sample(net, sched, cond, x0.shape, torch.Generator().manual_seed(2),
+                            x0_hook=hook)
+        b = sampling.sample(net, sched, cond, x0.shape, torch.Generator().manual_seed(2))
+    assert torch.equal(a.x0, b.x0) and a.hook_steps == []
