@@ -122,6 +122,7 @@ class GuidanceHook:
         scale, holding = self.past_state()
         feats = self.normalize.denormalize(x0)
         fut = feats[:, PAST:].detach()
+        moved = torch.zeros(x0.shape[0], dtype=torch.bool)
         with torch.enable_grad():
             for _ in range(self.iterations):
                 fut = fut.requires_grad_(True)
@@ -129,9 +130,13 @@ class GuidanceHook:
                            holding, self.weights, scale)  # (B,)
                 (grad,) = torch.autograd.grad(e.sum(), fut)
                 size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
+                moved |= size > 0
                 fut = (fut - self.rate * fade * size[:, None, None] * grad).detach()
-        out = x0.clone()  # the past frames as they were, bit for bit
-        out[:, PAST:] = self.normalize.normalize(torch.cat([feats[:, :PAST], fut], 1))[:, PAST:]
+        if not moved.any():  # nothing penetrates, nothing drifts from the hand
+            return Hooked(x0, False)
+        guided = self.normalize.normalize(torch.cat([feats[:, :PAST], fut], 1))
+        out = x0.clone()  # the past frames, and rows that needed nothing, as they were
+        out[:, PAST:] = torch.where(moved[:, None, None], guided[:, PAST:], x0[:, PAST:])
         self.applied.append(info.t)
         return Hooked(out, True)
 

@@ -10,13 +10,13 @@ import time
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import torch
 
-from model.correction import CorrectionMode
 from model.diffusion import sampling
 from model.diffusion.preconditioning import denoiser
-from model.diffusion.schedule import cosine, respace
+from model.diffusion.schedule import Schedule, cosine, respace
 from model.diffusion.target import Target
 from model.geometry import hand_object_distance
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
@@ -63,6 +63,14 @@ class WindowResult:
     reference: str | None = None
     next_past: Motion | None = None
     next_points: torch.Tensor | None = None
+
+
+class Correction(Protocol):
+    """What corrects the sampler's x0 estimates: it makes each window's hook
+    (``model.correction.CorrectionMode``; ``model.guidance.GuidanceMode`` and ``Both``)."""
+
+    def hook(self, normalizer: Any, past: Motion, points: torch.Tensor,
+             schedule: Schedule) -> Any: ...
 
 
 # A window as a coroutine: it prepares its reverse process and yields it as a sampling job,
@@ -117,7 +125,7 @@ class Predictor:
         steps: int = DEFAULT_STEPS,
         generator: torch.Generator | None = None,
         ddim: bool = False,
-        correction: CorrectionMode | None = None,
+        correction: Correction | None = None,
         temperature: float = 1.0,
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
@@ -172,7 +180,7 @@ class Predictor:
         steps: int = DEFAULT_STEPS,
         generator: torch.Generator | None = None,
         ddim: bool = False,
-        correction: CorrectionMode | None = None,
+        correction: Correction | None = None,
         temperature: float = 1.0,
         run: Runner | None = None,
     ) -> WindowResult:
@@ -204,7 +212,7 @@ class Predictor:
         steps: int = DEFAULT_STEPS,
         seed: int = 0,
         ddim: bool = False,
-        correction: CorrectionMode | None = None,
+        correction: Correction | None = None,
         temperature: float = 1.0,
         run: Runner | None = None,
     ) -> Iterator[WindowResult]:

@@ -24,6 +24,7 @@ from model.consensus import medoid
 from model.correction import CONTACT, CorrectionMode, Corrector
 from model.data import procedural
 from model.geometry import plausibility
+from model.guidance import Both, GuidanceMode
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
 from model.objects import SDFGrid
 from model.predictor import Predictor
@@ -54,13 +55,16 @@ class PredictParams:
     horizon: int | None = None
     samples: int | None = None
     steps: int | None = None
-    correction: bool | None = None
+    correction: bool | str | None = None  # a bool, or one of CORRECTIONS
     seed: int | None = None
     sampler: str | None = None
     temperature: float | None = None
 
 
 SAMPLERS = ("ddpm", "ddim")
+# What corrects each x0 estimate: nothing, the interaction corrector, physics guidance
+# (model/guidance.py), or the corrector then guidance. true / false mean corrector / none.
+CORRECTIONS = ("none", "corrector", "guidance", "both")
 
 
 @dataclass(frozen=True)
@@ -74,7 +78,7 @@ class ValidRequest:
     horizon: int
     samples: int
     steps: int
-    correction: bool
+    correction: str  # one of CORRECTIONS
     seed: int
     sampler: str = "ddpm"
     temperature: float = 1.0
@@ -105,6 +109,7 @@ class RolloutSummary:
     consensus_sample: int = 0
     sampler: str = "ddpm"
     temperature: float = 1.0
+    correction_mode: str = "none"  # one of CORRECTIONS
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -296,10 +301,7 @@ class Engine:
         horizon = bounded("horizon", p.horizon, s.default_horizon, s.max_horizon)
         samples = bounded("samples", p.samples, s.default_samples, s.max_samples)
         steps = bounded("steps", p.steps, s.default_steps, min(s.max_steps, 1000))
-        if p.correction and self.corrector is None:
-            raise InvalidArgument("correction", "no interaction corrector is loaded")
-        correction = (s.default_correction if p.correction is None else bool(p.correction)) \
-            and self.corrector is not None
+        correction = self._correction(p.correction)
         if not isinstance(p.object_id, str) or not p.object_id:
             raise InvalidArgument("object_id", "required")
         seed = secrets.randbits(63) if p.seed is None else int(p.seed)
@@ -314,6 +316,31 @@ class Engine:
         return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
                              trans[-PAST:], horizon, samples, steps, correction, seed, sampler,
                              temperature)
+
+    def _correction(self, value: bool | str | None) -> str:
+        """A request's correction as one of CORRECTIONS (unset: the server's default)."""
+        if value is None:
+            return "corrector" if self.settings.default_correction and self.corrector \
+                else "none"
+        if isinstance(value, bool):
+            value = "corrector" if value else "none"
+        if value not in CORRECTIONS:
+            raise InvalidArgument("correction", f"true, false or one of "
+                                  f"{', '.join(CORRECTIONS)}, got {value!r}")
+        if value in ("corrector", "both") and self.corrector is None:
+            raise InvalidArgument("correction", "no interaction corrector is loaded")
+        return value
+
+    def _mode(self, correction: str, sdf: SDFGrid) -> CorrectionMode | GuidanceMode | Both | None:
+        corrector = CorrectionMode(self.corrector) if self.corrector else None
+        if correction == "corrector":
+            return corrector
+        if correction == "guidance":
+            return GuidanceMode(sdf)
+        if correction == "both":
+            assert corrector is not None
+            return Both(corrector, GuidanceMode(sdf))
+        return None
 
     def _admit(self) -> None:
         if self.draining.is_set():
@@ -348,9 +375,9 @@ class Engine:
             past, pts = batcher.call(lambda: _past_of(p, geo.points.points))
             diag_points = pts[:, :DIAGNOSTIC_POINTS]
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
-                                     bool(p.correction), p.seed, sampler=p.sampler,
-                                     temperature=p.temperature)
-            mode = CorrectionMode(self.corrector) if p.correction and self.corrector else None
+                                     p.correction != "none", p.seed, sampler=p.sampler,
+                                     temperature=p.temperature, correction_mode=p.correction)
+            mode = self._mode(p.correction, geo.sdf)
             t0 = time.perf_counter()
             parts: list[Motion] = []
             for w in predictor.rollout(past, pts, p.horizon, samples=p.samples, steps=p.steps,

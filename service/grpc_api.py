@@ -64,7 +64,7 @@ def _params(req: pb.PredictRequest) -> PredictParams:
         np.array([list(f.object_rotation) for f in req.past]).reshape(h, 4),
         np.array([list(f.object_translation) for f in req.past]).reshape(h, 3),
         req.horizon, req.samples, req.steps,
-        req.correction if req.HasField("correction") else None,
+        req.correction_mode or (req.correction if req.HasField("correction") else None),
         req.seed if req.HasField("seed") else None, req.sampler or None,
         req.temperature if req.HasField("temperature") else None)
 

@@ -59,8 +59,11 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
             f"independent samples (default {s.default_samples})"))
         steps: int | None = Field(None, ge=1, le=min(s.max_steps, 1000), description=(
             f"reverse diffusion steps (default {s.default_steps})"))
-        correction: bool | None = Field(None, description="interaction correction on or off "
-                                        f"(default {s.default_correction})")
+        correction: Literal[True, False, "none", "corrector", "guidance", "both"] | None = Field(
+            None, description='what corrects the forecast: "corrector" (the interaction '
+            'corrector), "guidance" (physics guidance: penetration, the floor, the held '
+            'object), "both" (the corrector, then guidance) or "none"; true / false mean '
+            f'"corrector" / "none" (default {s.default_correction})')
         seed: int | None = Field(None, ge=0, lt=2**63, description="seed for reproducible "
                                  "samples (default: random, echoed in the summary)")
         sampler: Literal["ddpm", "ddim"] | None = Field(

@@ -143,6 +143,36 @@ def test_predict_http(service):
         assert r.status_code == 422 and r.json()["field"] == field, r.text
 
 
+def test_correction_modes(service):
+    """correction: true / false as before, or none / corrector / guidance / both, over HTTP
+    and gRPC; guidance changes the forecast at the corrector's late steps only."""
+    c = httpx.Client(base_url=service.url, timeout=120)
+    oid = _register_points(c)
+    outs = {}
+    for mode, expected in (("none", "none"), (False, "none"), (True, "corrector"),
+                           ("guidance", "guidance"), ("both", "both")):
+        r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 25,
+                                        "steps": 10, "seed": 4, "correction": mode})
+        assert r.status_code == 200, r.text
+        outs[mode] = r.json()
+        assert outs[mode]["summary"]["correction_mode"] == expected
+        assert outs[mode]["summary"]["correction"] == (expected != "none")
+    guided = outs["guidance"]["windows"][0]
+    assert guided["corrected_steps"] and max(guided["corrected_steps"]) <= 560
+    assert guided["reference"] is None  # guidance has no reference system
+    assert outs["guidance"]["frames"] != outs["none"]["frames"]
+    assert outs[False]["frames"] == outs["none"]["frames"]
+    r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "correction": "physics"})
+    assert r.status_code == 422 and r.json()["field"] == "correction", r.text
+    stub = pb_grpc.InterDiffStub(grpc.insecure_channel(service.grpc_target))
+    resp = stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(_past()), horizon=25,
+                                          steps=10, seed=4, correction_mode="both"))
+    assert resp.summary.correction_mode == "both" and resp.summary.correction
+    legacy = stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(_past()),
+                                            horizon=25, steps=10, seed=4, correction=False))
+    assert legacy.summary.correction_mode == "none"
+
+
 def _check_plausibility(out: dict) -> None:
     """Each window carries each sample's plausibility, and it describes the frames returned:
     the ground penetration recomputed here from them is the one reported."""

@@ -17,7 +17,7 @@ class Frame(_message.Message):
     def __init__(self, joints: _Optional[_Iterable[float]] = ..., object_rotation: _Optional[_Iterable[float]] = ..., object_translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("object_id", "past", "horizon", "samples", "steps", "correction", "seed", "sampler", "temperature")
+    __slots__ = ("object_id", "past", "horizon", "samples", "steps", "correction", "seed", "sampler", "temperature", "correction_mode")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     PAST_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
@@ -27,6 +27,7 @@ class PredictRequest(_message.Message):
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     TEMPERATURE_FIELD_NUMBER: _ClassVar[int]
+    CORRECTION_MODE_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     past: _containers.RepeatedCompositeFieldContainer[Frame]
     horizon: int
@@ -36,7 +37,8 @@ class PredictRequest(_message.Message):
     seed: int
     sampler: str
     temperature: float
-    def __init__(self, object_id: _Optional[str] = ..., past: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ...) -> None: ...
+    correction_mode: str
+    def __init__(self, object_id: _Optional[str] = ..., past: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ..., correction_mode: _Optional[str] = ...) -> None: ...
 
 class Sample(_message.Message):
     __slots__ = ("frames",)
@@ -89,7 +91,7 @@ class Window(_message.Message):
     def __init__(self, diagnostics: _Optional[_Union[WindowDiagnostics, _Mapping]] = ..., samples: _Optional[_Iterable[_Union[Sample, _Mapping]]] = ...) -> None: ...
 
 class Summary(_message.Message):
-    __slots__ = ("object_id", "horizon", "samples", "steps", "correction", "seed", "windows", "compute_seconds", "model", "consensus_sample", "sampler", "temperature")
+    __slots__ = ("object_id", "horizon", "samples", "steps", "correction", "seed", "windows", "compute_seconds", "model", "consensus_sample", "sampler", "temperature", "correction_mode")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_FIELD_NUMBER: _ClassVar[int]
@@ -102,6 +104,7 @@ class Summary(_message.Message):
     CONSENSUS_SAMPLE_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     TEMPERATURE_FIELD_NUMBER: _ClassVar[int]
+    CORRECTION_MODE_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     horizon: int
     samples: int
@@ -114,7 +117,8 @@ class Summary(_message.Message):
     consensus_sample: int
     sampler: str
     temperature: float
-    def __init__(self, object_id: _Optional[str] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., windows: _Optional[int] = ..., compute_seconds: _Optional[float] = ..., model: _Optional[str] = ..., consensus_sample: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ...) -> None: ...
+    correction_mode: str
+    def __init__(self, object_id: _Optional[str] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., windows: _Optional[int] = ..., compute_seconds: _Optional[float] = ..., model: _Optional[str] = ..., consensus_sample: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ..., correction_mode: _Optional[str] = ...) -> None: ...
 
 class PredictResponse(_message.Message):
     __slots__ = ("samples", "windows", "summary")
