@@ -6,18 +6,32 @@ value per window and sample; ``best_of_many`` takes the minimum over samples per
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
 from model import rotations
 from model.body import CapsuleBody
-from model.geometry import CONTACT_THRESHOLD, marker_object_distance, object_points_world
-from model.hoi import Motion
+from model.geometry import (
+    CONTACT_THRESHOLD,
+    body_into_object,
+    foot_skating,
+    ground_penetration,
+    marker_object_distance,
+    object_into_body,
+    object_points_world,
+)
+from model.hoi import FPS, Motion
+from model.objects import SDFGrid
 
-NAMES = ("mpjpe_h", "trans_err", "rot_err", "mpjpe_o", "pene", "contact_floating")
+NAMES = ("mpjpe_h", "trans_err", "rot_err", "mpjpe_o", "pene", "contact_floating",
+         "pene_depth", "ground", "foot_skating")
+# With the objects' SDF grids: the body's penetration into the object.
+SDF_NAMES = ("hand_inside", "body_depth")
 UNITS = {"mpjpe_h": "mm", "trans_err": "mm", "rot_err": "1e-3", "mpjpe_o": "mm",
-         "pene": "%", "contact_floating": "%"}
+         "pene": "%", "contact_floating": "%", "pene_depth": "mm", "ground": "mm",
+         "foot_skating": "%", "hand_inside": "%", "body_depth": "mm"}
 FLOAT_THRESHOLD = 0.02  # m: truth touches, prediction farther than this from the object
 
 
@@ -30,8 +44,15 @@ class Forecast:
 
 
 def window_metrics(pred: Forecast, truth: Motion, object_points: torch.Tensor,
-                   body: CapsuleBody) -> dict[str, torch.Tensor]:
+                   body: CapsuleBody, sdfs: Sequence[SDFGrid] | None = None
+                   ) -> dict[str, torch.Tensor]:
     """All metrics per window and sample, (B, S) each.
+
+    ``pene`` is the share of object points inside the body and ``pene_depth`` the deepest
+    (max over frames), ``ground`` the body's deepest point below z = 0, ``foot_skating`` the
+    share of foot-contact frames that slide (``model.geometry``); with ``sdfs`` (one SDF grid
+    per window's object) also ``hand_inside``, the share of the hands' surface inside the
+    object, and ``body_depth``, the deepest body point inside it.
 
     Args:
         pred: S samples of the F future frames of B windows.
@@ -55,8 +76,22 @@ def window_metrics(pred: Forecast, truth: Motion, object_points: torch.Tensor,
     touching = d_true < CONTACT_THRESHOLD
     floating = touching & (d_pred > FLOAT_THRESHOLD)
     floating_share = floating.float().sum(-1) / touching.float().sum(-1).clamp_min(1) * 100
+    depth, _ = object_into_body(body, p, pts)
     out = {"mpjpe_h": mpjpe, "trans_err": trans, "rot_err": rot, "mpjpe_o": mpjpe_o,
-           "pene": pene, "contact_floating": floating_share}
+           "pene": pene, "contact_floating": floating_share,
+           "pene_depth": depth.amax(-1) * 1000,
+           "ground": ground_penetration(body, p).amax(-1) * 1000,
+           "foot_skating": foot_skating(p, FPS) * 100}
+    if sdfs is not None:
+        assert len(sdfs) == b, (len(sdfs), b)
+        hand, deepest = torch.zeros(b * s), torch.zeros(b * s)
+        for grid in {id(g): g for g in sdfs}.values():  # each object's windows at once
+            rows = torch.tensor([i * s + k for i, g in enumerate(sdfs) if g is grid
+                                 for k in range(s)])
+            d, _, h = body_into_object(body, Motion(p.joints[rows], p.object_rotation[rows],
+                                                    p.object_translation[rows]), grid)
+            hand[rows], deepest[rows] = h.mean(-1) * 100, d.amax(-1) * 1000
+        out["hand_inside"], out["body_depth"] = hand, deepest
     return {k: v.reshape(shape) for k, v in out.items()}
 
 

@@ -1,4 +1,5 @@
 import torch
+import trimesh
 
 from model import baselines, metrics, rotations
 from model.body import CapsuleBody
@@ -93,3 +94,25 @@ def test_contact_and_penetration_on_procedural_scenes():
     grid = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((0.3, 0.33, 0.3))), 32)
     assert (markers_inside_object(BODY, inside, grid) < 0).any()
     assert not (markers_inside_object(BODY, mu, grid) < 0).any()
+
+
+def test_plausibility_metrics_on_a_sunk_forecast():
+    """A forecast sunk so that the body's lowest point is 3 cm below the floor reads 30 mm of
+    ground penetration; with the object's SDF grid far from the body, nothing is inside it."""
+    m, pts = _carry()
+    truth = m.frame_slice(PAST)
+    body = CapsuleBody()
+    c = body.capsules(truth.joints)
+    lowest = (torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin(-1)  # (B, F)
+    sunk = truth.joints.clone()
+    sunk[..., 2] -= lowest[..., None] + 0.03
+    far = truth.object_translation + 10.0
+    pred = Motion(sunk, truth.object_rotation, far)
+    sdf = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((0.3, 0.33, 0.3))), resolution=24)
+    out = metrics.window_metrics(metrics.Forecast(pred, 1), truth, pts[None], body,
+                                 sdfs=[sdf] * truth.joints.shape[0])
+    torch.testing.assert_close(out["ground"], torch.full_like(out["ground"], 30.0), atol=1e-3,
+                               rtol=0)
+    assert (out["hand_inside"] == 0).all() and (out["body_depth"] == 0).all()
+    assert (out["pene_depth"] == 0).all()  # the object is far from the body
+    assert set(metrics.NAMES) <= out.keys() and set(metrics.SDF_NAMES) <= out.keys()

@@ -14,6 +14,7 @@ import torch
 
 from model.data import DataError
 from model.hoi import FPS, Sequence
+from model.objects import ObjectAsset, SDFGrid, sdf_grid
 
 COLUMNS = 591
 BODY_NAMES: tuple[str, ...] = (
@@ -100,6 +101,17 @@ def load_all_object_points(root: str | Path) -> dict[str, torch.Tensor]:
 def object_mesh_path(root: str | Path, name: str) -> Path | None:
     p = Path(root) / "objects" / name / f"{name}.obj"
     return p if p.exists() else None
+
+
+def object_sdfs(root: str | Path, resolution: int) -> dict[str, SDFGrid]:
+    """Every object's SDF grid derived from its mesh (as the service derives a registered
+    object's), by name; objects without a mesh are left out."""
+    out = {}
+    for name in sorted(p.name for p in (Path(root) / "objects").iterdir() if p.is_dir()):
+        mesh = object_mesh_path(root, name)
+        if mesh is not None:
+            out[name] = sdf_grid(ObjectAsset.from_file(mesh), resolution)
+    return out
 
 
 def load_all(root: str | Path) -> list[Sequence]:

@@ -23,6 +23,7 @@ from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
 from model.hoi import PAST, Motion
+from model.objects import SDFGrid
 from model.predictor import DEFAULT_STEPS, Predictor
 from model.tasks.report import format_table
 from model.training.diffusion import TrainConfig
@@ -30,6 +31,7 @@ from model.training.diffusion import TrainConfig
 log = logging.getLogger(__name__)
 # The baseline row's damping (human, object): the residual reference's defaults.
 DAMPING = (TrainConfig.damping, TrainConfig.object_damping)
+SDF_RESOLUTION = 64  # the service's default (INTERDIFF_SDF_RESOLUTION)
 
 
 def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
@@ -78,9 +80,11 @@ def correction_modes(corrector_path: Path | None, variants: list[str]
 
 def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None], chosen: list,
                        points: dict[str, torch.Tensor], horizons: list[int], samples: list[int],
-                       steps: int, seed: int = 0, stride: int = 10, long_stride: int = 30
+                       steps: int, seed: int = 0, stride: int = 10, long_stride: int = 30,
+                       sdfs: dict[str, SDFGrid] | None = None
                        ) -> dict[str, dict[str, float]]:
-    """The table's rows on the windows of ``chosen`` sequences (see module doc)."""
+    """The table's rows on the windows of ``chosen`` sequences (see module doc); with the
+    objects' SDF grids, also the body's penetration into them (``metrics.SDF_NAMES``)."""
     body = CapsuleBody()
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
@@ -88,18 +92,21 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None],
         w = make_windows(chosen, stride=stride if h <= 25 else long_stride, length=PAST + h)
         past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
         pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
+        names = [w.object_names[i] for i in w.object_index]
+        grids = [sdfs[n] for n in names] if sdfs and all(n in sdfs for n in names) else None
         log.info("horizon %d: %d windows", h, len(w))
         for name, fn in (("zero velocity", baselines.zero_velocity),
                          ("constant velocity", baselines.constant_velocity),
                          ("damped velocity (d={}, {})".format(*DAMPING),
                           lambda p, n: baselines.damped_velocity(p, n, *DAMPING))):
-            m = metrics.window_metrics(metrics.Forecast(fn(past, h), 1), fut, pts, body)
+            m = metrics.window_metrics(metrics.Forecast(fn(past, h), 1), fut, pts, body, grids)
             rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
         for variant, mode in modes.items():
             t0 = time.perf_counter()
             f = forecast_diffusion(pred, past, pts, h, max_s, steps, seed, correction=mode)
             secs = time.perf_counter() - t0
-            per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body)  # (B, S)
+            per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body,
+                                         grids)  # (B, S)
             for k in samples:
                 bom = metrics.best_of_many({n: v[:, :k] for n, v in per.items()})
                 name = f"{VARIANT_NAMES[variant]}, {h} frames, {k} sample{'s' if k > 1 else ''}"
@@ -117,12 +124,13 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None],
 def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
              variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
-             long_stride: int = 30, folds: int = 4, require_held_out: bool = False
-             ) -> dict[str, dict[str, float]]:
+             long_stride: int = 30, folds: int = 4, require_held_out: bool = False,
+             sdf_resolution: int = SDF_RESOLUTION) -> dict[str, dict[str, float]]:
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
     (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
     checkpoint trained on some of the split's sequences is warned about, or refused with
-    ``require_held_out``."""
+    ``require_held_out``. ``sdf_resolution`` > 0: the objects' SDF grids, derived from their
+    meshes at that resolution, give the body's penetration into them (0: left out)."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
@@ -142,8 +150,9 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
                         "figures are not held-out figures", what, len(seen), len(names))
     chosen = [s for s in seqs if s.name in names]
     points = omomo.load_all_object_points(data_root / "omomo")
+    sdfs = omomo.object_sdfs(data_root / "omomo", sdf_resolution) if sdf_resolution else None
     return evaluate_sequences(pred, modes, chosen, points, horizons, samples, steps, seed,
-                              stride, long_stride)
+                              stride, long_stride, sdfs)
 
 
 def main(args) -> None:

@@ -60,7 +60,8 @@ def format_table(rows: dict[str, dict[str, float]], cols=metrics.NAMES) -> str:
     for name, r in rows.items():
         if name.startswith("_"):
             continue
-        lines.append(f"| {name} | " + " | ".join(f"{r[c]:.1f}" for c in cols) + " |")
+        lines.append(f"| {name} | " + " | ".join(f"{r.get(c, float('nan')):.1f}" for c in cols)
+                     + " |")
     return "\n".join(lines)
 
 
