@@ -9,7 +9,8 @@ frames, 50 steps, over HTTP. Each ratio alternates its two calls ``--repeats`` t
 warm-up round, so the shared machine's drift falls on both; the table gives the medians
 beside the ratio, with the time and machine.
 
-1. correction on / off (1 sample), held and not held;
+1. correction on / off (1 sample), held and not held; guidance and both (issue 11) / none,
+   held;
 2. 5 samples / 1 sample, correction on;
 3. 16 clients' throughput / one client's (streams, correction on, 1 sample, held);
 4. the first streamed window's arrival / the whole 100 frames (one client);
@@ -42,7 +43,8 @@ from model.predictor import Predictor
 from tests.servers import ROOT, SHIPPED_ENV, Service
 
 GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
-         "clients": "at least 3.5x", "first": "at most 0.3", "paper": "at least 60x"}
+         "clients": "at least 3.5x", "first": "at most 0.3", "paper": "at least 60x",
+         "guidance": "at most 1.3x (issue 11)"}
 
 
 def encoder_every_step(pred: Predictor):
@@ -122,6 +124,11 @@ def main() -> int:
                                 args.repeats)
             rows.append((f"100 frames with correction / without ({name})", f"{on / off:.2f}x",
                          f"{on:.2f} s / {off:.2f} s", GOALS["correction"]))
+        for mode in ("guidance", "both"):
+            on, off = alternate(predict(ps["held"], correction=mode),
+                                predict(ps["held"], correction="none"), args.repeats)
+            rows.append((f"100 frames with {mode} / without (held)", f"{on / off:.2f}x",
+                         f"{on:.2f} s / {off:.2f} s", GOALS["guidance"]))
         for name, past in ps.items():
             five, one = alternate(predict(past, samples=5), predict(past, samples=1),
                                   args.repeats)
