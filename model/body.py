@@ -252,13 +252,16 @@ class CapsuleBody:
             m = m.index_put(moved, m[moved] - depth[:, 0].clamp(max=0.0)[:, None] * normal[:, 0])
         return m
 
-    def surface_grid(self, joints: torch.Tensor, scale: torch.Tensor | None = None
-                     ) -> torch.Tensor:
+    def surface_grid(self, joints: torch.Tensor, scale: torch.Tensor | None = None,
+                     only: list[int] | None = None) -> torch.Tensor:
         """(B, T, J, 3) -> (B, T, K * SURFACE_PER_CAPSULE, 3): a fixed pattern of points on
         every capsule's surface (rings along the segment, and each end's pole), capsule by
-        capsule in ``BONE_NAMES`` order, so ``surface_capsule`` names each point's capsule.
-        Points of one capsule may lie inside a neighbour (where capsules overlap)."""
+        capsule in ``BONE_NAMES`` order, so ``surface_capsule`` names each point's capsule
+        (``only``: these capsules' points, in this order). Points of one capsule may lie
+        inside a neighbour (where capsules overlap)."""
         c = self.capsules(joints, scale)
+        if only is not None:
+            c = Capsules(c.a[..., only, :], c.b[..., only, :], c.r[..., only])
         axis = c.b - c.a
         u = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-9)  # (B, T, K, 3)
         # Any direction not along the bone gives the ring's frame.

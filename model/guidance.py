@@ -18,7 +18,7 @@ from typing import Protocol
 
 import torch
 
-from model.body import HAND_MARKERS, CapsuleBody
+from model.body import BONE, HAND_MARKERS, SURFACE_PER_CAPSULE, CapsuleBody
 from model.correction import (
     CONTACT,
     HOOK_POINTS,
@@ -32,6 +32,10 @@ from model.diffusion.schedule import Schedule
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import PAST, Motion
 from model.objects import SDFGrid
+
+# The body parts that handle objects, whose surface guidance keeps out of the object: the
+# hands first (the contact term uses their points), then the forearms.
+GUIDED_CAPSULES = [BONE[n] for n in ("l_hand", "r_hand", "l_forearm", "r_forearm")]
 
 
 @dataclass(frozen=True)
@@ -53,17 +57,17 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
            ) -> torch.Tensor:
     """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
     z = 0): each term the mean over frames and points of squared penetration depths (m^2;
-    the body's surface points inside the object, the object's points inside the body, the
-    body's capsules below the floor) or, for rows that ``holding`` (B,) marks, of the
-    nearest hand marker's gap to the object beyond CONTACT."""
+    the hands' and forearms' surface points inside the object, the object's points inside
+    the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
+    of the hands' nearest surface point's gap to the object beyond CONTACT."""
     total = m.joints.new_zeros(m.joints.shape[0])
+    wp = object_points_world(m, points)  # (B, F, P, 3)
+    arms = body.surface_grid(m.joints, scale, only=GUIDED_CAPSULES)  # (B, F, N, 3)
     if weights.body_into_object:
-        pts = body.surface_grid(m.joints, scale)  # (B, F, N, 3)
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
-                             pts - m.object_translation[:, :, None])
+                             arms - m.object_translation[:, :, None])
         total = total + weights.body_into_object * (
             (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
-    wp = object_points_world(m, points)  # (B, F, P, 3)
     if weights.object_into_body:
         d = body.signed_distance(m.joints, wp, scale)
         total = total + weights.object_into_body * ((-d).clamp(min=0) ** 2).mean((1, 2))
@@ -72,9 +76,8 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
     if weights.contact and bool(holding.any()):
-        hand = list(HAND_MARKERS)
-        gap = marker_object_distance(body.markers(m.joints, scale, only=hand), wp)
-        gap = (gap.amin(-1) - CONTACT).clamp(min=0)  # (B, F): the nearest hand marker's
+        hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
+        gap = (marker_object_distance(hands, wp).amin(-1) - CONTACT).clamp(min=0)  # (B, F)
         total = total + weights.contact * (gap ** 2).mean(1) * holding
     return total
 
@@ -95,7 +98,7 @@ class GuidanceHook:
     sdf: SDFGrid
     steps: frozenset[int]
     weights: Weights = field(default_factory=Weights)
-    iterations: int = 3
+    iterations: int = 2
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad.
     rate: float = 0.5
