@@ -51,11 +51,18 @@ class DrainingServer(uvicorn.Server):
         end = time.monotonic() + self._grace_s
         while self._engine.in_flight > 0 and time.monotonic() < end:
             time.sleep(0.05)
+        # A forecast leaves the engine as its last message goes out: let the responses send
+        # their final bytes (uvicorn's request tasks end) and their clients read them before
+        # the port closes, or a client still reading would meet a closed port.
+        while self.server_state.tasks and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(min(DRAIN_LINGER_S, max(0.0, end - time.monotonic())))
         log.info("drained (%d requests still in flight); closing the servers",
                  self._engine.in_flight)
         super().handle_exit(sig, frame)
 
 
+DRAIN_LINGER_S = 0.3  # s: the port stays open this long after the last response went out
 M_ARENA_MAX = -8  # glibc's mallopt parameter, as the MALLOC_ARENA_MAX variable sets it
 
 
