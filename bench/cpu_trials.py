@@ -23,15 +23,13 @@ repeat (a b c d, then d c b a), so the machine's drift falls on all.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
 
 import torch
 
+from bench.output import stamp
 from model.body import CapsuleBody
 from model.data import default_data_root, examples
 from model.geometry import marker_object_distance
@@ -168,8 +166,7 @@ def main() -> int:
     den_rows = compare(den, args.repeats)
     geo, geo_s = geometry_variants()
     geo_rows = compare(geo, args.repeats // 2)
-    print(f"CPU trials, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()} "
-          f"({platform.machine()}, {len(os.sched_getaffinity(0))} cores), torch "
+    print(f"CPU trials, {stamp()}, torch "
           f"{torch.__version__}, {torch.get_num_threads()} threads; "
           f"`python -m bench.cpu_trials --repeats {args.repeats}`\n")
     print(f"The denoiser step (shipped network; torch.compile took {den_s:.0f} s for the "

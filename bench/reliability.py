@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import random
 import shutil
 import signal
@@ -44,7 +42,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 
 import grpc
@@ -53,6 +50,7 @@ import numpy as np
 import redis
 import trimesh
 
+from bench.output import emit, stamp
 from model.data import procedural
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
@@ -609,24 +607,16 @@ def main() -> int:
     args = ap.parse_args()
     t0 = time.time()
     rows = run(args.short, args.tiny, args.soak_s, args.cases)
-    header = (f"Reliability suite, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
-              f"{platform.node()} ({platform.machine()}, {_cores()} cores), model: "
+    header = (f"Reliability suite, {stamp()}, model: "
               f"{'tiny test model' if args.tiny else 'shipped checkpoints'}, "
               f"{'short' if args.short else 'full'} run in {(time.time() - t0) / 60:.1f} min; "
               f"`python -m bench.reliability{' --short' if args.short else ''}"
               f"{' --tiny' if args.tiny else ''}`")
-    text = table(rows, header)
-    print(text)
+    emit(table(rows, header), args.out)
     for r in rows:
         for n in r.notes:
             print(f"--- {r.test}:\n{n}\n")
-    if args.out:
-        args.out.write_text(text)
     return 0 if all(r.ok for r in rows) else 1
-
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0))
 
 
 if __name__ == "__main__":

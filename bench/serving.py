@@ -23,23 +23,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import tempfile
 import threading
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
 import torch
 
+from bench.output import emit, stamp
 from model.data import default_data_root, examples
 from model.diffusion import sampling
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
-from model.predictor import Predictor
+from model.predictor import Predictor, finish_window
 from tests.servers import ROOT, SHIPPED_ENV, Service
 
 GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
@@ -55,11 +53,7 @@ def encoder_every_step(pred: Predictor):
         job.memory = None  # ``sampling.step`` encodes the condition again when None
         while job.result is None:
             sampling.step(pred.net, [job])
-        try:
-            window.send(job.result)
-        except StopIteration as done:
-            return done.value
-        raise RuntimeError("a window coroutine yielded twice")
+        return finish_window(window, job.result)
     return run
 
 
@@ -182,16 +176,12 @@ def main() -> int:
                      f"{pub / svc:.0f}x", f"{pub:.1f} s / {svc:.2f} s", GOALS["paper"]))
     finally:
         s.stop()
-    header = (f"Serving benchmark, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()} "
-              f"({platform.machine()}, {len(os.sched_getaffinity(0))} cores), torch "
+    header = (f"Serving benchmark, {stamp()}, torch "
               f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, 50 steps; "
               f"`python -m bench.serving --repeats {args.repeats}`")
     lines = [header, "", "| figure | ratio | medians | goal |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {m} | {g} |" for a, b, m, g in rows]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        args.out.write_text(text)
+    emit("\n".join(lines) + "\n", args.out)
     return 0
 
 

@@ -13,15 +13,13 @@ both. Prints the medians per value, with the time and machine.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import tempfile
-from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
 
+from bench.output import stamp
 from bench.serving import alternate, throughput
 from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
@@ -74,8 +72,7 @@ def main() -> int:
     finally:
         for s in services.values():
             s.stop()
-    print(f"{args.variable} = {args.a} against {args.b}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
-          f"{platform.node()} ({platform.machine()}, {len(os.sched_getaffinity(0))} cores); "
+    print(f"{args.variable} = {args.a} against {args.b}, {stamp()}; "
           f"`python -m bench.settings_ab {args.variable} {args.a} {args.b}`\n")
     print(f"| figure | {args.a} | {args.b} | {args.b} / {args.a} |\n|---|---|---|---|")
     for name, a, b in rows:

@@ -18,14 +18,13 @@ The cases alternate over ``--rounds`` rounds so the machine's drift falls on all
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import subprocess
 import sys
 import threading
 import time
-from datetime import UTC, datetime
+
+from bench.output import stamp
 
 CASES = ("main", "thread", "batcher thread", "batcher main")
 
@@ -89,8 +88,7 @@ def main() -> int:
                                  capture_output=True, text=True, check=True)
             times[case].append(float(out.stdout.strip().splitlines()[-1]))
     base = statistics.median(times["main"])
-    print(f"Thread probe, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()} "
-          f"({platform.machine()}, {len(os.sched_getaffinity(0))} cores); "
+    print(f"Thread probe, {stamp()}; "
           f"`python -m bench.thread_probe --rounds {args.rounds}`\n")
     print("| where torch runs | 100 frames with correction (s) | / main |\n|---|---|---|")
     for case in CASES:

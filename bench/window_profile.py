@@ -20,16 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import tempfile
 import threading
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
 
+from bench.output import emit, stamp
 from model import timing
 from model.data import default_data_root, examples
 from service.derivation import MeshFile
@@ -101,9 +99,8 @@ def main() -> int:
     if failure:
         raise failure[0]
     names = (*TOP[:2], *LABELS[2:6], *TOP[2:], "JSON", "hand-offs and waits")
-    lines = [f"Profile of the served path, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
-             f"{platform.node()} ({platform.machine()}, {len(os.sched_getaffinity(0))} cores), "
-             f"torch {torch.__version__}, shipped checkpoints (TorchScript on), held past, "
+    lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
+             f"checkpoints (TorchScript on), held past, "
              f"mesh-registered box, 100 frames, 50 steps, correction on; "
              f"`python -m bench.window_profile --requests {args.requests}`", "",
              "| per window (ms) | 1 sample | share | 5 samples | share |", "|---|---|---|---|---|"]
@@ -114,10 +111,7 @@ def main() -> int:
                      f"{b / results[5]['wall']:.0%} |")
     lines.append(f"| whole window (wall) | {results[1]['wall']:.1f} | 100% | "
                  f"{results[5]['wall']:.1f} | 100% |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        args.out.write_text(text)
+    emit("\n".join(lines) + "\n", args.out)
     return 0
 
 

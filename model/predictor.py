@@ -80,6 +80,16 @@ Window = Generator[sampling.Job, sampling.SampleOutput, WindowResult]
 Runner = Callable[[Window], WindowResult]
 
 
+def finish_window(window: Window, output: sampling.SampleOutput) -> WindowResult:
+    """Send a window its finished job's output; the window's result (every runner's last
+    move)."""
+    try:
+        window.send(output)
+    except StopIteration as done:
+        return done.value
+    raise RuntimeError("a window coroutine yielded twice")
+
+
 def subsample_points(points: torch.Tensor, count: int, generator: torch.Generator | None
                      ) -> torch.Tensor:
     """(B, P, 3) -> (B, count, 3): a seeded subset (with repeats if P < count)."""
@@ -165,11 +175,7 @@ class Predictor:
             job = next(window)
             while job.result is None:
                 sampling.step(self.net, [job])
-            try:
-                window.send(job.result)
-            except StopIteration as done:
-                return done.value
-        raise RuntimeError("a window coroutine yielded twice")
+            return finish_window(window, job.result)
 
     def predict_window(
         self,

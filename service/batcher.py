@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 import torch
 
 from model.diffusion import sampling
-from model.predictor import Runner, Window, WindowResult
+from model.predictor import Runner, Window, WindowResult, finish_window
 from service import metrics
 from service.errors import Cancelled, DeadlineExceeded, NotReady
 
@@ -209,9 +209,6 @@ class Batcher:
             assert t.window is not None
             try:
                 with torch.no_grad():
-                    t.window.send(t.job.result)
-                t.finish(error=RuntimeError("a window coroutine yielded twice"))
-            except StopIteration as done:
-                t.finish(result=done.value)
+                    t.finish(result=finish_window(t.window, t.job.result))
             except BaseException as e:  # noqa: BLE001
                 t.finish(error=e)
