@@ -6,6 +6,7 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py low-noise          # x0 estimate precision by noise level (fold 0)
     python bench/diagnose.py sampling           # samplers and temperatures (fold 0)
     python bench/diagnose.py folds              # DDIM point forecast and stillness gate, 4 folds
+    python bench/diagnose.py ground             # the floor and foot skating on the ground truth
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
 Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
@@ -27,7 +28,7 @@ from model import baselines  # noqa: E402
 from model.data import default_data_root, omomo  # noqa: E402
 from model.data.windows import make_windows  # noqa: E402
 from model.diffusion.schedule import cosine  # noqa: E402
-from model.geometry import hand_object_distance  # noqa: E402
+from model.geometry import FOOT_CONTACT_HEIGHT, hand_object_distance  # noqa: E402
 from model.hoi import PAST, Motion, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
 from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
@@ -159,15 +160,38 @@ def folds(args) -> None:
         print(f"| {name} | " + " | ".join(cells) + " |")
 
 
+def ground(args) -> None:
+    """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high
+    the capsule body's lowest point stands above z = 0, and how often its feet skate."""
+    from model.body import CapsuleBody
+    from model.geometry import FOOT_JOINTS, foot_skating
+    from model.hoi import FPS, JOINT, Motion
+
+    body = CapsuleBody()
+    lows, skate, contact = [], 0.0, 0.0
+    for s in omomo.load_all(args.data / "omomo"):
+        m = Motion.from_sequences([s])
+        c = body.capsules(m.joints)
+        lows.append(float((torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin()))
+        feet = m.joints[:, 1:, [JOINT[j] for j in FOOT_JOINTS], 2]
+        frames = float((feet < FOOT_CONTACT_HEIGHT).sum())
+        skate += float(foot_skating(m, FPS)) * frames
+        contact += frames
+    print(f"lowest body point above the floor, per sequence: {min(lows) * 1000:.0f} to "
+          f"{max(lows) * 1000:.0f} mm; feet skating in {skate / contact:.1%} of "
+          f"{int(contact)} foot-contact frames")
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds"])
+    p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
+                                     "ground"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
-     "folds": folds}[args.probe](args)
+     "folds": folds, "ground": ground}[args.probe](args)
 
 
 if __name__ == "__main__":

@@ -67,7 +67,8 @@ HAND_CAPSULES = ("l_hand", "r_hand")
 FOOT_JOINTS = ("l_foot", "r_foot")
 # A foot joint this low is on the ground (OMOMO's foot joints stand at about 0.05 m), and one
 # on the ground that moves faster than this across it skates. On all 45 OMOMO takes the
-# ground truth skates in 5.9 % of its foot-contact frames with these two values.
+# ground truth skates in 5.9 % of its foot-contact frames with these two values
+# (``python bench/diagnose.py ground``).
 FOOT_CONTACT_HEIGHT = 0.07  # m
 SKATE_SPEED = 0.3  # m/s
 
