@@ -19,7 +19,7 @@ from pathlib import Path
 
 from model import metrics
 from model.predictor import DEFAULT_STEPS
-from model.tasks.evaluate import evaluate
+from model.tasks.evaluate import VARIANTS, evaluate
 from model.tasks.train import data_split, run_training
 
 log = logging.getLogger(__name__)
@@ -44,11 +44,19 @@ def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
     return ship, corr
 
 
+def variants_of(args) -> list[str]:
+    """The evaluated variants: as asked, else the diffusion alone and, with a corrector, the
+    full model."""
+    if args.variants:
+        return args.variants
+    return ["diffusion", "full"] if args.corrector_steps else ["diffusion"]
+
+
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
     """``evaluate`` on the held-out fold, refusing models that saw any of its takes."""
     rows = evaluate(args.data, ship, f"fold:{fold}", args.horizon, args.samples, args.steps,
-                    args.seed, corr, ("diffusion", "full") if corr else ("diffusion",),
-                    args.stride, args.long_stride, args.folds, require_held_out=True)
+                    args.seed, corr, tuple(variants_of(args)), args.stride, args.long_stride,
+                    args.folds, require_held_out=True)
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
@@ -87,6 +95,7 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            f"{args.config} --corrector-steps {args.corrector_steps} --horizon "
            f"{' '.join(map(str, args.horizon))} --samples {' '.join(map(str, args.samples))} "
            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
+           + (f"--variants {' '.join(args.variants)} " if args.variants else "")
            + " ".join(args.overrides)).strip()
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
              f"{args.folds} blocked folds by whole sequence; mean ± std over folds. Units: "
@@ -121,7 +130,8 @@ def main(args) -> None:
     for fold in folds:
         run = root / f"fold{fold}"
         ship, corr = train_fold(args, fold, run)
-        cached = run / f"eval-{args.steps}-c{args.corrector_steps}.json"
+        asked = "-" + "-".join(args.variants) if args.variants else ""
+        cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
         if cached.exists():
             per_fold.append(json.loads(cached.read_text()))
             continue
@@ -155,4 +165,6 @@ def add_arguments(p) -> None:
     p.add_argument("--stride", type=int, default=10)
     p.add_argument("--long-stride", type=int, default=30)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
+                   help="the evaluated variants (default: diffusion, and full with a corrector)")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE for the diffusion recipe")

@@ -3,8 +3,10 @@
 Rows: zero velocity, constant velocity, diffusion without correction; at 25 future frames
 (one window) and 100 (autoregressive rollout); Best-of-Many at 1, 5 and 10 samples (the first
 k of the same 10 samples); with a corrector, the ablation variants (full InterDiff, without
-the relative reference, without the schedule). Windows start every ``--stride`` frames of the
-val sequences (``--long-stride`` beyond one window); the table says how many there were.
+the relative reference, without the schedule); physics guidance alone and after the corrector
+(``model/guidance.py``; each object's windows run with its SDF grid). Windows start every
+``--stride`` frames of the val sequences (``--long-stride`` beyond one window); the table
+says how many there were.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -22,6 +26,7 @@ from model.consensus import medoids
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
+from model.guidance import Both, GuidanceMode
 from model.hoi import PAST, Motion
 from model.objects import SDFGrid
 from model.predictor import DEFAULT_STEPS, Predictor
@@ -57,28 +62,70 @@ def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
                    k)
 
 
-VARIANTS = ("diffusion", "full", "no-relative", "no-schedule")
+VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
 VARIANT_NAMES = {"diffusion": "diffusion without correction", "full": "InterDiff (full)",
                  "no-relative": "w/o relative reference (ground only)",
-                 "no-schedule": "w/o schedule (every second-half step, no gate)"}
+                 "no-schedule": "w/o schedule (every second-half step, no gate)",
+                 "guidance": "physics guidance", "both": "corrector, then guidance"}
 
 
-def correction_modes(corrector_path: Path | None, variants: list[str]
-                     ) -> dict[str, CorrectionMode | None]:
+@dataclass(frozen=True)
+class PerObject:
+    """A correction that needs the object's SDF grid: made per object, its windows run apart."""
+
+    make: Callable[[SDFGrid], GuidanceMode | Both]
+    corrector: Corrector | None = None  # the one it runs first, if any
+
+
+Variant = CorrectionMode | PerObject | None
+
+
+def correction_modes(corrector_path: Path | None, variants: list[str]) -> dict[str, Variant]:
     corr = Corrector.load(corrector_path) if corrector_path and corrector_path.exists() else None
-    modes: dict[str, CorrectionMode | None] = {}
+    modes: dict[str, Variant] = {}
     for v in variants:
         if v == "diffusion":
             modes[v] = None
+        elif v == "guidance":
+            modes[v] = PerObject(GuidanceMode)
         elif corr is None:
             log.warning("no corrector at %s: skipping variant %s", corrector_path, v)
+        elif v == "both":
+            first = CorrectionMode(corr)
+            modes[v] = PerObject(lambda sdf, c=first: Both(c, GuidanceMode(sdf)), corr)
         else:
             modes[v] = CorrectionMode(corr, relative=v != "no-relative",
                                       scheduled=v != "no-schedule")
     return modes
 
 
-def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None], chosen: list,
+def forecast_variant(pred: Predictor, past: Motion, pts: torch.Tensor, names: list[str],
+                     horizon: int, samples: int, steps: int, seed: int, mode: Variant,
+                     sdfs: dict[str, SDFGrid] | None) -> Motion:
+    """``forecast_diffusion`` under a variant; a ``PerObject`` one runs each object's windows
+    with that object's grid and puts the rows back in window order (element-major)."""
+    if not isinstance(mode, PerObject):
+        return forecast_diffusion(pred, past, pts, horizon, samples, steps, seed,
+                                  correction=mode)
+    if sdfs is None or any(n not in sdfs for n in names):
+        raise ValueError("guidance variants need every object's SDF grid (sdf_resolution > 0)")
+    parts: list[tuple[torch.Tensor, Motion]] = []
+    for name in sorted(set(names)):
+        idx = torch.tensor([i for i, n in enumerate(names) if n == name])
+        sub = Motion(past.joints[idx], past.object_rotation[idx], past.object_translation[idx])
+        f = forecast_diffusion(pred, sub, pts[idx], horizon, samples, steps, seed,
+                               correction=mode.make(sdfs[name]))
+        parts.append((idx, f))
+    order = torch.cat([(idx[:, None] * samples + torch.arange(samples)).reshape(-1)
+                       for idx, _ in parts])  # where each row of the concatenation belongs
+    joined = Motion.concat([f for _, f in parts], 0)
+    back = torch.empty_like(order)
+    back[order] = torch.arange(len(order))
+    return Motion(joined.joints[back], joined.object_rotation[back],
+                  joined.object_translation[back])
+
+
+def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
                        points: dict[str, torch.Tensor], horizons: list[int], samples: list[int],
                        steps: int, seed: int = 0, stride: int = 10, long_stride: int = 30,
                        sdfs: dict[str, SDFGrid] | None = None
@@ -103,7 +150,7 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, CorrectionMode | None],
             rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
         for variant, mode in modes.items():
             t0 = time.perf_counter()
-            f = forecast_diffusion(pred, past, pts, h, max_s, steps, seed, correction=mode)
+            f = forecast_variant(pred, past, pts, names, h, max_s, steps, seed, mode, sdfs)
             secs = time.perf_counter() - t0
             per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body,
                                          grids)  # (B, S)
@@ -140,7 +187,7 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
         names = data_split(data_root, folds, int(split.split(":")[1]))["val"]
     else:
         names = split_of(seqs)[split]
-    correctors = {m.corrector for m in modes.values() if m is not None}
+    correctors = {m.corrector for m in modes.values() if m is not None and m.corrector}
     for what, meta in (("diffusion", pred.meta), *(("corrector", c.meta) for c in correctors)):
         seen = set(meta.get("split", {}).get("train", [])) & set(names)
         if seen and require_held_out:
