@@ -32,6 +32,19 @@ def status_of(e: BaseException) -> tuple[grpc.StatusCode, str]:
     return err.grpc_code, str(err)
 
 
+# Trailing metadata of every error: the request field at fault, so a client need not parse it
+# out of the message (HTTP sends the same in the error body's ``field``).
+FIELD_METADATA = "interdiff-field"
+
+
+def abort(context: grpc.ServicerContext, e: BaseException) -> None:
+    """End the call with ``e``'s status code and message, its field in trailing metadata."""
+    err = as_service_error(e)
+    if err.field:
+        context.set_trailing_metadata(((FIELD_METADATA, err.field),))
+    context.abort(err.grpc_code, str(err))
+
+
 def _frames(frames: list[dict]) -> list[pb.Frame]:
     return [pb.Frame(joints=np.ravel(f["joints"]).tolist(), object_rotation=f["object_rotation"],
                      object_translation=f["object_translation"]) for f in frames]
@@ -91,7 +104,7 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         except Exception as e:  # noqa: BLE001 - mapped to a status code
             code, msg = status_of(e)
             self._observe("Predict", t0, code)
-            context.abort(code, msg)
+            abort(context, e)
         windows = [w for w in items if isinstance(w, WindowOut)]
         summary = next(w for w in items if isinstance(w, RolloutSummary))
         samples = [pb.Sample(frames=_frames(sum((w.frames[s] for w in windows), [])))
@@ -117,7 +130,7 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         except Exception as e:  # noqa: BLE001
             code, msg = status_of(e)
             if code != grpc.StatusCode.CANCELLED:
-                context.abort(code, msg)
+                abort(context, e)
         finally:
             self._observe("PredictStream", t0, code)
 
@@ -143,7 +156,7 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         except Exception as e:  # noqa: BLE001
             code, msg = status_of(e)
             self._observe("RegisterObject", t0, code)
-            context.abort(code, msg)
+            abort(context, e)
         self._observe("RegisterObject", t0, grpc.StatusCode.OK)
         return pb.ObjectSummary(**summary)
 
@@ -154,7 +167,7 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         except Exception as e:  # noqa: BLE001
             code, msg = status_of(e)
             self._observe("GetObject", t0, code)
-            context.abort(code, msg)
+            abort(context, e)
         self._observe("GetObject", t0, grpc.StatusCode.OK)
         return pb.ObjectSummary(**summary)
 
@@ -176,7 +189,7 @@ class AuthInterceptor(grpc.ServerInterceptor):
             refusal = e
 
         def deny(request, context):
-            context.abort(refusal.grpc_code, str(refusal))
+            abort(context, refusal)
 
         handler = continuation(details)
         if handler is not None and handler.response_streaming:

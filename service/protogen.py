@@ -1,7 +1,8 @@
 """Generate the gRPC Python code from ``proto/``: ``python -m service.protogen``.
 
-The generated modules are committed under ``service/grpc_gen``; a test regenerates them into
-a temporary folder and fails when the committed ones are stale.
+The generated modules are committed twice, for the service (``service/grpc_gen``) and for the
+client package (``client/interdiff_client/grpc_gen``, which must not import the service); a
+test regenerates them into a temporary folder and fails when a committed copy is stale.
 """
 
 from __future__ import annotations
@@ -13,7 +14,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PROTO = Path("interdiff/v1/interdiff.proto")
 
 
-def generate(out: Path) -> None:
+# Where each copy lives and the package its imports name.
+TARGETS = {"service.grpc_gen": ROOT / "service" / "grpc_gen",
+           "interdiff_client.grpc_gen": ROOT / "client" / "interdiff_client" / "grpc_gen"}
+
+
+def generate(out: Path, package: str = "service.grpc_gen") -> None:
     from grpc_tools import protoc
 
     out.mkdir(parents=True, exist_ok=True)
@@ -28,11 +34,15 @@ def generate(out: Path) -> None:
     # Generated imports are absolute ("from interdiff.v1 import ..."); make them package-local.
     grpc_file = out / "interdiff/v1/interdiff_pb2_grpc.py"
     text = grpc_file.read_text().replace("from interdiff.v1 import interdiff_pb2",
-                                         "from service.grpc_gen.interdiff.v1 import interdiff_pb2")
+                                         f"from {package}.interdiff.v1 import interdiff_pb2")
     grpc_file.write_text(text)
-    for d in (out / "interdiff", out / "interdiff/v1"):
+    for d in (out, out / "interdiff", out / "interdiff/v1"):
         (d / "__init__.py").touch()
 
 
 if __name__ == "__main__":
-    generate(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "service" / "grpc_gen")
+    if len(sys.argv) > 1:
+        generate(Path(sys.argv[1]))
+    else:
+        for package, folder in TARGETS.items():
+            generate(folder, package)

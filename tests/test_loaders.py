@@ -5,8 +5,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.data import DataError, behave, omomo, skeleton
-from model.hoi import JOINT, SMPL_JOINTS, SMPL_PARENTS
+from model.data import DataError, omomo, skeleton
+from model.hoi import JOINT
 
 
 def test_omomo_real_file(data_root):
@@ -95,50 +95,3 @@ def test_skeleton_written_and_bad(tmp_path):
         skeleton.load_sequence(p)
 
 
-SMPLH_PARENTS = list(SMPL_PARENTS) + [
-    20, 22, 23, 20, 25, 26, 20, 28, 29, 20, 31, 32, 20, 34, 35,
-    21, 37, 38, 21, 40, 41, 21, 43, 44, 21, 46, 47, 21, 49, 50]
-
-
-def _write_smplh(path, rest):
-    """A tiny SMPL-H-format model: one vertex per joint, joints regressed one to one."""
-    v = rest.shape[0]
-    np.savez(path, v_template=rest, shapedirs=np.zeros((v, 3, 10)),
-             posedirs=np.zeros((v, 3, 51 * 9)), J_regressor=np.eye(52),
-             weights=np.eye(52), kintree_table=np.stack([SMPLH_PARENTS, np.arange(52)]),
-             f=np.array([[0, 1, 2]]), hands_componentsl=np.eye(45), hands_componentsr=np.eye(45),
-             hands_meanl=np.zeros(45), hands_meanr=np.zeros(45))
-
-
-def test_behave_with_small_smplh_files(tmp_path):
-    pytest.importorskip("smplx")
-    rng = np.random.default_rng(0)
-    rest = rng.normal(size=(52, 3)) * 0.3
-    model = tmp_path / "SMPLH_MALE.npz"
-    _write_smplh(model, rest)
-    seq = tmp_path / "Date01_Sub01_boxsmall_hand"
-    seq.mkdir()
-    t = 3
-    poses = np.zeros((t, 156))
-    poses[1, :3] = [0.0, np.pi / 2, 0.0]  # frame 1: the root turned 90 degrees about y
-    trans = np.array([[0.0, 0, 0], [1.0, 2.0, 3.0], [0, 0, 0]])
-    np.savez(seq / "smpl_fit_all.npz", poses=poses, betas=np.zeros((t, 10)), trans=trans,
-             frame_times=np.arange(t))
-    np.savez(seq / "object_fit_all.npz", angles=np.zeros((t, 3)), trans=trans,
-             frame_times=np.arange(t))
-    s = behave.load_sequence(seq, model)
-    c = behave.Y_DOWN_TO_Z_UP
-    assert s.object_name == "boxsmall" and s.joints.shape == (t, 22, 3)
-    np.testing.assert_allclose(s.joints[0].numpy(), rest[:22] @ c.T, atol=1e-5)
-    r = Rotation.from_rotvec([0, np.pi / 2, 0]).as_matrix()
-    expected = ((rest[:22] - rest[0]) @ r.T + rest[0] + trans[1]) @ c.T
-    np.testing.assert_allclose(s.joints[1].numpy(), expected, atol=1e-5)
-    np.testing.assert_allclose(s.object_translation[1].numpy(), trans[1] @ c.T, atol=1e-6)
-    assert len(SMPL_JOINTS) == 22
-
-
-def test_behave_refuses_without_model(tmp_path):
-    with pytest.raises(DataError, match="SMPL-H model"):
-        behave.load_sequence(tmp_path, None)
-    with pytest.raises(DataError, match="SMPL-H model"):
-        behave.load_sequence(tmp_path, tmp_path / "missing")

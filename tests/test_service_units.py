@@ -143,9 +143,10 @@ def test_registry_single_flight_and_lru(tmp_path, monkeypatch):
     assert r._flights == {}
 
 
-def test_generated_grpc_code_is_current(tmp_path):
-    protogen.generate(tmp_path)
-    committed = protogen.ROOT / "service" / "grpc_gen" / "interdiff" / "v1"
+@pytest.mark.parametrize("package", sorted(protogen.TARGETS))
+def test_generated_grpc_code_is_current(tmp_path, package):
+    protogen.generate(tmp_path, package)
+    committed = protogen.TARGETS[package] / "interdiff" / "v1"
     for name in ("interdiff_pb2.py", "interdiff_pb2_grpc.py", "interdiff_pb2.pyi"):
         assert filecmp.cmp(tmp_path / "interdiff" / "v1" / name, committed / name,
                            shallow=False), f"{name} is stale: run python -m service.protogen"
