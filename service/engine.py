@@ -276,6 +276,14 @@ class Engine:
     def object_summary(self, object_id: str) -> dict:
         return self.registry.summary(object_id)
 
+    def object_shape(self, object_id: str) -> dict:
+        """The registered mesh (vertices, faces) or point cloud (faces None), in the object's
+        own frame: what a viewer draws."""
+        asset = self.registry.stored_asset(object_id)
+        return {"object_id": asset.object_id, "kind": asset.kind,
+                "vertices": asset.vertices.tolist(),
+                "faces": None if asset.faces is None else asset.faces.tolist()}
+
     # Prediction.
 
     def validate(self, p: PredictParams) -> ValidRequest:

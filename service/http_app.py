@@ -7,6 +7,7 @@ import logging
 import threading
 import time
 from collections.abc import AsyncIterator, Iterator
+from pathlib import Path as FilePath
 from typing import Annotated, Any
 
 import numpy as np
@@ -14,6 +15,7 @@ from fastapi import Depends, FastAPI, Path, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from fastapi.security import HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
@@ -36,6 +38,7 @@ from service.errors import (
 from service.schemas import (
     ErrorBody,
     Health,
+    ObjectShape,
     ObjectSummary,
     PredictResponse,
     request_models,
@@ -44,6 +47,10 @@ from service.settings import Settings
 
 log = logging.getLogger(__name__)
 STATIC = "/docs/static"
+# The browser viewer's static files (no build step): public, like the docs; the API calls it
+# makes carry the API key the user types in.
+VIEWER = "/viewer"
+VIEWER_FILES = FilePath(__file__).resolve().parent / "viewer"
 # Exact paths that need no API key: health, the API's own description, metrics.
 OPEN_PATHS = frozenset({"/v2/health/live", "/v2/health/ready", "/docs", "/redoc",
                         "/docs/oauth2-redirect", "/openapi.json", "/metrics"} |
@@ -109,7 +116,8 @@ class Guard:
 
     async def _admit(self, scope, receive):
         headers = dict(scope.get("headers", []))  # raw bytes: any header bytes are fine here
-        if scope["path"] not in OPEN_PATHS:
+        path = scope["path"]
+        if path not in OPEN_PATHS and path != VIEWER and not path.startswith(VIEWER + "/"):
             try:
                 check_api_key(headers.get(b"authorization"), self.settings.api_keys)
             except ServiceError as e:
@@ -153,6 +161,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         "is an `ErrorBody` naming the field at fault.")
     app.add_middleware(Guard, settings=settings)
     app.state.engine = engine
+    app.mount(VIEWER, StaticFiles(directory=VIEWER_FILES, html=True), name="viewer")
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -230,6 +239,18 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                          engine: EngineDep) -> JSONResponse:
         try:
             return JSONResponse(await asyncio.to_thread(engine.object_summary, object_id))
+        except Exception as e:  # noqa: BLE001
+            return error_response(e)
+
+    @app.get("/v1/objects/{object_id}/shape", response_model=ObjectShape,
+             dependencies=BEARER, responses=errors(404, 422))
+    async def get_object_shape(object_id: Annotated[str, Path(pattern=OBJECT_ID_PATTERN,
+                                                              max_length=28)],
+                               engine: EngineDep) -> JSONResponse:
+        """The registered mesh or point cloud in the object's own frame (what the viewer
+        draws)."""
+        try:
+            return JSONResponse(await asyncio.to_thread(engine.object_shape, object_id))
         except Exception as e:  # noqa: BLE001
             return error_response(e)
 

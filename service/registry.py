@@ -185,6 +185,12 @@ class Registry:
                 return self._local[object_id].summary
         return self._stored(object_id)[1]
 
+    def stored_asset(self, object_id: str) -> ObjectAsset:
+        with self._lock:
+            if object_id in self._local:
+                return self._local[object_id].asset
+        return self._stored(object_id)[0]
+
     def _stored(self, object_id: str) -> tuple[ObjectAsset, dict]:
         found = self.store.get(object_id) if OBJECT_ID.fullmatch(object_id) else None
         if found is None:

@@ -134,6 +134,13 @@ class ObjectSummary(BaseModel):
     derivation_version: int
 
 
+class ObjectShape(BaseModel):
+    object_id: str
+    kind: Literal["mesh", "points"]
+    vertices: list[list[float]] = Field(description="V x 3, the object's own frame, metres")
+    faces: list[list[int]] | None = Field(description="F x 3 vertex indices; null for points")
+
+
 class ErrorBody(BaseModel):
     """Every 4xx and 5xx answer of the HTTP API."""
 
