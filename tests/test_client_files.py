@@ -233,3 +233,23 @@ def test_forecast_file_round_trip(data_root, tmp_path):
     np.testing.assert_array_equal(back.past.joints, f.past.joints)
     assert back.consensus == 1 and back.windows == json.loads(json.dumps(f.windows))
     assert isinstance(back.past, Past) and back.object_id == "obj_test"
+
+
+def test_fetch_examples_from_a_local_copy(data_root, tmp_path):
+    """The command a user without the shared folder runs, against a local copy as its source:
+    every file arrives verified, a second run keeps them, a changed source file is refused."""
+    from interdiff_client.example_data import FILES, FetchError, fetch
+
+    paths = fetch(tmp_path / "omomo", source=str(data_root / "omomo"))
+    assert sorted(p.relative_to(tmp_path / "omomo").as_posix() for p in paths) == sorted(FILES)
+    assert read_omomo(tmp_path / "omomo/sequences/sub8_largebox_000.pt").joints.shape[1] == 22
+    assert "CC BY-NC-SA 4.0" in (tmp_path / "omomo/LICENCE.txt").read_text()
+    assert fetch(tmp_path / "omomo", source=str(tmp_path / "nowhere")) == paths  # kept
+    changed = tmp_path / "changed"
+    for rel in FILES:
+        (changed / rel).parent.mkdir(parents=True, exist_ok=True)
+        (changed / rel).write_bytes((data_root / "omomo" / rel).read_bytes())
+    (changed / "humanoid.xml").write_text("<mujoco/>")
+    with pytest.raises(FetchError, match=r"humanoid.xml: SHA-256 .* \(refused\)"):
+        fetch(tmp_path / "other", source=str(changed))
+    assert not (tmp_path / "other/humanoid.xml").exists()

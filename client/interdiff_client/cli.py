@@ -6,6 +6,7 @@
         --out forecast.npz
     interdiff export forecast.npz --to forecast.glb --mesh box.obj
     interdiff export forecast.npz --to forecast.gif
+    interdiff fetch-examples --to data/omomo          # example takes and objects
 
 ``--url`` (or ``INTERDIFF_URL``; default http://localhost:8000, or localhost:50051 with
 ``--transport grpc``) and ``--api-key`` (or ``INTERDIFF_API_KEY``) come before the command.
@@ -117,6 +118,15 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_fetch(args) -> int:
+    from interdiff_client import example_data
+
+    paths = example_data.fetch(args.to, args.source)
+    _out(args, {"files": [str(p) for p in paths], "licence": example_data.LICENCE},
+         "\n".join(map(str, paths)) + f"\nLicence: {example_data.LICENCE}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="interdiff", description=__doc__.split("\n\n")[0])
     p.add_argument("--url", default=os.environ.get("INTERDIFF_URL"),
@@ -151,6 +161,10 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--mesh", type=Path, help="the object's mesh (.obj; others with trimesh)")
     e.add_argument("--points", type=Path, help="the object's surface points (.npy, P x 3)")
     e.add_argument("--all-samples", action="store_true", help="render every sample")
+    d = sub.add_parser("fetch-examples", help="the example OMOMO takes and objects")
+    d.add_argument("--to", type=Path, default=Path("data/omomo"))
+    d.add_argument("--source", default=None, help="a URL or folder (default: the public "
+                   "InterAct/OMOMO folder)")
     return p
 
 
@@ -159,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "export":
             return cmd_export(args)
+        if args.command == "fetch-examples":
+            from interdiff_client.example_data import SOURCE
+
+            args.source = args.source or SOURCE
+            return cmd_fetch(args)
         url = args.url or DEFAULT_URL[args.transport]
         with Client(url, args.api_key, args.transport, deadline=args.deadline) as c:
             return {"health": cmd_health, "register": cmd_register,
@@ -168,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(detail) if args.json else f"error ({e.code}): {e.message}",
               file=sys.stderr)
         return 1
-    except (PastError, ExportError, FileNotFoundError, ValueError) as e:
+    except (PastError, ExportError, FileNotFoundError, ValueError, RuntimeError) as e:
         print(json.dumps({"error": str(e)}) if args.json else f"error: {e}", file=sys.stderr)
         return 1
 
