@@ -105,7 +105,8 @@ def main() -> None:
 
     def serve_http() -> None:
         nonlocal exit_code
-        log.info("HTTP listening on %s:%d", settings.host, settings.http_port)
+        log.info("HTTP listening on %s:%d (API docs at /docs, the viewer at /viewer/)",
+                 settings.host, settings.http_port)
         try:
             server.run()
         except SystemExit as e:  # uvicorn could not start (e.g. the port is taken)

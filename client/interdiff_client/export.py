@@ -261,11 +261,12 @@ def render(f: Forecast, path: str | Path, samples: list[int] | None = None,
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_zlim(0, 2 * half)
+        ax.set_box_aspect((1, 1, 1))  # equal metres on every axis
         ax.view_init(elev=20, azim=-60)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         in_past = i < past
-        ax.set_title(f"frame {i - past:+d} ({'past' if in_past else 'forecast'})")
+        ax.set_title(f"past frame {i - past + 1}" if in_past else f"forecast +{i - past + 1}")
         for s in samples:
             colour = "0.55" if in_past else SAMPLE_COLOURS[s % len(SAMPLE_COLOURS)]
             jj = joints[s, i]
