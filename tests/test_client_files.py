@@ -253,3 +253,12 @@ def test_fetch_examples_from_a_local_copy(data_root, tmp_path):
     with pytest.raises(FetchError, match=r"humanoid.xml: SHA-256 .* \(refused\)"):
         fetch(tmp_path / "other", source=str(changed))
     assert not (tmp_path / "other/humanoid.xml").exists()
+
+
+def test_mp4_has_one_image_per_frame(data_root, tmp_path):
+    pytest.importorskip("matplotlib")
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    f = _forecast(data_root, samples=1, future=10)
+    path = render(f, tmp_path / "forecast.mp4", fps=10)
+    frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(path))
+    assert frames == len(f.past) + 10 and seconds == pytest.approx(2.0, abs=0.15)

@@ -9,7 +9,7 @@ F future frames, H past frames.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -137,7 +137,6 @@ class Forecast:
     summary: dict[str, Any]
     past: Past | None = None
     object_id: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def samples(self) -> int:
