@@ -23,6 +23,7 @@ from interdiff_client.export import read_obj, render, to_glb
 from interdiff_client.readers import TO_Z_UP, load_tensor_file
 from model.data import omomo
 from model.hoi import SMPL_PARENTS
+from tests.servers import ROOT
 
 TAKE = "omomo/sequences/sub8_largebox_000.pt"
 
@@ -262,3 +263,24 @@ def test_mp4_has_one_image_per_frame(data_root, tmp_path):
     path = render(f, tmp_path / "forecast.mp4", fps=10)
     frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(path))
     assert frames == len(f.past) + 10 and seconds == pytest.approx(2.0, abs=0.15)
+
+
+def test_glb_passes_the_khronos_validator(data_root, tmp_path):
+    """What Blender's and three.js's importers expect is the glTF 2.0 specification: the
+    official validator (npm gltf-validator, installed by .ci/run) reports no error and no
+    warning, for the object as a mesh and as points."""
+    import shutil
+    import subprocess
+
+    tool = ROOT / "tests/tools/gltf-validator"
+    if shutil.which("node") is None or not (tool / "node_modules/gltf-validator").is_dir():
+        pytest.skip("the glTF validator is not installed (npm ci --prefix "
+                    "tests/tools/gltf-validator; .ci/run does)")
+    f = _forecast(data_root)
+    mesh = read_obj(data_root / "omomo/objects/largebox/largebox.obj")
+    for name, kw in (("mesh", {"mesh": mesh}), ("points", {"points": mesh[0][:200]})):
+        path = to_glb(f, tmp_path / f"{name}.glb", **kw)
+        out = subprocess.run(["node", str(tool / "validate.js"), str(path)], text=True,
+                             capture_output=True, timeout=60, check=True).stdout
+        issues = json.loads(out)
+        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
