@@ -3,12 +3,15 @@
 services:
   redis:
     image: redis:7-alpine
-    command: ["redis-server", "/usr/local/etc/redis/redis.conf"]
+    # The password from the environment (or an .env file): compose refuses to start without it.
+    command: ["sh", "-c", "exec redis-server /usr/local/etc/redis/redis.conf --dir /data --requirepass \"$$REDIS_PASSWORD\""]
+    environment:
+      REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD (e.g. in .env)}
     volumes:
       - ./docker/redis.conf:/usr/local/etc/redis/redis.conf:ro
       - redis-data:/data
     healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
+      test: ["CMD-SHELL", "redis-cli -a \"$$REDIS_PASSWORD\" --no-auth-warning ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 10
@@ -16,7 +19,7 @@ services:
   interdiff:
     build: .
     environment:
-      INTERDIFF_REDIS_URL: redis://redis:6379/0
+      INTERDIFF_REDIS_URL: redis://:${REDIS_PASSWORD}@redis:6379/0
       INTERDIFF_HTTP_PORT: "8000"
       INTERDIFF_GRPC_PORT: "50051"
     ports:

@@ -60,6 +60,7 @@ SHIPPED_ENV = {"INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "dif
 
 class Service:
     def __init__(self, tmp: Path, **env: str) -> None:
+        tmp.mkdir(parents=True, exist_ok=True)
         self.http_port, self.grpc_port = free_port(), free_port()
         self.env = {**os.environ, "INTERDIFF_HOST": "127.0.0.1",
                     "INTERDIFF_HTTP_PORT": str(self.http_port),
@@ -103,22 +104,30 @@ class Service:
 
 
 class RedisServer:
-    """A throwaway redis-server on its own port (no persistence)."""
+    """A throwaway redis-server on its own port: no persistence, or ``config`` (a redis.conf,
+    such as the compose file's) with its data in ``data_dir`` and a ``password``."""
 
-    def __init__(self, port: int | None = None) -> None:
+    def __init__(self, port: int | None = None, config: Path | None = None,
+                 data_dir: Path | None = None, password: str | None = None) -> None:
         self.port = port or free_port()
+        self.config, self.data_dir, self.password = config, data_dir, password
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> RedisServer:
         exe = shutil.which("redis-server")
         if exe is None:
             raise RuntimeError("redis-server is not installed")
-        self.proc = subprocess.Popen([exe, "--port", str(self.port), "--bind", "127.0.0.1",
-                                      "--save", "", "--appendonly", "no"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if self.config is None:
+            args = [exe, "--save", "", "--appendonly", "no"]
+        else:
+            args = [exe, str(self.config), "--dir", str(self.data_dir)]
+        args += ["--port", str(self.port), "--bind", "127.0.0.1"]
+        if self.password:
+            args += ["--requirepass", self.password]
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         import redis
 
-        client = redis.Redis(port=self.port)
+        client = redis.Redis(port=self.port, password=self.password)
         for _ in range(100):
             try:
                 client.ping()
@@ -135,4 +144,5 @@ class RedisServer:
 
     @property
     def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
+        auth = f":{self.password}@" if self.password else ""
+        return f"redis://{auth}127.0.0.1:{self.port}/0"

@@ -11,11 +11,15 @@ from tests.servers import ROOT, free_port, tiny_checkpoint
 def test_compose_file():
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     svc, rds = compose["services"]["interdiff"], compose["services"]["redis"]
-    assert svc["environment"]["INTERDIFF_REDIS_URL"].startswith("redis://redis:")
+    # The service reaches Redis by the password compose gives Redis itself.
+    assert svc["environment"]["INTERDIFF_REDIS_URL"] == "redis://:${REDIS_PASSWORD}@redis:6379/0"
+    assert "--requirepass" in " ".join(rds["command"])
     assert svc["depends_on"]["redis"]["condition"] == "service_healthy"
     assert "healthcheck" in svc and "healthcheck" in rds
     conf = (ROOT / "docker" / "redis.conf").read_text()
     assert "appendonly yes" in conf  # persistence on: registered objects survive restarts
+    assert "maxmemory 512mb" in conf and "maxmemory-policy noeviction" in conf
+    assert "protected-mode no" not in conf
     assert any(v.endswith(":/data") for v in rds["volumes"])
 
 

@@ -10,8 +10,11 @@
 The same calls over ``transport="grpc"`` (url ``host:50051``). Refusals raise the typed
 errors of ``interdiff_client.errors``; a full queue (429 / RESOURCE_EXHAUSTED) and an
 unavailable service (503 / UNAVAILABLE, or no connection) are retried with exponential
-backoff, a stream only until its first window arrived (after that a retry would repeat
-windows already given). ``deadline`` bounds each call, retries included.
+backoff. Given several urls (replicas of one service on one Redis), each retry goes to the
+next. A stream cut midway (its replica died) is resumed: the client fixes the seed of every
+forecast (a random one when the caller gives none), so the next replica recomputes the same
+windows, and those already given are skipped. ``deadline`` bounds each call, retries
+included.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import random
+import secrets
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -66,7 +70,8 @@ class Client:
     """A connection to one InterDiff service.
 
     Args:
-        url: ``http://host:8000`` for HTTP, ``host:50051`` for gRPC.
+        url: ``http://host:8000`` for HTTP, ``host:50051`` for gRPC; or a list of replicas
+            of one service, tried in turn.
         api_key: sent as ``Authorization: Bearer <key>`` when the service has keys.
         transport: ``"http"`` or ``"grpc"``.
         deadline: seconds each call may take, retries included (default 300).
@@ -74,12 +79,25 @@ class Client:
         backoff: the first wait between tries, doubled each time, with jitter (seconds).
     """
 
-    def __init__(self, url: str = "http://localhost:8000", api_key: str | None = None,
-                 transport: str = "http", deadline: float = 300.0, retries: int = 4,
-                 backoff: float = 0.5) -> None:
-        self.url, self.transport_name = url, transport
+    def __init__(self, url: str | list[str] = "http://localhost:8000",
+                 api_key: str | None = None, transport: str = "http", deadline: float = 300.0,
+                 retries: int = 4, backoff: float = 0.5) -> None:
+        self.urls = [url] if isinstance(url, str) else list(url)
+        if not self.urls:
+            raise ValueError("url: give at least one address")
+        self.url, self.transport_name = self.urls[0], transport
         self.deadline, self.retries, self.backoff = deadline, retries, backoff
-        self.transport: Transport = open_transport(url, transport, api_key)
+        self._transports = [open_transport(u, transport, api_key) for u in self.urls]
+        self._current = 0
+
+    @property
+    def transport(self) -> Transport:
+        """The replica calls go to now (the next one after a retryable failure)."""
+        return self._transports[self._current]
+
+    def _fail_over(self) -> None:
+        self._current = (self._current + 1) % len(self._transports)
+        self.url = self.urls[self._current]
 
     def __enter__(self) -> Client:
         return self
@@ -88,7 +106,8 @@ class Client:
         self.close()
 
     def close(self) -> None:
-        self.transport.close()
+        for t in self._transports:
+            t.close()
 
     # -- calls --------------------------------------------------------------------------------
 
@@ -146,6 +165,7 @@ class Client:
                samples: int | None = None, *, deadline: float | None = None,
                **options: Any) -> Stream:
         """The same forecast, one ``Window`` at a time as the service computes it."""
+        options.setdefault("seed", secrets.randbits(63))  # what makes a resumed stream agree
         req = request_body(past, object_id, horizon, samples, options)
         return Stream(self._retrying_stream(req, deadline), past, object_id)
 
@@ -172,22 +192,30 @@ class Client:
                     raise
                 log.info("%s (%s); retrying", e.code, e.message)
                 last = e
+                self._fail_over()
         raise last or errors.DeadlineExceeded("the deadline passed before the first try")
 
     def _retrying_stream(self, req: dict, deadline: float | None) -> Iterator[dict]:
+        """The stream's messages; after a retryable failure, the same (seeded) request again,
+        on the next replica, skipping the windows already given."""
         last: errors.InterDiffError | None = None
+        given = 0
         for left in self._waits(deadline):
-            started = False
             try:
                 for msg in self.transport.stream(req, left):
-                    started = True
+                    if msg["type"] == "window" and msg["index"] < given:
+                        continue
+                    if msg["type"] == "window":
+                        given = msg["index"] + 1
                     yield msg
                 return
             except errors.InterDiffError as e:
-                if started or not e.retryable:
+                if not e.retryable:
                     raise
-                log.info("%s (%s); retrying the stream", e.code, e.message)
+                log.info("%s (%s); %s the stream on the next replica", e.code, e.message,
+                         "resuming" if given else "retrying")
                 last = e
+                self._fail_over()
         raise last or errors.DeadlineExceeded("the deadline passed before the first try")
 
 
