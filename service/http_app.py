@@ -23,7 +23,7 @@ from starlette.datastructures import UploadFile as StarletteUpload
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.objects import OBJECT_ID_PATTERN
-from service import metrics
+from service import inference_protocol, metrics
 from service.derivation import MeshFile, PointCloud
 from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
 from service.errors import (
@@ -185,9 +185,47 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         return JSONResponse({"ready": ok, "draining": engine.draining.is_set()},
                             status_code=200 if ok else 503)
 
+    @app.get("/v2", dependencies=BEARER, responses=errors())
+    def server_metadata() -> dict:
+        """The open inference protocol's server metadata."""
+        return inference_protocol.server_metadata()
+
     @app.get("/v2/models/interdiff", dependencies=BEARER, responses=errors())
     def model_metadata(engine: EngineDep) -> dict:
-        return engine.metadata()
+        """The open inference protocol's model metadata (its input and output tensors), and
+        the model's configs, training data and figures."""
+        return inference_protocol.model_metadata(engine.metadata())
+
+    @app.get("/v2/models/interdiff/ready", dependencies=BEARER,
+             responses={503: {"description": "not ready or draining"}})
+    def model_ready(engine: EngineDep) -> Response:
+        ok = engine.ready.is_set() and not engine.draining.is_set()
+        return Response(status_code=200 if ok else 503)
+
+    @app.post("/v2/models/interdiff/infer", dependencies=BEARER,
+              responses=errors(400, 404, 422, 429, 504))
+    async def infer(request: Request, engine: EngineDep) -> Response:
+        """The forecast by the open inference protocol (KServe v2): inputs ``joints`` FP32
+        [H, 22, 3], ``object_rotation`` FP32 [H, 4], ``object_translation`` FP32 [H, 3],
+        ``object_id`` BYTES [1]; parameters ``horizon``, ``samples``, ``steps``,
+        ``correction``, ``seed``, ``sampler``, ``temperature``; outputs ``joints`` [S, F, 22,
+        3], ``object_rotation`` [S, F, 4], ``object_translation`` [S, F, 3],
+        ``consensus_sample``, ``seed``. Tensors as JSON or by the binary extension."""
+        try:
+            body, blob = inference_protocol.parse_request(
+                await request.body(), request.headers.get(inference_protocol.HEADER_LENGTH))
+            params = inference_protocol.params_of(body, blob)
+            wanted = inference_protocol.wanted_outputs(body)
+            items = [item async for item in forecast(engine, params, request)[0]]
+            request_id = body.get("id")
+            content, head = inference_protocol.infer_response(
+                items, request_id if isinstance(request_id, str) else None, wanted)
+        except Exception as e:  # noqa: BLE001 - mapped to a status
+            return error_response(e)
+        if head is None:
+            return Response(content, media_type="application/json")
+        return Response(content, media_type="application/octet-stream",
+                        headers={inference_protocol.HEADER_LENGTH: str(head)})
 
     @app.get("/metrics", response_class=PlainTextResponse, responses={200: {
         "description": f"Prometheus text format ({CONTENT_TYPE_LATEST})"}})
@@ -254,15 +292,17 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         except Exception as e:  # noqa: BLE001
             return error_response(e)
 
-    def forecast(engine: Engine, body, request: Request
+    def params_of(body) -> PredictParams:
+        return PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
+                             body.past.object_translation, body.horizon, body.samples,
+                             body.steps, body.correction, body.seed, body.sampler,
+                             body.temperature)
+
+    def forecast(engine: Engine, params: PredictParams, request: Request
                  ) -> tuple[AsyncIterator, threading.Event]:
-        """The engine's rollout of a request body, run in a thread and stopped (its cancel
-        flag set) when the client disconnects."""
+        """The engine's rollout of a request, run in a thread and stopped (its cancel flag
+        set) when the client disconnects."""
         cancel = threading.Event()
-        params = PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
-                               body.past.object_translation, body.horizon, body.samples,
-                               body.steps, body.correction, body.seed, body.sampler,
-                               body.temperature)
         return _until_disconnected(_threaded(engine.rollout(params, cancel), cancel), request,
                                    cancel), cancel
 
@@ -274,7 +314,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         client that disconnects stops the work at the next diffusion step."""
         items: list = []
         try:
-            async for item in forecast(engine, body, request)[0]:
+            async for item in forecast(engine, params_of(body), request)[0]:
                 items.append(item)
         except Exception as e:  # noqa: BLE001 - mapped to a status
             return error_response(e)
@@ -295,7 +335,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         """Stream each window as soon as it exists (NDJSON, or SSE with
         ``Accept: text/event-stream``), then a final summary message."""
         sse = "text/event-stream" in request.headers.get("accept", "")
-        windows, cancel = forecast(engine, body, request)
+        windows, cancel = forecast(engine, params_of(body), request)
         try:
             first = await windows.__anext__()  # errors before the first window get a status
         except Exception as e:  # noqa: BLE001
