@@ -6,7 +6,7 @@ set -eu
 PYTHON="${PYTHON:-python}"
 "$PYTHON" - <<'PY'
 import os, sys, time
-from service.settings import Settings
+from service.settings import Settings, redacted
 
 s = Settings()
 if not s.diffusion_checkpoint.exists():
@@ -22,10 +22,10 @@ if s.redis_url:
             break
         except redis.RedisError as e:
             if time.monotonic() > end:
-                sys.exit(f"entrypoint: Redis at {s.redis_url} did not answer in {wait:.0f} s: {e}")
+                sys.exit(f"entrypoint: Redis at {redacted(s.redis_url)} did not answer in {wait:.0f} s: {e}")
             time.sleep(0.5)
 print(f"entrypoint: ok (checkpoint {s.diffusion_checkpoint}, store "
-      f"{'redis ' + s.redis_url if s.redis_url else 'directory ' + str(s.object_dir)})")
+      f"{'redis ' + redacted(s.redis_url) if s.redis_url else 'directory ' + str(s.object_dir)})")
 PY
 if [ "${1:-}" = "check" ]; then
   exit 0

@@ -35,7 +35,7 @@ from service.batcher import Batcher
 from service.derivation import MeshFile, PointCloud, Source, Workers
 from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull, TooLarge
 from service.registry import DirectoryStore, RedisStore, Registry
-from service.settings import Settings
+from service.settings import Settings, redacted
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ class Engine:
         else:
             self.store = DirectoryStore(settings.object_dir)
         log.info("object store: %s", self.store.name if settings.redis_url is None
-                 else f"redis ({settings.redis_url})")
+                 else f"redis ({redacted(settings.redis_url)})")
         workers = Workers(settings.derive_timeout_s, settings.derive_memory_mb * 2**20,
                           settings.derive_workers)
         self.registry = Registry(self.store, points=settings.surface_points,
