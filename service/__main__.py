@@ -23,6 +23,7 @@ import uvicorn
 from service.engine import Engine
 from service.grpc_api import build_server, set_serving
 from service.http_app import create_app
+from service.request_ids import configure_logging
 from service.settings import Settings
 
 log = logging.getLogger("service")
@@ -81,8 +82,7 @@ def cap_malloc_arenas(arenas: int) -> None:
 def main() -> None:
     settings = Settings()
     cap_malloc_arenas(settings.malloc_arenas)
-    logging.basicConfig(level=settings.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings.log_level, settings.log_format)
     engine = Engine(settings)
     grpc_server, health_servicer, grpc_port = build_server(settings, engine)
     grpc_server.start()
@@ -98,7 +98,7 @@ def main() -> None:
     config = uvicorn.Config(create_app(settings, engine), host=settings.host,
                             port=settings.http_port, log_level=settings.log_level.lower(),
                             timeout_graceful_shutdown=int(settings.shutdown_grace_s),
-                            access_log=False)
+                            access_log=False, log_config=None)  # our handler, our format
     server = DrainingServer(config, engine, drain, settings.shutdown_grace_s)
 
     exit_code = 0

@@ -12,7 +12,7 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from service import metrics
+from service import metrics, request_ids
 from service.derivation import MeshFile, PointCloud
 from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
 from service.errors import InvalidArgument, ServiceError, as_service_error, check_api_key
@@ -197,10 +197,42 @@ class AuthInterceptor(grpc.ServerInterceptor):
         return grpc.unary_unary_rpc_method_handler(deny)
 
 
+class RequestIdInterceptor(grpc.ServerInterceptor):
+    """Every call gets its request id (the caller's ``x-request-id`` metadata, or a new one),
+    sent back as initial metadata and current while its handler runs, so log lines carry
+    it."""
+
+    def intercept_service(self, continuation, details):
+        handler = continuation(details)
+        if handler is None or handler.request_streaming:
+            return handler
+        given = dict(details.invocation_metadata or ()).get(request_ids.HEADER)
+
+        def begin(context) -> None:
+            rid = request_ids.begin(given)
+            context.send_initial_metadata(((request_ids.HEADER, rid),))
+
+        if handler.response_streaming:
+            def streaming(request, context):
+                begin(context)
+                yield from handler.unary_stream(request, context)
+
+            return grpc.unary_stream_rpc_method_handler(
+                streaming, handler.request_deserializer, handler.response_serializer)
+
+        def unary(request, context):
+            begin(context)
+            return handler.unary_unary(request, context)
+
+        return grpc.unary_unary_rpc_method_handler(
+            unary, handler.request_deserializer, handler.response_serializer)
+
+
 def build_server(settings: Settings, engine: Engine) -> tuple[grpc.Server, health.HealthServicer,
                                                              int]:
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=max(8, settings.queue_size)),
-                         interceptors=[AuthInterceptor(settings.api_keys)],
+                         interceptors=[RequestIdInterceptor(),
+                                       AuthInterceptor(settings.api_keys)],
                          options=[("grpc.max_receive_message_length", settings.max_mesh_bytes
                                    + 1024 * 1024)])
     pb_grpc.add_InterDiffServicer_to_server(InterDiffServicer(engine), server)

@@ -23,13 +23,14 @@ from starlette.datastructures import UploadFile as StarletteUpload
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.objects import OBJECT_ID_PATTERN
-from service import inference_protocol, metrics
+from service import inference_protocol, metrics, request_ids
 from service.derivation import MeshFile, PointCloud
 from service.engine import Engine, PredictParams, RolloutSummary, WindowOut
 from service.errors import (
     BadRequest,
     Cancelled,
     InvalidArgument,
+    NotReady,
     ServiceError,
     TooLarge,
     as_service_error,
@@ -57,6 +58,8 @@ OPEN_PATHS = frozenset({"/v2/health/live", "/v2/health/ready", "/docs", "/redoc"
                        {f"{STATIC}/{f}" for f in ("swagger-ui-bundle.js", "swagger-ui.css",
                                                   "favicon.png", "redoc.standalone.js")})
 BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
+# Paths polled by probes and scrapers: counted, never logged.
+QUIET_PATHS = frozenset({"/v2/health/live", "/v2/health/ready", "/metrics"})
 MULTIPART_OVERHEAD = 64 * 1024  # boundaries and the name field around a mesh upload
 ERRORS = {status: {"model": ErrorBody, "description": text} for status, text in (
     (400, "malformed request (e.g. a multipart body that cannot be parsed)"),
@@ -100,10 +103,13 @@ class Guard:
             return
         t0 = time.perf_counter()
         status = {"code": 500}
+        rid = request_ids.begin(dict(scope.get("headers", [])).get(b"x-request-id"))
 
         async def send_observed(message) -> None:
             if message["type"] == "http.response.start":
                 status["code"] = message["status"]
+                message = {**message, "headers": [*message.get("headers", []),
+                                                  (b"x-request-id", rid.encode())]}
             await send(message)
 
         try:
@@ -111,8 +117,11 @@ class Guard:
             await (refusal or self.app)(scope, receive, send_observed)
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
+            took = time.perf_counter() - t0
             metrics.REQUESTS.labels("http", route, str(status["code"])).inc()
-            metrics.LATENCY.labels("http", route).observe(time.perf_counter() - t0)
+            metrics.LATENCY.labels("http", route).observe(took)
+            if scope["path"] not in QUIET_PATHS:
+                log.info("%s %s %d %.3f s", scope["method"], scope["path"], status["code"], took)
 
     async def _admit(self, scope, receive):
         headers = dict(scope.get("headers", []))  # raw bytes: any header bytes are fine here
@@ -196,14 +205,22 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         the model's configs, training data and figures."""
         return inference_protocol.model_metadata(engine.metadata())
 
-    @app.get("/v2/models/interdiff/ready", dependencies=BEARER,
-             responses={503: {"description": "not ready or draining"}})
+    @app.get("/v2/models/interdiff/ready", dependencies=BEARER, response_class=Response,
+             responses={200: {"description": "the model serves (no body)"}, **errors(503)})
     def model_ready(engine: EngineDep) -> Response:
-        ok = engine.ready.is_set() and not engine.draining.is_set()
-        return Response(status_code=200 if ok else 503)
+        """200 when the model serves, 503 while it loads or drains (the protocol's model
+        readiness; the same as /v2/health/ready for this one-model server)."""
+        if engine.ready.is_set() and not engine.draining.is_set():
+            return Response(status_code=200)
+        return error_response(NotReady("the model is loading or the server is draining"))
 
     @app.post("/v2/models/interdiff/infer", dependencies=BEARER,
-              responses=errors(400, 404, 422, 429, 504))
+              responses={200: {"description": "output tensors", "content": {
+                  "application/json": {"schema": inference_protocol.RESPONSE_SCHEMA},
+                  "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
+                  **errors(400, 404, 422, 429, 504)},
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "application/json": {"schema": inference_protocol.REQUEST_SCHEMA}}}})
     async def infer(request: Request, engine: EngineDep) -> Response:
         """The forecast by the open inference protocol (KServe v2): inputs ``joints`` FP32
         [H, 22, 3], ``object_rotation`` FP32 [H, 4], ``object_translation`` FP32 [H, 3],

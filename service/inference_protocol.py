@@ -39,6 +39,24 @@ OUTPUTS: dict[str, tuple[str, list[int], str]] = {
 PARAMETERS = {"horizon": int, "samples": int, "steps": int, "seed": int, "correction": str,
               "sampler": str, "temperature": float}
 NUMPY = {"FP32": np.float32, "INT32": np.int32, "INT64": np.int64}
+_TENSOR = {"type": "object", "required": ["name", "datatype", "shape"], "properties": {
+    "name": {"type": "string"}, "datatype": {"type": "string"},
+    "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+    "data": {"type": "array"}, "parameters": {"type": "object"}}}
+# The protocol's JSON bodies, for the OpenAPI document.
+REQUEST_SCHEMA = {"type": "object", "required": ["inputs"], "properties": {
+    "id": {"type": "string"}, "inputs": {"type": "array", "items": _TENSOR},
+    "outputs": {"type": "array", "items": {"type": "object", "required": ["name"],
+                                           "properties": {"name": {"type": "string"},
+                                                          "parameters": {"type": "object"}}}},
+    "parameters": {"type": "object", "properties": {
+        "horizon": {"type": "integer"}, "samples": {"type": "integer"},
+        "steps": {"type": "integer"}, "seed": {"type": "integer"},
+        "correction": {"type": ["string", "boolean"]}, "sampler": {"type": "string"},
+        "temperature": {"type": "number"}, "binary_data_output": {"type": "boolean"}}}}}
+RESPONSE_SCHEMA = {"type": "object", "required": ["model_name", "outputs"], "properties": {
+    "model_name": {"type": "string"}, "model_version": {"type": "string"},
+    "id": {"type": "string"}, "outputs": {"type": "array", "items": _TENSOR}}}
 # The binary tensor extension's header, in requests and responses.
 HEADER_LENGTH = "inference-header-content-length"
 
@@ -76,7 +94,7 @@ def parse_request(raw: bytes, header_length: str | None) -> tuple[dict, bytes]:
 
 def _binary(t: dict, field: str, dtype: str, shape: list[int], blob: bytes, at: int
             ) -> tuple[np.ndarray, int]:
-    size = (t.get("parameters") or {}).get("binary_data_size")
+    size = t["parameters"].get("binary_data_size")
     if not isinstance(size, int) or size < 0 or at + size > len(blob):
         raise InvalidArgument(field, "binary_data_size does not fit the binary data")
     chunk = blob[at:at + size]
@@ -104,11 +122,13 @@ def params_of(body: Any, blob: bytes = b"") -> PredictParams:
         raise InvalidArgument("inputs", "an inference request has a list of input tensors")
     given: dict[str, dict] = {}
     for t in body["inputs"]:
-        if not isinstance(t, dict) or t.get("name") not in INPUTS:
-            name = t.get("name") if isinstance(t, dict) else t
+        name = t.get("name") if isinstance(t, dict) else None
+        if not isinstance(name, str) or name not in INPUTS:
             raise InvalidArgument("inputs", f"unknown input {name!r}; expected "
                                   f"{', '.join(INPUTS)}")
-        given[t["name"]] = t
+        if name in given:
+            raise InvalidArgument(f"inputs.{name}", "given twice")
+        given[name] = t
     missing = [n for n in INPUTS if n not in given]
     if missing:
         raise InvalidArgument(f"inputs.{missing[0]}", "missing input tensor")
@@ -123,7 +143,8 @@ def params_of(body: Any, blob: bytes = b"") -> PredictParams:
         shape, data = t.get("shape"), t.get("data")
         if not (isinstance(shape, list) and all(isinstance(d, int) and d >= 0 for d in shape)):
             raise InvalidArgument(field, "shape must be a list of sizes")
-        if data is None and "binary_data_size" in (t.get("parameters") or {}):
+        extra = t.get("parameters")
+        if data is None and isinstance(extra, dict) and "binary_data_size" in extra:
             data, at = _binary(t, field, dtype, shape, blob, at)
         flat = np.ravel(np.asarray(data, dtype=object)) if data is not None else None
         if flat is None or flat.size != int(np.prod(shape)):
@@ -195,7 +216,8 @@ def wanted_outputs(body: dict) -> dict[str, bool]:
     """Output name -> whether it goes binary: those the request names, else all of them
     (binary when the request's ``binary_data_output`` parameter says so)."""
     asked = body.get("outputs")
-    every = bool((body.get("parameters") or {}).get("binary_data_output", False))
+    params = body.get("parameters")
+    every = bool((params if isinstance(params, dict) else {}).get("binary_data_output", False))
     if not asked:
         return {n: every for n in OUTPUTS}
     if not isinstance(asked, list):
@@ -203,8 +225,9 @@ def wanted_outputs(body: dict) -> dict[str, bool]:
     names: dict[str, bool] = {}
     for o in asked:
         n = o.get("name") if isinstance(o, dict) else None
-        if n not in OUTPUTS:
+        if not isinstance(n, str) or n not in OUTPUTS:
             raise InvalidArgument("outputs", f"unknown output {n!r}; expected "
                                   f"{', '.join(OUTPUTS)}")
-        names[n] = bool((o.get("parameters") or {}).get("binary_data", every))
+        extra = o.get("parameters")
+        names[n] = bool((extra if isinstance(extra, dict) else {}).get("binary_data", every))
     return names

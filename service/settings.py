@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -79,6 +79,9 @@ class Settings(BaseSettings):
     malloc_arenas: int = Field(2, description="glibc malloc arenas (0: glibc's default of 8 "
                                "per core, which lets RSS creep under many threads)")
     log_level: str = Field("INFO", description="logging level")
+    log_format: Literal["text", "json"] = Field("text", description="text or json (one JSON "
+                                                 "object per line); each line carries the "
+                                                 "request id")
 
     @field_validator("api_keys", mode="before")
     @classmethod

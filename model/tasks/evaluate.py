@@ -142,6 +142,10 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
         names = [w.object_names[i] for i in w.object_index]
         grids = [sdfs[n] for n in names] if sdfs and all(n in sdfs for n in names) else None
         log.info("horizon %d: %d windows", h, len(w))
+        # The recorded future itself: its own plausibility figures (penetration, floating,
+        # ground, skating) are the bar the forecasts' are measured against.
+        m = metrics.window_metrics(metrics.Forecast(fut, 1), fut, pts, body, grids)
+        rows[f"ground truth, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
         for name, fn in (("zero velocity", baselines.zero_velocity),
                          ("constant velocity", baselines.constant_velocity),
                          ("damped velocity (d={}, {})".format(*DAMPING),
