@@ -2,7 +2,12 @@
 # (then drop the fixed host ports below or put a load balancer in front).
 services:
   redis:
-    image: redis:7-alpine
+    image: redis:7.0-alpine
+    restart: unless-stopped
+    deploy:
+      resources:
+        limits:
+          memory: 640M  # maxmemory 512mb (docker/redis.conf) plus Redis's own
     # The password from the environment (or an .env file): compose refuses to start without it.
     command: ["sh", "-c", "exec redis-server /usr/local/etc/redis/redis.conf --dir /data --requirepass \"$$REDIS_PASSWORD\""]
     environment:
@@ -17,7 +22,18 @@ services:
       retries: 10
 
   interdiff:
-    build: .
+    build:
+      context: .
+      args:
+        BASE: ${INTERDIFF_BASE_IMAGE:-python:3.11-slim}
+    image: interdiff:0.1.0
+    restart: unless-stopped
+    # Measured: 532-577 MB resident under 16 clients; a mesh upload's worker may add 1.5 GB.
+    deploy:
+      resources:
+        limits:
+          cpus: "2"
+          memory: 2560M
     environment:
       INTERDIFF_REDIS_URL: redis://:${REDIS_PASSWORD}@redis:6379/0
       INTERDIFF_HTTP_PORT: "8000"

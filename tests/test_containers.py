@@ -28,6 +28,38 @@ def test_dockerfile_basics():
     assert "torch==2.13.0" in text and "whl/cpu" in text
     assert "USER interdiff" in text and "HEALTHCHECK" in text
     assert "docker/entrypoint.sh" in text
+    assert "ARG BASE=" in text and "FROM ${BASE} AS build" in text  # a base of one's own
+    assert "org.opencontainers.image.revision" in text
+    # Dependencies are installed from the lock before any code is copied.
+    assert text.index("requirements.lock") < text.index("COPY model")
+    assert "INTERDIFF_HTTP_PORT', '8000'" in text  # the health check follows the settings
+    assert "8000/v2/health" not in text
+    ignore = (ROOT / ".dockerignore").read_text().splitlines()
+    assert ignore[1] == "*" and "!.venv" not in ignore  # an allow-list: no venv, no runs
+
+
+def _requirement_names(lines) -> set[str]:
+    import re
+
+    return {re.split(r"[<>=\[; ]", line.strip(), maxsplit=1)[0].lower().replace("_", "-")
+            for line in lines if line.strip() and not line.strip().startswith("#")}
+
+
+def test_lock_files_pin_every_dependency():
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    client = tomllib.loads((ROOT / "client" / "pyproject.toml").read_text())["project"]
+    runtime = _requirement_names((ROOT / "requirements.lock").read_text().splitlines())
+    dev = _requirement_names((ROOT / "requirements-dev.lock").read_text().splitlines())
+    assert _requirement_names(project["dependencies"]) <= runtime
+    extras = [d for ds in (project["optional-dependencies"].values(),
+                           client["optional-dependencies"].values()) for group in ds
+              for d in group]
+    assert _requirement_names(project["dependencies"] + client["dependencies"] + extras) <= dev
+    for line in (ROOT / "requirements.lock").read_text().splitlines():
+        if line and not line.startswith(" ") and not line.startswith("#"):
+            assert "==" in line, line  # every line an exact pin
 
 
 def _entrypoint(env: dict) -> subprocess.CompletedProcess:
