@@ -104,13 +104,15 @@ def object_mesh_path(root: str | Path, name: str) -> Path | None:
 
 
 def object_sdfs(root: str | Path, resolution: int) -> dict[str, SDFGrid]:
-    """Every object's SDF grid derived from its mesh (as the service derives a registered
-    object's), by name; objects without a mesh are left out."""
+    """Every object's SDF grid, by name, derived as the service derives a registered
+    object's: from its mesh, or, for an object that has only surface points, from them (as
+    for a registered point cloud)."""
     out = {}
     for name in sorted(p.name for p in (Path(root) / "objects").iterdir() if p.is_dir()):
         mesh = object_mesh_path(root, name)
-        if mesh is not None:
-            out[name] = sdf_grid(ObjectAsset.from_file(mesh), resolution)
+        asset = ObjectAsset.from_file(mesh) if mesh is not None else \
+            ObjectAsset.from_points(load_object_points(root, name), name)
+        out[name] = sdf_grid(asset, resolution)
     return out
 
 
