@@ -14,9 +14,11 @@ ENV PATH=/venv/bin:$PATH
 # copied, so a code change reuses this layer.
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 COPY docker/wheels/ /wheels/
+COPY docker/certs/ /certs/
 COPY requirements.lock /tmp/requirements.lock
-RUN pip install --find-links /wheels torch==2.13.0 --index-url ${TORCH_INDEX} \
-    --extra-index-url https://pypi.org/simple \
+RUN if [ -f /certs/ca.crt ]; then export PIP_CERT=/certs/ca.crt; fi \
+    && pip install --find-links /wheels torch==2.13.0 --index-url ${TORCH_INDEX} \
+       --extra-index-url https://pypi.org/simple \
     && pip install --find-links /wheels -r /tmp/requirements.lock
 
 # ---- run: the environment, the code, the weights; no compilers, no pip cache --------------

@@ -2,7 +2,7 @@
 # (then drop the fixed host ports below or put a load balancer in front).
 services:
   redis:
-    image: redis:7.0-alpine
+    image: ${INTERDIFF_REDIS_IMAGE:-redis:7.0-alpine}
     restart: unless-stopped
     deploy:
       resources:
@@ -39,8 +39,8 @@ services:
       INTERDIFF_HTTP_PORT: "8000"
       INTERDIFF_GRPC_PORT: "50051"
     ports:
-      - "8000:8000"
-      - "50051:50051"
+      - "${INTERDIFF_HOST_HTTP_PORT:-8000}:8000"
+      - "${INTERDIFF_HOST_GRPC_PORT:-50051}:50051"
     depends_on:
       redis:
         condition: service_healthy
