@@ -11,22 +11,33 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, ExitStack, contextmanager
 
 _totals: defaultdict[str, float] | None = None
+# Context-manager factories entered around every section (the service's tracing spans).
+_observers: list[Callable[[str], AbstractContextManager]] = []
+
+
+def observe(factory: Callable[[str], AbstractContextManager]) -> None:
+    """Enter ``factory(name)`` around every section from now on."""
+    _observers.append(factory)
 
 
 @contextmanager
 def section(name: str) -> Iterator[None]:
-    if _totals is None:
+    if _totals is None and not _observers:
         yield
         return
     t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        _totals[name] += time.perf_counter() - t0
+    with ExitStack() as stack:
+        for factory in _observers:
+            stack.enter_context(factory(name))
+        try:
+            yield
+        finally:
+            if _totals is not None:
+                _totals[name] += time.perf_counter() - t0
 
 
 @contextmanager

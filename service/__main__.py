@@ -20,6 +20,7 @@ import time
 
 import uvicorn
 
+from service import tracing
 from service.engine import Engine
 from service.grpc_api import build_server, set_serving
 from service.http_app import create_app
@@ -83,6 +84,7 @@ def main() -> None:
     settings = Settings()
     cap_malloc_arenas(settings.malloc_arenas)
     configure_logging(settings.log_level, settings.log_format)
+    tracing.setup(settings.tracing, settings.otlp_endpoint)
     engine = Engine(settings)
     grpc_server, health_servicer, grpc_port = build_server(settings, engine)
     grpc_server.start()
@@ -136,6 +138,7 @@ def main() -> None:
         engine.batcher.serve()
     while http.is_alive():  # a timeout, so that signals reach their handlers
         http.join(timeout=0.5)
+    tracing.shutdown()
     log.info("stopped")
     raise SystemExit(exit_code)
 

@@ -19,6 +19,7 @@ before the first step. A cancelled window, or one past its deadline, leaves at t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -31,7 +32,7 @@ import torch
 
 from model.diffusion import sampling
 from model.predictor import Runner, Window, WindowResult, finish_window
-from service import metrics
+from service import metrics, tracing
 from service.errors import Cancelled, DeadlineExceeded, NotReady
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,8 @@ class _Task:
     cancel: threading.Event | None = None
     deadline: float | None = None
     enqueued: float = field(default_factory=time.monotonic)
+    enqueued_ns: int = field(default_factory=time.time_ns)  # wall clock, for a span's start
+    trace: Any = None  # the forecast's tracing context (service/tracing.py), or None
     job: sampling.Job | None = None
     done: threading.Event = field(default_factory=threading.Event)
     result: Any = None
@@ -90,11 +93,13 @@ class Batcher:
                 return
 
     def runner(self, cancel: threading.Event | None = None,
-               deadline: float | None = None) -> Runner:
+               deadline: float | None = None, trace: Any = None) -> Runner:
         """A runner (``model.predictor.Runner``) that forecasts windows on this thread,
-        sharing its network calls with other requests."""
+        sharing its network calls with other requests; ``trace``: the forecast's tracing
+        context."""
         def run(window: Window) -> WindowResult:
-            return self._submit(_Task(window=window, cancel=cancel, deadline=deadline))
+            return self._submit(_Task(window=window, cancel=cancel, deadline=deadline,
+                                      trace=trace))
         return run
 
     def call(self, fn: Callable[[], T]) -> T:
@@ -121,6 +126,7 @@ class Batcher:
                     task.finish(result=task.fn())
                     return
                 metrics.QUEUE_WAIT.observe(time.monotonic() - task.enqueued)
+                tracing.queue_wait(task.trace, task.enqueued_ns)
                 assert task.window is not None
                 task.job = next(task.window)
             active.append(task)
@@ -193,7 +199,8 @@ class Batcher:
         t0 = time.perf_counter()
         jobs = [t.job for t in tasks if t.job is not None]
         try:
-            with torch.no_grad():
+            with torch.no_grad(), (tracing.step_span([t.trace for t in tasks], rows)
+                                   if tracing.enabled else contextlib.nullcontext()):
                 sampling.step(self.net, jobs)
         except BaseException as e:  # noqa: BLE001 - e.g. the network or the correction
             log.exception("batched step failed")

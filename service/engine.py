@@ -30,7 +30,7 @@ from model.objects import SDFGrid
 from model.predictor import Predictor
 from model.rotations import matrix_to_quat, quat_to_matrix
 from model.timing import section
-from service import metrics
+from service import metrics, request_ids, tracing
 from service.batcher import Batcher
 from service.derivation import MeshFile, PointCloud, Source, Workers
 from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull, TooLarge
@@ -375,6 +375,7 @@ class Engine:
         (QueueFull), not ready (NotReady) or a store outage (StoreUnavailable)."""
         p = self.validate(params)
         self._admit()
+        span = None
         try:
             geo = self.registry.geometry(p.object_id)
             predictor, batcher = self.predictor, self.batcher
@@ -388,8 +389,13 @@ class Engine:
             mode = self._mode(p.correction, geo.sdf)
             t0 = time.perf_counter()
             parts: list[Motion] = []
+            span = tracing.start_forecast({
+                "object_id": p.object_id, "horizon": p.horizon, "samples": p.samples,
+                "steps": p.steps, "correction": p.correction,
+                "request_id": request_ids.CURRENT.get()})
+            run = batcher.runner(cancel, deadline, tracing.context_of(span))
             for w in predictor.rollout(past, pts, p.horizon, samples=p.samples, steps=p.steps,
-                                       seed=p.seed, run=batcher.runner(cancel, deadline),
+                                       seed=p.seed, run=run,
                                        correction=mode, ddim=p.sampler == "ddim",
                                        temperature=p.temperature):
                 out = batcher.call(functools.partial(_window_out, w.future, diag_points,
@@ -407,8 +413,12 @@ class Engine:
                                  "plausibility": checks})
             summary.consensus_sample = batcher.call(lambda: medoid(Motion.concat(parts, 1)))
             summary.compute_seconds = time.perf_counter() - t0
+            if span is not None:
+                span.set_attribute("windows", summary.windows)
             yield summary
         finally:
+            if span is not None:
+                span.end()
             self._release()
 
 

@@ -79,6 +79,11 @@ class Settings(BaseSettings):
     malloc_arenas: int = Field(2, description="glibc malloc arenas (0: glibc's default of 8 "
                                "per core, which lets RSS creep under many threads)")
     log_level: str = Field("INFO", description="logging level")
+    tracing: Literal["off", "console", "otlp"] = Field(
+        "off", description="OpenTelemetry spans: off, console (JSON lines on stdout) or otlp "
+        "(to INTERDIFF_OTLP_ENDPOINT; needs opentelemetry-exporter-otlp-proto-http)")
+    otlp_endpoint: str | None = Field(None, description="the OTLP/HTTP traces endpoint "
+                                      "(default: the exporter's, localhost:4318)")
     log_format: Literal["text", "json"] = Field("text", description="text or json (one JSON "
                                                  "object per line); each line carries the "
                                                  "request id")

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import grpc
 import httpx
+import numpy as np
 import pytest
 
+from interdiff_client import Past
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
 from tests.servers import Service
@@ -53,3 +55,49 @@ def test_grpc_request_id_is_echoed(service):
     with pytest.raises(grpc.RpcError):
         future.result()
     assert len(dict(future.initial_metadata())["x-request-id"]) == 32
+
+
+def test_tracing_spans_for_a_forecast(tmp_path):
+    """INTERDIFF_TRACING=console: a forecast gives its span, each window's queue wait under
+    it, the batched diffusion steps linked to it, and the timed sections (the denoiser, the
+    correction) inside the steps."""
+    s = Service(tmp_path, INTERDIFF_TRACING="console").wait_ready()
+    try:
+        from interdiff_client import Client
+
+        with Client(s.url) as c:
+            obj = c.register_object(np.eye(4, 3) * 0.3)["object_id"]
+            c.predict(Past(*_still_past()), obj, horizon=30, steps=4,
+                      correction="corrector")
+    finally:
+        s.stop()  # flushes the spans
+    spans = [json.loads(line) for line in Path(s.log.name).read_text().splitlines()
+             if line.startswith('{"name"')]
+    by_name: dict[str, list[dict]] = {}
+    for sp in spans:
+        by_name.setdefault(sp["name"], []).append(sp)
+    forecasts = [f for f in by_name["forecast"] if f["attributes"]["horizon"] == 30]
+    assert len(forecasts) == 1  # the warm-up's forecast is the other one
+    f = forecasts[0]
+    assert f["attributes"]["windows"] == 2 and f["attributes"]["correction"] == "corrector"
+    fid = f["context"]["span_id"]
+    waits = [w for w in by_name["queue wait"] if w["parent_id"] == fid]
+    assert len(waits) == 2  # one per window
+    steps = [st for st in by_name["diffusion step"]
+             if any(link["context"]["span_id"] == fid for link in st["links"])]
+    assert len(steps) == 8  # 4 steps per window, 2 windows
+    below = {st["context"]["span_id"] for st in steps}
+    inside: set[str] = set()
+    for _ in range(4):  # the sections nest (the correction's inside the hooks')
+        for sp in spans:
+            if sp["parent_id"] in below:
+                below.add(sp["context"]["span_id"])
+                inside.add(sp["name"])
+    assert {"denoiser", "hooks", "sampler update"} <= inside
+    assert any(n.startswith("correction: ") for n in inside), inside
+
+
+def _still_past():
+    joints = np.zeros((10, 22, 3))
+    joints[:, :, 2] = np.linspace(0.1, 1.6, 22)
+    return joints, np.tile([0.0, 0.0, 0.0, 1.0], (10, 1)), np.tile([0.5, 0.0, 0.3], (10, 1))
