@@ -102,8 +102,10 @@ def test_compose_serves_and_stops_cleanly(image, data_root):
         assert [w.frames for w in windows] == [25, 5]
         with Client(f"127.0.0.1:{grpc_port}", transport="grpc") as g:
             assert g.get_object(obj)["object_id"] == obj  # the object, through Redis
-            f = g.predict(past, obj, horizon=10, samples=2, steps=5)
-        assert f.joints.shape == (2, 10, 22, 3) and np.isfinite(f.joints).all()
+            stream = g.stream(past, obj, horizon=30, samples=2, steps=5)
+            got = list(stream)
+        assert [w.frames for w in got] == [25, 5] and stream.summary["samples"] == 2
+        assert all(np.isfinite(w.joints).all() for w in got)
         # SIGTERM (docker stop): the service drains and exits 0 within the grace.
         _run("docker", "stop", "-t", "40", container, timeout=60)
         code = _run("docker", "inspect", "-f", "{{.State.ExitCode}}", container).stdout
