@@ -214,8 +214,7 @@ class Engine:
         past, pts = self.batcher.call(lambda: (
             Motion.from_sequences([procedural.carry(frames=PAST)]),
             torch.from_numpy(derived.points.points)[None]))
-        mode = CorrectionMode(self.corrector) if self.corrector and s.default_correction \
-            else None
+        mode = self._mode(self._correction(None), derived.sdf)
         list(self.predictor.rollout(past, pts, s.default_horizon, samples=s.default_samples,
                                     steps=s.default_steps, run=self.batcher.runner(),
                                     correction=mode))
@@ -328,8 +327,10 @@ class Engine:
     def _correction(self, value: bool | str | None) -> str:
         """A request's correction as one of CORRECTIONS (unset: the server's default)."""
         if value is None:
-            return "corrector" if self.settings.default_correction and self.corrector \
-                else "none"
+            value = self.settings.default_correction
+            if self.corrector is None:  # the default falls back to what needs no corrector
+                value = {"both": "guidance", "corrector": "none"}.get(value, value)
+            return value
         if isinstance(value, bool):
             value = "corrector" if value else "none"
         if value not in CORRECTIONS:

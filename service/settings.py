@@ -51,8 +51,11 @@ class Settings(BaseSettings):
     max_horizon: int = Field(300, description="most future frames a request may ask for")
     default_samples: int = Field(1, description="samples when not given")
     max_samples: int = Field(10, description="most samples a request may ask for")
-    default_correction: bool = Field(True, description="correction when not given "
-                                     "(applies only when a corrector is loaded)")
+    default_correction: Literal["none", "corrector", "guidance", "both"] = Field(
+        "both", description="what corrects a forecast whose request does not say: none, "
+        "corrector, guidance or both (the cross-validated choice, docs/physics.md); true / "
+        "false mean corrector / none; without a loaded corrector, both falls back to guidance "
+        "and corrector to none")
     max_past_frames: int = Field(300, description="most past frames a request may send")
     max_batch: int = Field(32, description="most sample rows in one batched network call")
     max_wait_ms: float = Field(0.0, description="how long an idle batcher waits for company "
@@ -87,6 +90,15 @@ class Settings(BaseSettings):
     log_format: Literal["text", "json"] = Field("text", description="text or json (one JSON "
                                                  "object per line); each line carries the "
                                                  "request id")
+
+    @field_validator("default_correction", mode="before")
+    @classmethod
+    def _correction_word(cls, v: object) -> object:
+        if isinstance(v, bool):
+            return "corrector" if v else "none"
+        if isinstance(v, str) and v.strip().lower() in ("true", "1", "yes", "false", "0", "no"):
+            return "corrector" if v.strip().lower() in ("true", "1", "yes") else "none"
+        return v.strip().lower() if isinstance(v, str) else v
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -71,9 +71,9 @@ def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]
         found = re.search(r"(\d+) frames", n)
         h = found.group(1) if found else ""
         cv, zv = f"constant velocity, {h} frames", f"zero velocity, {h} frames"
-        for k in (*metrics.NAMES, *RATIOS):
-            if k in metrics.NAMES and not all(k in f["rows"][n] for f in per_fold):
-                continue  # a metric that folds evaluated before it existed lack
+        for k in (*metrics.NAMES, *metrics.SDF_NAMES, *RATIOS):
+            if "/" not in k and not all(k in f["rows"][n] for f in per_fold):
+                continue  # a metric that some folds lack (evaluated before it existed)
             if k == "mpjpe_h/best":
                 vals = [f["rows"][n]["mpjpe_h"] / min(f["rows"][cv]["mpjpe_h"],
                                                       f["rows"][zv]["mpjpe_h"])
@@ -89,7 +89,7 @@ def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]
 
 def format_report(args, per_fold: list[dict], agg: dict) -> str:
     first = next(iter(agg.values()), {})
-    cols = tuple(c for c in (*metrics.NAMES, *RATIOS) if c in first)
+    cols = tuple(c for c in (*metrics.NAMES, *metrics.SDF_NAMES, *RATIOS) if c in first)
     unit = {**metrics.UNITS, **{r: "x" for r in RATIOS}}
     cmd = ("python -m model crossval --name " + args.name + f" --folds {args.folds} --config "
            f"{args.config} --corrector-steps {args.corrector_steps} --horizon "
