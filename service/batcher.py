@@ -19,7 +19,6 @@ before the first step. A cancelled window, or one past its deadline, leaves at t
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import queue
 import threading
@@ -199,8 +198,7 @@ class Batcher:
         t0 = time.perf_counter()
         jobs = [t.job for t in tasks if t.job is not None]
         try:
-            with torch.no_grad(), (tracing.step_span([t.trace for t in tasks], rows)
-                                   if tracing.enabled else contextlib.nullcontext()):
+            with torch.no_grad(), tracing.step_span([t.trace for t in tasks], rows):
                 sampling.step(self.net, jobs)
         except BaseException as e:  # noqa: BLE001 - e.g. the network or the correction
             log.exception("batched step failed")

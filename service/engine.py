@@ -35,7 +35,7 @@ from service.batcher import Batcher
 from service.derivation import MeshFile, PointCloud, Source, Workers
 from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull, TooLarge
 from service.registry import DirectoryStore, RedisStore, Registry
-from service.settings import Settings, redacted
+from service.settings import CORRECTIONS, Settings, redacted
 
 log = logging.getLogger(__name__)
 
@@ -62,9 +62,6 @@ class PredictParams:
 
 
 SAMPLERS = ("ddpm", "ddim")
-# What corrects each x0 estimate: nothing, the interaction corrector, physics guidance
-# (model/guidance.py), or the corrector then guidance. true / false mean corrector / none.
-CORRECTIONS = ("none", "corrector", "guidance", "both")
 
 
 @dataclass(frozen=True)

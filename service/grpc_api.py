@@ -27,19 +27,13 @@ OPEN_METHODS = frozenset({"/grpc.health.v1.Health/Check", "/grpc.health.v1.Healt
                           "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo"})
 
 
-def status_of(e: BaseException) -> tuple[grpc.StatusCode, str]:
-    err = as_service_error(e)
-    return err.grpc_code, str(err)
-
-
 # Trailing metadata of every error: the request field at fault, so a client need not parse it
 # out of the message (HTTP sends the same in the error body's ``field``).
 FIELD_METADATA = "interdiff-field"
 
 
-def abort(context: grpc.ServicerContext, e: BaseException) -> None:
-    """End the call with ``e``'s status code and message, its field in trailing metadata."""
-    err = as_service_error(e)
+def abort(context: grpc.ServicerContext, err: ServiceError) -> None:
+    """End the call with ``err``'s status code and message, its field in trailing metadata."""
     if err.field:
         context.set_trailing_metadata(((FIELD_METADATA, err.field),))
     context.abort(err.grpc_code, str(err))
@@ -102,9 +96,9 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         try:
             items = list(self._run(request, context))
         except Exception as e:  # noqa: BLE001 - mapped to a status code
-            code, msg = status_of(e)
-            self._observe("Predict", t0, code)
-            abort(context, e)
+            err = as_service_error(e)
+            self._observe("Predict", t0, err.grpc_code)
+            abort(context, err)
         windows = [w for w in items if isinstance(w, WindowOut)]
         summary = next(w for w in items if isinstance(w, RolloutSummary))
         samples = [pb.Sample(frames=_frames(sum((w.frames[s] for w in windows), [])))
@@ -128,9 +122,10 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
                 else:
                     yield pb.PredictStreamResponse(summary=_summary(item))
         except Exception as e:  # noqa: BLE001
-            code, msg = status_of(e)
+            err = as_service_error(e)
+            code = err.grpc_code
             if code != grpc.StatusCode.CANCELLED:
-                abort(context, e)
+                abort(context, err)
         finally:
             self._observe("PredictStream", t0, code)
 
@@ -154,9 +149,9 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
                 raise InvalidArgument("source", "give a mesh or points")
             summary = self.engine.register(source)
         except Exception as e:  # noqa: BLE001
-            code, msg = status_of(e)
-            self._observe("RegisterObject", t0, code)
-            abort(context, e)
+            err = as_service_error(e)
+            self._observe("RegisterObject", t0, err.grpc_code)
+            abort(context, err)
         self._observe("RegisterObject", t0, grpc.StatusCode.OK)
         return pb.ObjectSummary(**summary)
 
@@ -165,9 +160,9 @@ class InterDiffServicer(pb_grpc.InterDiffServicer):
         try:
             summary = self.engine.object_summary(request.object_id)
         except Exception as e:  # noqa: BLE001
-            code, msg = status_of(e)
-            self._observe("GetObject", t0, code)
-            abort(context, e)
+            err = as_service_error(e)
+            self._observe("GetObject", t0, err.grpc_code)
+            abort(context, err)
         self._observe("GetObject", t0, grpc.StatusCode.OK)
         return pb.ObjectSummary(**summary)
 

@@ -35,9 +35,11 @@ OUTPUTS: dict[str, tuple[str, list[int], str]] = {
     "consensus_sample": ("INT32", [1], "the index of the medoid sample"),
     "seed": ("INT64", [1], "the seed the forecast used"),
 }
-# Request parameters and their types (the same options as /v1/predict).
-PARAMETERS = {"horizon": int, "samples": int, "steps": int, "seed": int, "correction": str,
-              "sampler": str, "temperature": float}
+# Request parameters and the JSON types each takes (the same options as /v1/predict); a bool
+# counts as a number for none of them, and is one of ``correction``'s own types.
+PARAMETERS: dict[str, tuple[type, ...]] = {
+    "horizon": (int,), "samples": (int,), "steps": (int,), "seed": (int,),
+    "correction": (str, bool), "sampler": (str,), "temperature": (float, int)}
 NUMPY = {"FP32": np.float32, "INT32": np.int32, "INT64": np.int64}
 _TENSOR = {"type": "object", "required": ["name", "datatype", "shape"], "properties": {
     "name": {"type": "string"}, "datatype": {"type": "string"},
@@ -164,16 +166,12 @@ def params_of(body: Any, blob: bytes = b"") -> PredictParams:
     for key, value in params.items():
         if key == "binary_data_output":  # how to answer, not what to forecast
             continue
-        kind = PARAMETERS.get(key)
-        if kind is None:
+        kinds = PARAMETERS.get(key)
+        if kinds is None:
             raise InvalidArgument(f"parameters.{key}", f"unknown; expected one of "
                                   f"{', '.join(PARAMETERS)}")
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
-            if kind is float else isinstance(value, kind) and not isinstance(value, bool)
-        if key == "correction" and isinstance(value, bool):
-            ok = True
-        if not ok:
-            raise InvalidArgument(f"parameters.{key}", f"must be {kind.__name__}")
+        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+            raise InvalidArgument(f"parameters.{key}", f"must be {kinds[0].__name__}")
         options[key] = value
     return PredictParams(arrays["object_id"], arrays["joints"], arrays["object_rotation"],
                          arrays["object_translation"], **options)

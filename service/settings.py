@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -22,6 +22,14 @@ def redacted(url: str) -> str:
     host = parts.hostname or ""
     netloc = f"{user}:***@{host}" + (f":{parts.port}" if parts.port else "")
     return urlunsplit(parts._replace(netloc=netloc))
+
+
+# What corrects each x0 estimate: nothing, the interaction corrector, physics guidance
+# (model/guidance.py), or the corrector then guidance.
+CorrectionName = Literal["none", "corrector", "guidance", "both"]
+CORRECTIONS: tuple[str, ...] = get_args(CorrectionName)
+# The words that still mean a boolean ``correction``: true is the corrector, false is none.
+TRUE_WORDS, FALSE_WORDS = ("true", "1", "yes"), ("false", "0", "no")
 
 
 class Settings(BaseSettings):
@@ -51,7 +59,7 @@ class Settings(BaseSettings):
     max_horizon: int = Field(300, description="most future frames a request may ask for")
     default_samples: int = Field(1, description="samples when not given")
     max_samples: int = Field(10, description="most samples a request may ask for")
-    default_correction: Literal["none", "corrector", "guidance", "both"] = Field(
+    default_correction: CorrectionName = Field(
         "both", description="what corrects a forecast whose request does not say: none, "
         "corrector, guidance or both (the cross-validated choice, docs/physics.md); true / "
         "false mean corrector / none; without a loaded corrector, both falls back to guidance "
@@ -94,11 +102,12 @@ class Settings(BaseSettings):
     @field_validator("default_correction", mode="before")
     @classmethod
     def _correction_word(cls, v: object) -> object:
+        if isinstance(v, str):
+            v = v.strip().lower()
+            v = True if v in TRUE_WORDS else False if v in FALSE_WORDS else v
         if isinstance(v, bool):
             return "corrector" if v else "none"
-        if isinstance(v, str) and v.strip().lower() in ("true", "1", "yes", "false", "0", "no"):
-            return "corrector" if v.strip().lower() in ("true", "1", "yes") else "none"
-        return v.strip().lower() if isinstance(v, str) else v
+        return v
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from contextlib import AbstractContextManager, nullcontext
 
 from opentelemetry import context as otel_context
 from opentelemetry import trace
@@ -25,7 +26,7 @@ enabled = False
 
 def setup(mode: str, endpoint: str | None = None) -> None:
     """Install the exporter for ``mode`` and route the timed sections into spans."""
-    global enabled
+    global enabled, TRACER
     if mode == "off":
         return
     from opentelemetry.sdk.resources import Resource
@@ -47,7 +48,6 @@ def setup(mode: str, endpoint: str | None = None) -> None:
     provider = TracerProvider(resource=Resource.create({"service.name": "interdiff"}))
     provider.add_span_processor(BatchSpanProcessor(exporter, schedule_delay_millis=200))
     trace.set_tracer_provider(provider)
-    global TRACER
     TRACER = trace.get_tracer("interdiff")
     timing.observe(lambda name: TRACER.start_as_current_span(name))
     enabled = True
@@ -72,8 +72,12 @@ def queue_wait(parent: otel_context.Context | None, since_ns: int) -> None:
         TRACER.start_span("queue wait", context=parent, start_time=since_ns).end()
 
 
-def step_span(parents: Sequence[otel_context.Context | None], rows: int):
-    """The ``diffusion step`` span (current while the step runs), linked to its forecasts."""
+def step_span(parents: Sequence[otel_context.Context | None], rows: int
+              ) -> AbstractContextManager:
+    """The ``diffusion step`` span (current while the step runs), linked to its forecasts;
+    nothing when tracing is off."""
+    if not enabled:
+        return nullcontext()
     links = [trace.Link(trace.get_current_span(c).get_span_context())
              for c in parents if c is not None]
     # A root span of its own: its forecasts are links, not parents (it serves several).

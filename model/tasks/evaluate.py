@@ -180,8 +180,9 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
     (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
     checkpoint trained on some of the split's sequences is warned about, or refused with
-    ``require_held_out``. ``sdf_resolution`` > 0: the objects' SDF grids, derived from their
-    meshes at that resolution, give the body's penetration into them (0: left out)."""
+    ``require_held_out``. ``sdf_resolution`` > 0: the objects' SDF grids, derived at that
+    resolution as the service derives them (``omomo.object_sdfs``), give the body's
+    penetration into them and let the guidance variants run (0: left out)."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
