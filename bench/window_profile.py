@@ -35,7 +35,8 @@ from service.engine import Engine, PredictParams, WindowOut
 from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
-          "correction: corrector", "correction: blend", "sampler update", "window: prepare",
+          "correction: corrector", "correction: blend", "guidance: energy",
+          "guidance: gradient", "sampler update", "window: prepare",
           "window: finish", "frames to lists", "plausibility")
 TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",
        "frames to lists", "plausibility")
@@ -45,6 +46,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--requests", type=int, default=6)
     ap.add_argument("--data", type=Path, default=default_data_root())
+    ap.add_argument("--correction", default="both",
+                    choices=("none", "corrector", "guidance", "both"))
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     engine = Engine(Settings(object_dir=Path(tempfile.mkdtemp(prefix="bench-profile-"))))
@@ -64,7 +67,8 @@ def main() -> int:
             for samples in (1, 5):
                 params = PredictParams(oid, held["joints"], held["object_rotation"],
                                        held["object_translation"], horizon=100,
-                                       samples=samples, steps=50, correction=True, seed=1)
+                                       samples=samples, steps=50,
+                                       correction=args.correction, seed=1)
 
                 def one(params: PredictParams = params) -> float:
                     spent = 0.0
@@ -98,15 +102,17 @@ def main() -> int:
     engine.batcher.serve()
     if failure:
         raise failure[0]
-    names = (*TOP[:2], *LABELS[2:6], *TOP[2:], "JSON", "hand-offs and waits")
+    names = (*TOP[:2], *LABELS[2:8], *TOP[2:], "JSON", "hand-offs and waits")
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
-             f"mesh-registered box, 100 frames, 50 steps, correction on; "
-             f"`python -m bench.window_profile --requests {args.requests}`", "",
+             f"mesh-registered box, 100 frames, 50 steps, correction {args.correction}; "
+             f"`python -m bench.window_profile --requests {args.requests} "
+             f"--correction {args.correction}`", "",
              "| per window (ms) | 1 sample | share | 5 samples | share |", "|---|---|---|---|---|"]
     for k in names:
         a, b = results[1][k], results[5][k]
-        label = f"  within hooks: {k.split(': ')[1]}" if k.startswith("correction") else k
+        label = f"  within hooks: {k.split(': ')[1]}" \
+            if k.startswith(("correction", "guidance")) else k
         lines.append(f"| {label} | {a:.1f} | {a / results[1]['wall']:.0%} | {b:.1f} | "
                      f"{b / results[5]['wall']:.0%} |")
     lines.append(f"| whole window (wall) | {results[1]['wall']:.1f} | 100% | "

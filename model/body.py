@@ -253,13 +253,15 @@ class CapsuleBody:
         return m
 
     def surface_grid(self, joints: torch.Tensor, scale: torch.Tensor | None = None,
-                     only: list[int] | None = None) -> torch.Tensor:
+                     only: list[int] | None = None, *,
+                     capsules: Capsules | None = None) -> torch.Tensor:
         """(B, T, J, 3) -> (B, T, K * SURFACE_PER_CAPSULE, 3): a fixed pattern of points on
         every capsule's surface (rings along the segment, and each end's pole), capsule by
         capsule in ``BONE_NAMES`` order, so ``surface_capsule`` names each point's capsule
-        (``only``: these capsules' points, in this order). Points of one capsule may lie
-        inside a neighbour (where capsules overlap)."""
-        c = self.capsules(joints, scale)
+        (``only``: these capsules' points, in this order; ``scale`` and ``capsules``: as for
+        ``signed_distance``). Points of one capsule may lie inside a neighbour (where
+        capsules overlap)."""
+        c = self.capsules(joints, scale) if capsules is None else capsules
         if only is not None:
             c = Capsules(c.a[..., only, :], c.b[..., only, :], c.r[..., only])
         axis = c.b - c.a

@@ -125,12 +125,14 @@ class Corrector:
         return from_reference(rotations.sixd_to_matrix(y[..., :6]), y[..., 6:], f)
 
 
-def scheduled_steps(schedule: Schedule, every: int | None = None) -> frozenset[int]:
+def scheduled_steps(schedule: Schedule, every: int | None = None, until: int | None = None
+                    ) -> frozenset[int]:
     """Schedule step indices at which to correct: the original timesteps 0, T/20, ..., T/2
-    (11 of 1000), each mapped to the step of the nearest noise level of this schedule."""
+    (11 of 1000; ``until``: up to that one instead of T/2), each mapped to the step of the
+    nearest noise level of this schedule."""
     t_max = schedule.num_train_timesteps
     every = every or t_max // 20
-    targets = range(0, t_max // 2 + 1, every)
+    targets = range(0, (t_max // 2 if until is None else until) + 1, every)
     ts = schedule.timesteps.double()
     return frozenset(int((ts - tgt).abs().argmin()) for tgt in targets)
 

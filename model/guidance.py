@@ -32,6 +32,7 @@ from model.diffusion.schedule import Schedule
 from model.geometry import marker_object_distance, object_points_world
 from model.hoi import PAST, Motion
 from model.objects import SDFGrid
+from model.timing import section
 
 # The body parts that handle objects, whose surface guidance keeps out of the object: the
 # hands first (the contact term uses their points), then the forearms.
@@ -62,17 +63,17 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
     of the hands' nearest surface point's gap to the object beyond CONTACT."""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
-    arms = body.surface_grid(m.joints, scale, only=GUIDED_CAPSULES)  # (B, F, N, 3)
+    c = body.capsules(m.joints, scale)  # one capsule set for every term
+    arms = body.surface_grid(m.joints, only=GUIDED_CAPSULES, capsules=c)  # (B, F, N, 3)
     if weights.body_into_object:
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
                              arms - m.object_translation[:, :, None])
         total = total + weights.body_into_object * (
             (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
     if weights.object_into_body:
-        d = body.signed_distance(m.joints, wp, scale)
+        d = body.signed_distance(m.joints, wp, capsules=c)
         total = total + weights.object_into_body * ((-d).clamp(min=0) ** 2).mean((1, 2))
     if weights.ground:
-        c = body.capsules(m.joints, scale)
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
     if weights.contact and bool(holding.any()):
@@ -80,6 +81,64 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
         gap = (marker_object_distance(hands, wp).amin(-1) - CONTACT).clamp(min=0)  # (B, F)
         total = total + weights.contact * (gap ** 2).mean(1) * holding
     return total
+
+
+def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
+               scale: torch.Tensor | None = None) -> Motion:
+    """m (B, F) with each frame's body raised just onto the floor where its lowest capsule
+    point lies below z = 0 (frames above it unchanged), and the object raised with it in the
+    frames where a hand touches it (its nearest hand surface point within CONTACT)."""
+    c = body.capsules(m.joints, scale)
+    lowest = (torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin(-1)  # (B, F)
+    lift = (-lowest).clamp(min=0)
+    if not bool((lift > 0).any()):
+        return m
+    hands = body.surface_grid(m.joints, only=GUIDED_CAPSULES[:2], capsules=c)
+    touching = marker_object_distance(hands, object_points_world(m, points)).amin(-1) < CONTACT
+    up = torch.zeros_like(m.object_translation)
+    up[..., 2] = 1.0
+    return Motion(m.joints + (lift[..., None, None] * up[:, :, None]),
+                  m.object_rotation,
+                  m.object_translation + (lift * touching)[..., None] * up)
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """How guidance runs: the terms' weights, the steps it runs at (the corrector's schedule
+    up to the original timestep ``max_t``), the Gauss-Newton iterations at each, and whether
+    the last guided step also lifts the body onto the floor (``floor_lift``)."""
+
+    weights: Weights = field(default_factory=Weights)
+    max_t: int = 500
+    iterations: int = 2
+    floor: bool = False
+
+    @staticmethod
+    def parse(spec: str | Sequence[str]) -> GuidanceConfig:
+        """From ``KEY=VALUE`` words: a weight's name (``contact=2``), ``max_t``,
+        ``iterations``, ``floor`` (0 or 1)."""
+        words = spec.split() if isinstance(spec, str) else list(spec)
+        weights, rest = {}, {}
+        for w in words:
+            key, _, value = w.partition("=")
+            if key in Weights.__dataclass_fields__:
+                weights[key] = float(value)
+            elif key in ("max_t", "iterations"):
+                rest[key] = int(value)
+            elif key == "floor":
+                rest[key] = value not in ("0", "false", "no", "")
+            else:
+                raise ValueError(f"unknown guidance setting {key!r}")
+        return GuidanceConfig(Weights(**weights), **rest)
+
+    def spec(self) -> str:
+        """The words ``parse`` reads back to this config (its defaults left out)."""
+        base = GuidanceConfig()
+        words = [f"{k}={getattr(self.weights, k):g}" for k in Weights.__dataclass_fields__
+                 if getattr(self.weights, k) != getattr(base.weights, k)]
+        words += [f"{k}={int(getattr(self, k))}" for k in ("max_t", "iterations", "floor")
+                  if getattr(self, k) != getattr(base, k)]
+        return " ".join(words)
 
 
 class _Normalizer(Protocol):
@@ -99,6 +158,7 @@ class GuidanceHook:
     steps: frozenset[int]
     weights: Weights = field(default_factory=Weights)
     iterations: int = 2
+    floor: bool = False  # at the last guided step, also ``floor_lift``
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad.
     rate: float = 0.5
@@ -119,7 +179,8 @@ class GuidanceHook:
         return self._past_state
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
-        if info.index not in self.steps or not self.weights.any():
+        lift = self.floor and info.index == min(self.steps, default=-1)  # the last one
+        if info.index not in self.steps or not (self.weights.any() or lift):
             return Hooked(x0, False)
         fade = 1 - info.t / info.num_train_timesteps
         scale, holding = self.past_state()
@@ -127,14 +188,26 @@ class GuidanceHook:
         fut = feats[:, PAST:].detach()
         moved = torch.zeros(x0.shape[0], dtype=torch.bool)
         with torch.enable_grad():
-            for _ in range(self.iterations):
+            for _ in range(self.iterations if self.weights.any() else 0):
                 fut = fut.requires_grad_(True)
-                e = energy(self.body, Motion.from_features(fut), self.points, self.sdf,
-                           holding, self.weights, scale)  # (B,)
-                (grad,) = torch.autograd.grad(e.sum(), fut)
+                with section("guidance: energy"):
+                    e = energy(self.body, Motion.from_features(fut), self.points, self.sdf,
+                               holding, self.weights, scale)  # (B,)
+                if not bool((e > 0).any()):  # nothing to lower: no gradient needed
+                    fut = fut.detach()
+                    break
+                with section("guidance: gradient"):
+                    (grad,) = torch.autograd.grad(e.sum(), fut)
                 size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
                 moved |= size > 0
                 fut = (fut - self.rate * fade * size[:, None, None] * grad).detach()
+        if lift:
+            with section("guidance: floor"):
+                m = Motion.from_features(fut)
+                lifted = floor_lift(self.body, m, self.points, scale)
+                if lifted is not m:
+                    moved |= (lifted.joints != m.joints).flatten(1).any(1)
+                    fut = lifted.to_features()
         if not moved.any():  # nothing penetrates, nothing drifts from the hand
             return Hooked(x0, False)
         guided = self.normalize.normalize(torch.cat([feats[:, :PAST], fut], 1))
@@ -152,12 +225,14 @@ class GuidanceMode:
     """Guidance for one object (its SDF grid), the predictor's ``correction`` argument."""
 
     sdf: SDFGrid
-    weights: Weights = field(default_factory=Weights)
+    config: GuidanceConfig = field(default_factory=GuidanceConfig)
 
     def hook(self, normalizer: _Normalizer, past: Motion, points: torch.Tensor,
              schedule: Schedule) -> GuidanceHook:
-        return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf,
-                            scheduled_steps(schedule), self.weights)
+        c = self.config
+        steps = scheduled_steps(schedule, until=c.max_t)
+        return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf, steps,
+                            c.weights, c.iterations, floor=c.floor)
 
 
 @dataclass

@@ -1,17 +1,26 @@
 """Physics guidance (issue 11) on constructed cases: each term's gradient points out of the
 object (or the floor, or towards the held object), guidance lowers its energy, never changes
-the past frames, and with zero weights is no guidance, bit for bit."""
+the past frames, and with zero weights is no guidance, bit for bit; the floor lift puts a
+sunken body onto the floor and carries only a held object with it; the config's steps."""
 
 import pytest
 import torch
 import trimesh
 
 from model.body import BONE, BodyConfig, CapsuleBody
-from model.correction import CONTACT
+from model.correction import CONTACT, scheduled_steps
 from model.data import procedural
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
-from model.guidance import GuidanceHook, Weights, energy
+from model.geometry import ground_penetration
+from model.guidance import (
+    GuidanceConfig,
+    GuidanceHook,
+    GuidanceMode,
+    Weights,
+    energy,
+    floor_lift,
+)
 from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.objects import ObjectAsset, sdf_grid
@@ -144,3 +153,64 @@ def test_zero_weights_are_no_guidance_bit_for_bit(cube):
                             x0_hook=hook)
         b = sampling.sample(net, sched, cond, x0.shape, torch.Generator().manual_seed(2))
     assert torch.equal(a.x0, b.x0) and a.hook_steps == []
+
+
+def test_floor_lift_puts_a_sunken_body_on_the_floor_and_leaves_one_above_it(cube):
+    j = _still(4)
+    below = float(ground_penetration(BODY, Motion(j, torch.eye(3).expand(1, 4, 3, 3),
+                                                  torch.zeros(1, 4, 3))).max())
+    j[..., 2] += below + 0.01  # stands 1 cm above the floor
+    sunk = j.clone()
+    sunk[:, 1:3, :, 2] -= 0.07  # frames 1 and 2 sink 6 cm below it
+    far = torch.tensor([5.0, 5.0, 0.5]).expand(1, 4, 3).clone()  # nobody touches it
+    m = Motion(sunk, torch.eye(3).expand(1, 4, 3, 3), far)
+    out = floor_lift(BODY, m, _cube_points()[0], None)
+    assert float(ground_penetration(BODY, out).max()) < 1e-6
+    lifted = out.joints[..., 2] - sunk[..., 2]  # (1, 4, 22): the whole body, by one amount
+    assert torch.allclose(lifted, lifted[..., :1].expand_as(lifted))
+    assert torch.equal(out.joints[:, [0, 3]], sunk[:, [0, 3]])  # frames above: untouched
+    assert torch.allclose(lifted[0, 1:3], torch.full((2, 22), 0.06), atol=1e-5)
+    assert torch.equal(out.object_translation, far)  # an untouched object stays
+
+
+def test_floor_lift_carries_the_held_object_with_the_body(cube):
+    j = _still(2)
+    j[..., 2] -= 0.05
+    hand = BODY.capsules(j).b[0, 0, BONE["l_hand"]]
+    centre = hand + torch.tensor([0.0, HALF + 0.005, 0.0])  # the cube's face at the hand
+    m = Motion(j, torch.eye(3).expand(1, 2, 3, 3), centre.expand(1, 2, 3).clone())
+    out = floor_lift(BODY, m, _cube_points()[0], None)
+    up = out.joints[0, :, 0, 2] - j[0, :, 0, 2]
+    assert (up > 0.04).all()
+    assert torch.allclose(out.object_translation[0, :, 2] - m.object_translation[0, :, 2], up)
+
+
+def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
+    c = GuidanceConfig.parse("contact=2 max_t=100 iterations=1 floor=1")
+    assert c.weights.contact == 2 and c.max_t == 100 and c.iterations == 1 and c.floor
+    assert GuidanceConfig.parse(c.spec()) == c and GuidanceConfig().spec() == ""
+    with pytest.raises(ValueError):
+        GuidanceConfig.parse("stiffness=3")
+    m, norm, _ = _window(penetrating=True)
+    sched = respace(cosine(), 50)
+    full = GuidanceMode(cube).hook(norm, m.frame_slice(0, PAST), _cube_points(), sched)
+    late = GuidanceMode(cube, c).hook(norm, m.frame_slice(0, PAST), _cube_points(), sched)
+    assert full.steps == scheduled_steps(sched) and late.steps < full.steps
+    nearest = {int((sched.timesteps - t).abs().argmin()) for t in (0, 50, 100)}
+    assert late.steps == nearest  # the corrector's noise levels up to t = 100
+    assert late.iterations == 1 and late.floor
+
+
+def test_the_floor_lift_acts_at_the_last_guided_step_only(cube):
+    m, norm, _ = _window(penetrating=False)
+    sunk = m.joints.clone()
+    sunk[..., 2] -= 0.1
+    m = Motion(sunk, m.object_rotation, m.object_translation)
+    x0 = norm.normalize(m.to_features())
+    hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
+                        _only(), body=BODY, floor=True)
+    assert not hook(x0, sampling.StepInfo(3, 150, 1000)).applied  # not the last step
+    out = hook(x0, sampling.StepInfo(0, 0, 1000))
+    assert out.applied and torch.equal(out.x0[:, :PAST], x0[:, :PAST])
+    after = Motion.from_features(norm.denormalize(out.x0)[:, PAST:])
+    assert float(ground_penetration(BODY, after).max()) < 1e-5

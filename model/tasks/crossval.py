@@ -18,6 +18,7 @@ import statistics
 from pathlib import Path
 
 from model import metrics
+from model.guidance import GuidanceConfig
 from model.predictor import DEFAULT_STEPS
 from model.tasks.evaluate import VARIANTS, evaluate
 from model.tasks.train import data_split, run_training
@@ -56,7 +57,8 @@ def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
     """``evaluate`` on the held-out fold, refusing models that saw any of its takes."""
     rows = evaluate(args.data, ship, f"fold:{fold}", args.horizon, args.samples, args.steps,
                     args.seed, corr, tuple(variants_of(args)), args.stride, args.long_stride,
-                    args.folds, require_held_out=True)
+                    args.folds, require_held_out=True,
+                    guidance=GuidanceConfig.parse(args.guidance))
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
@@ -96,6 +98,7 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            f"{' '.join(map(str, args.horizon))} --samples {' '.join(map(str, args.samples))} "
            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
            + (f"--variants {' '.join(args.variants)} " if args.variants else "")
+           + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
            + " ".join(args.overrides)).strip()
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
              f"{args.folds} blocked folds by whole sequence; mean ± std over folds. Units: "
@@ -131,6 +134,8 @@ def main(args) -> None:
         run = root / f"fold{fold}"
         ship, corr = train_fold(args, fold, run)
         asked = "-" + "-".join(args.variants) if args.variants else ""
+        spec = GuidanceConfig.parse(args.guidance).spec()
+        asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec) if spec else ""
         cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
         if cached.exists():
             per_fold.append(json.loads(cached.read_text()))
@@ -167,4 +172,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
                    help="the evaluated variants (default: diffusion, and full with a corrector)")
+    p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE for the diffusion recipe")

@@ -26,7 +26,7 @@ from model.consensus import medoids
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
-from model.guidance import Both, GuidanceMode
+from model.guidance import Both, GuidanceConfig, GuidanceMode
 from model.hoi import PAST, Motion
 from model.objects import SDFGrid
 from model.predictor import DEFAULT_STEPS, Predictor
@@ -80,19 +80,21 @@ class PerObject:
 Variant = CorrectionMode | PerObject | None
 
 
-def correction_modes(corrector_path: Path | None, variants: list[str]) -> dict[str, Variant]:
+def correction_modes(corrector_path: Path | None, variants: list[str],
+                     guidance: GuidanceConfig | None = None) -> dict[str, Variant]:
     corr = Corrector.load(corrector_path) if corrector_path and corrector_path.exists() else None
+    g = guidance or GuidanceConfig()
     modes: dict[str, Variant] = {}
     for v in variants:
         if v == "diffusion":
             modes[v] = None
         elif v == "guidance":
-            modes[v] = PerObject(GuidanceMode)
+            modes[v] = PerObject(lambda sdf: GuidanceMode(sdf, g))
         elif corr is None:
             log.warning("no corrector at %s: skipping variant %s", corrector_path, v)
         elif v == "both":
             first = CorrectionMode(corr)
-            modes[v] = PerObject(lambda sdf, c=first: Both(c, GuidanceMode(sdf)), corr)
+            modes[v] = PerObject(lambda sdf, c=first: Both(c, GuidanceMode(sdf, g)), corr)
         else:
             modes[v] = CorrectionMode(corr, relative=v != "no-relative",
                                       scheduled=v != "no-schedule")
@@ -128,10 +130,13 @@ def forecast_variant(pred: Predictor, past: Motion, pts: torch.Tensor, names: li
 def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
                        points: dict[str, torch.Tensor], horizons: list[int], samples: list[int],
                        steps: int, seed: int = 0, stride: int = 10, long_stride: int = 30,
-                       sdfs: dict[str, SDFGrid] | None = None
+                       sdfs: dict[str, SDFGrid] | None = None,
+                       labels: dict[str, str] | None = None
                        ) -> dict[str, dict[str, float]]:
     """The table's rows on the windows of ``chosen`` sequences (see module doc); with the
-    objects' SDF grids, also the body's penetration into them (``metrics.SDF_NAMES``)."""
+    objects' SDF grids, also the body's penetration into them (``metrics.SDF_NAMES``).
+    ``labels``: each variant's name in the rows (default ``VARIANT_NAMES``)."""
+    labels = labels or VARIANT_NAMES
     body = CapsuleBody()
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
@@ -160,11 +165,11 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
                                          grids)  # (B, S)
             for k in samples:
                 bom = metrics.best_of_many({n: v[:, :k] for n, v in per.items()})
-                name = f"{VARIANT_NAMES[variant]}, {h} frames, {k} sample{'s' if k > 1 else ''}"
+                name = f"{labels[variant]}, {h} frames, {k} sample{'s' if k > 1 else ''}"
                 rows[name] = {n: float(v.mean()) for n, v in bom.items()}
                 if k > 1:  # the one answer a caller gets: the medoid of the k samples
                     pick = consensus_of(f, max_s, k)
-                    rows[f"{VARIANT_NAMES[variant]}, {h} frames, consensus of {k}"] = {
+                    rows[f"{labels[variant]}, {h} frames, consensus of {k}"] = {
                         n: float(v[torch.arange(len(pick)), pick].mean())
                         for n, v in per.items()}
             rows[f"_cost, {variant}, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
@@ -176,17 +181,21 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
              variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
              long_stride: int = 30, folds: int = 4, require_held_out: bool = False,
-             sdf_resolution: int = SDF_RESOLUTION) -> dict[str, dict[str, float]]:
+             sdf_resolution: int = SDF_RESOLUTION, guidance: GuidanceConfig | None = None
+             ) -> dict[str, dict[str, float]]:
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
     (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
     checkpoint trained on some of the split's sequences is warned about, or refused with
     ``require_held_out``. ``sdf_resolution`` > 0: the objects' SDF grids, derived at that
     resolution as the service derives them (``omomo.object_sdfs``), give the body's
-    penetration into them and let the guidance variants run (0: left out)."""
+    penetration into them and let the guidance variants run (0: left out). ``guidance``: the
+    guidance variants' config (default ``GuidanceConfig()``), named in their rows when not
+    the default."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
-    modes = correction_modes(corrector, variants)
+    modes = correction_modes(corrector, list(variants), guidance)
+    labels = guidance_labels(guidance)
     seqs = omomo.load_all(data_root / "omomo")
     if split.startswith("fold:"):
         names = data_split(data_root, folds, int(split.split(":")[1]))["val"]
@@ -204,7 +213,16 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     points = omomo.load_all_object_points(data_root / "omomo")
     sdfs = omomo.object_sdfs(data_root / "omomo", sdf_resolution) if sdf_resolution else None
     return evaluate_sequences(pred, modes, chosen, points, horizons, samples, steps, seed,
-                              stride, long_stride, sdfs)
+                              stride, long_stride, sdfs, labels)
+
+
+def guidance_labels(guidance: GuidanceConfig | None) -> dict[str, str]:
+    """The variants' row names, the guidance config's words in those that guide."""
+    spec = guidance.spec() if guidance else ""
+    if not spec:
+        return VARIANT_NAMES
+    return {k: f"{v} ({spec})" if k in ("guidance", "both") else v
+            for k, v in VARIANT_NAMES.items()}
 
 
 def main(args) -> None:
@@ -215,9 +233,10 @@ def main(args) -> None:
         return
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
-                    args.long_stride, args.folds)
+                    args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance))
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
+           + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "") +
            f"--horizon {' '.join(map(str, args.horizon))} "
            f"--samples {' '.join(map(str, args.samples))} --steps {args.steps} "
            f"--stride {args.stride} --long-stride {args.long_stride}")
@@ -246,6 +265,8 @@ def add_arguments(p) -> None:
     p.add_argument("--long-stride", type=int, default=30, help="the same beyond one window")
     p.add_argument("--corrector", type=Path, default=Path("checkpoints/corrector.pt"))
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")
 
 
 @torch.no_grad()
