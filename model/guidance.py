@@ -53,14 +53,18 @@ class Weights:
                                     self.contact))
 
 
-def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
+Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each with its rows
+
+
+def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
            holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None
            ) -> torch.Tensor:
     """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
     z = 0): each term the mean over frames and points of squared penetration depths (m^2;
     the hands' and forearms' surface points inside the object, the object's points inside
     the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
-    of the hands' nearest surface point's gap to the object beyond CONTACT."""
+    of the hands' nearest surface point's gap to the object beyond CONTACT. ``sdf``: the
+    object's grid, or (grid, row indices) for rows of several objects."""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
     c = body.capsules(m.joints, scale)  # one capsule set for every term
@@ -68,8 +72,13 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
     if weights.body_into_object:
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
                              arms - m.object_translation[:, :, None])
-        total = total + weights.body_into_object * (
-            (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
+        if isinstance(sdf, SDFGrid):
+            total = total + weights.body_into_object * (
+                (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
+        else:
+            for grid, rows in sdf:
+                inside = ((-grid.query(local[rows])).clamp(min=0) ** 2).mean((1, 2))
+                total = total.index_add(0, rows, weights.body_into_object * inside)
     if weights.object_into_body:
         d = body.signed_distance(m.joints, wp, capsules=c)
         total = total + weights.object_into_body * ((-d).clamp(min=0) ** 2).mean((1, 2))
@@ -178,46 +187,103 @@ class GuidanceHook:
             self._past_state = scale, (near < CONTACT).float()
         return self._past_state
 
+    def due(self, info: StepInfo) -> bool:
+        return info.index in self.steps and (self.weights.any() or self.lifts(info))
+
+    def lifts(self, info: StepInfo) -> bool:
+        """Whether this step lifts the body onto the floor: the last guided one."""
+        return self.floor and info.index == min(self.steps, default=-1)
+
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
-        lift = self.floor and info.index == min(self.steps, default=-1)  # the last one
-        if info.index not in self.steps or not (self.weights.any() or lift):
-            return Hooked(x0, False)
-        fade = 1 - info.t / info.num_train_timesteps
-        scale, holding = self.past_state()
-        feats = self.normalize.denormalize(x0)
-        fut = feats[:, PAST:].detach()
-        moved = torch.zeros(x0.shape[0], dtype=torch.bool)
-        with torch.enable_grad():
-            for _ in range(self.iterations if self.weights.any() else 0):
-                fut = fut.requires_grad_(True)
-                with section("guidance: energy"):
-                    e = energy(self.body, Motion.from_features(fut), self.points, self.sdf,
-                               holding, self.weights, scale)  # (B,)
-                if not bool((e > 0).any()):  # nothing to lower: no gradient needed
-                    fut = fut.detach()
-                    break
-                with section("guidance: gradient"):
-                    (grad,) = torch.autograd.grad(e.sum(), fut)
-                size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
-                moved |= size > 0
-                fut = (fut - self.rate * fade * size[:, None, None] * grad).detach()
-        if lift:
-            with section("guidance: floor"):
-                m = Motion.from_features(fut)
-                lifted = floor_lift(self.body, m, self.points, scale)
-                if lifted is not m:
-                    moved |= (lifted.joints != m.joints).flatten(1).any(1)
-                    fut = lifted.to_features()
-        if not moved.any():  # nothing penetrates, nothing drifts from the hand
-            return Hooked(x0, False)
-        guided = self.normalize.normalize(torch.cat([feats[:, :PAST], fut], 1))
-        out = x0.clone()  # the past frames, and rows that needed nothing, as they were
-        out[:, PAST:] = torch.where(moved[:, None, None], guided[:, PAST:], x0[:, PAST:])
-        self.applied.append(info.t)
-        return Hooked(out, True)
+        return guide_many([(self, x0, info)])[0]
+
+    def batch_key(self) -> tuple:
+        """Hooks that guide together: the same energy, iterations and rate
+        (``sampling.BatchedX0Hook``); their objects' grids may differ."""
+        return (id(self.body), self.weights, self.iterations, self.rate, self.points.shape[1:])
+
+    @classmethod
+    def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
+                   ) -> list[Hooked]:
+        return guide_many(calls)
 
     def reference_name(self) -> str | None:
         return None
+
+
+def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
+    """Guide several hooks' x0 (e.g. of concurrent requests, each its own object and step)
+    as one computation per ``batch_key``: each row's result is the one its hook alone gives
+    (each row's energy and step depend on that row only)."""
+    out = [Hooked(x0, False) for _, x0, _ in calls]
+    groups: dict[tuple, list[int]] = {}
+    for k, (h, _, info) in enumerate(calls):
+        if h.due(info):
+            groups.setdefault(h.batch_key(), []).append(k)
+    for members in groups.values():
+        for k, result in zip(members, _guide([calls[k] for k in members]), strict=True):
+            out[k] = result
+    return out
+
+
+def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
+    first = calls[0][0]
+    sizes = [x0.shape[0] for _, x0, _ in calls]
+    per_row = lambda values: torch.cat([torch.full((n,), float(v))  # noqa: E731
+                                        for n, v in zip(sizes, values, strict=True)])
+    # The share of each row's Gauss-Newton step: the rate times the fade with noise.
+    share = per_row([h.rate * (1 - info.t / info.num_train_timesteps) for h, _, info in calls])
+    lift = per_row([h.lifts(info) for h, _, info in calls]).bool()
+    states = [h.past_state() for h, _, _ in calls]
+    scale = torch.cat([st[0] for st in states])
+    holding = torch.cat([st[1] for st in states])
+    points = torch.cat([h.points for h, _, _ in calls])
+    owner = torch.arange(len(calls)).repeat_interleave(torch.tensor(sizes))
+    grids: dict[int, tuple[SDFGrid, list[int]]] = {}
+    for k, (h, _, _) in enumerate(calls):
+        grids.setdefault(id(h.sdf), (h.sdf, []))[1].append(k)
+    sdf: Grids = first.sdf if len(grids) == 1 else [
+        (grid, torch.isin(owner, torch.tensor(ks)).nonzero()[:, 0])
+        for grid, ks in grids.values()]
+    feats = torch.cat([h.normalize.denormalize(x0) for h, x0, _ in calls])
+    fut = feats[:, PAST:].detach()
+    moved = torch.zeros(feats.shape[0], dtype=torch.bool)
+    with torch.enable_grad():
+        for _ in range(first.iterations if first.weights.any() else 0):
+            fut = fut.requires_grad_(True)
+            with section("guidance: energy"):
+                e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
+                           first.weights, scale)  # (B,)
+            if not bool((e > 0).any()):  # nothing to lower: no gradient needed
+                fut = fut.detach()
+                break
+            with section("guidance: gradient"):
+                (grad,) = torch.autograd.grad(e.sum(), fut)
+            size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
+            moved |= size > 0
+            fut = (fut - (share * size)[:, None, None] * grad).detach()
+    if bool(lift.any()):
+        with section("guidance: floor"):
+            m = Motion.from_features(fut)
+            lifted = floor_lift(first.body, m, points, scale)
+            if lifted is not m:
+                changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
+                moved |= changed
+                fut = torch.where(changed[:, None, None], lifted.to_features(), fut)
+    out = []
+    start = 0
+    for (h, x0, info), n in zip(calls, sizes, strict=True):
+        rows = slice(start, start + n)
+        start += n
+        if not moved[rows].any():  # nothing penetrates, nothing drifts from the hand
+            out.append(Hooked(x0, False))
+            continue
+        guided = h.normalize.normalize(torch.cat([feats[rows, :PAST], fut[rows]], 1))
+        new = x0.clone()  # the past frames, and rows that needed nothing, as they were
+        new[:, PAST:] = torch.where(moved[rows, None, None], guided[:, PAST:], x0[:, PAST:])
+        h.applied.append(info.t)
+        out.append(Hooked(new, True))
+    return out
 
 
 @dataclass(frozen=True)
@@ -253,11 +319,10 @@ class BothHook:
     def apply_many(cls, calls: Sequence[tuple[BothHook, torch.Tensor, StepInfo]]
                    ) -> list[Hooked]:
         firsts = correct_many([(h.correction, x0, info) for h, x0, info in calls])
-        out = []
-        for (h, _, info), first in zip(calls, firsts, strict=True):
-            second = h.guidance(first.x0, info)
-            out.append(Hooked(second.x0, first.applied or second.applied))
-        return out
+        seconds = guide_many([(h.guidance, first.x0, info)
+                              for (h, _, info), first in zip(calls, firsts, strict=True)])
+        return [Hooked(second.x0, first.applied or second.applied)
+                for first, second in zip(firsts, seconds, strict=True)]
 
     def reference_name(self) -> str | None:
         return self.correction.reference_name()

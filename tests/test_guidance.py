@@ -20,6 +20,7 @@ from model.guidance import (
     Weights,
     energy,
     floor_lift,
+    guide_many,
 )
 from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
@@ -214,3 +215,31 @@ def test_the_floor_lift_acts_at_the_last_guided_step_only(cube):
     assert out.applied and torch.equal(out.x0[:, :PAST], x0[:, :PAST])
     after = Motion.from_features(norm.denormalize(out.x0)[:, PAST:])
     assert float(ground_penetration(BODY, after).max()) < 1e-5
+
+
+def test_guidance_of_several_requests_at_once_equals_each_alone(cube):
+    """Two requests (other objects, other pasts, other steps) guided by one ``guide_many``
+    give each the result its hook alone gives."""
+    ball = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.icosphere(radius=0.15)), 40)
+    m1, norm, x1 = _window(penetrating=True)
+    m2, _, x2 = _window(penetrating=True)
+    x2 = torch.cat([x2, x2 + 0.01 * torch.randn(x2.shape, generator=torch.Generator()
+                                                .manual_seed(1))])  # two samples
+    pts2 = _cube_points().expand(2, -1, -1) * 0.7
+
+    def hooks():
+        a = GuidanceHook(norm, m1.frame_slice(0, PAST), _cube_points(), cube,
+                         frozenset({0, 3}), body=BODY, floor=True)
+        b = GuidanceHook(norm, m2.frame_slice(0, PAST).repeat(2), pts2, ball,
+                         frozenset({0, 3}), body=BODY, floor=True)
+        return a, b
+
+    info_a, info_b = sampling.StepInfo(3, 150, 1000), sampling.StepInfo(0, 0, 1000)
+    a, b = hooks()
+    alone = [a(x1, info_a), b(x2, info_b)]
+    a, b = hooks()
+    together = guide_many([(a, x1, info_a), (b, x2, info_b)])
+    for one, both in zip(alone, together, strict=True):
+        assert one.applied and both.applied
+        torch.testing.assert_close(both.x0, one.x0, rtol=0, atol=1e-6)
+    assert a.applied == [150] and b.applied == [0]
