@@ -11,8 +11,8 @@ beside the ratio, with the time and machine.
 
 1. correction on / off (1 sample), held and not held; guidance and both (issue 11) / none,
    held;
-2. 5 samples / 1 sample, correction on;
-3. 16 clients' throughput / one client's (streams, correction on, 1 sample, held);
+2. 5 samples / 1 sample, the default correction;
+3. 16 clients' throughput / one client's (streams, the default correction, 1 sample, held);
 4. the first streamed window's arrival / the whole 100 frames (one client);
 5. the published procedure (the paper-size transformer, 1000 steps, the encoder run at every
    step, 4 windows; in this process, untrained weights: the cost does not depend on them)
@@ -38,6 +38,7 @@ from model.data import default_data_root, examples
 from model.diffusion import sampling
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
 from model.predictor import Predictor, finish_window
+from service.settings import Settings
 from tests.servers import ROOT, SHIPPED_ENV, Service
 
 GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
@@ -105,6 +106,7 @@ def main() -> int:
         oid = c.post("/v1/objects", files={"file": (mesh.name, mesh.read_bytes())}).json()[
             "object_id"]
         ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
+        default = Settings().default_correction  # what a request without the option gets
 
         def predict(past: dict, **kw):
             def call() -> None:
@@ -126,7 +128,8 @@ def main() -> int:
         for name, past in ps.items():
             five, one = alternate(predict(past, samples=5), predict(past, samples=1),
                                   args.repeats)
-            rows.append((f"5 samples / 1 sample, correction on ({name})", f"{five / one:.2f}x",
+            rows.append((f"5 samples / 1 sample, default correction ({default}, {name})",
+                         f"{five / one:.2f}x",
                          f"{five:.2f} s / {one:.2f} s", GOALS["samples"]))
 
         held = ps["held"]
@@ -149,7 +152,8 @@ def main() -> int:
             one_t.append(throughput(s.url, 1, 6, stream_once))
             many_t.append(throughput(s.url, 16, 2, stream_once))
         one, many = statistics.median(one_t), statistics.median(many_t)
-        rows.append(("16 clients' throughput / one client's", f"{many / one:.2f}x",
+        rows.append((f"16 clients' throughput / one client's (default correction, {default})",
+                     f"{many / one:.2f}x",
                      f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))
         firsts, wholes = zip(*(stream_once(c) for _ in range(args.repeats + 1)), strict=True)
         f, w = statistics.median(firsts[1:]), statistics.median(wholes[1:])

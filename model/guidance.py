@@ -29,7 +29,7 @@ from model.correction import (
 )
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
-from model.geometry import marker_object_distance, object_points_world
+from model.geometry import ground_penetration, marker_object_distance, object_points_world
 from model.hoi import PAST, Motion
 from model.objects import SDFGrid
 from model.timing import section
@@ -97,12 +97,10 @@ def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
     """m (B, F) with each frame's body raised just onto the floor where its lowest capsule
     point lies below z = 0 (frames above it unchanged), and the object raised with it in the
     frames where a hand touches it (its nearest hand surface point within CONTACT)."""
-    c = body.capsules(m.joints, scale)
-    lowest = (torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin(-1)  # (B, F)
-    lift = (-lowest).clamp(min=0)
+    lift = ground_penetration(body, m, scale)  # (B, F)
     if not bool((lift > 0).any()):
         return m
-    hands = body.surface_grid(m.joints, only=GUIDED_CAPSULES[:2], capsules=c)
+    hands = body.surface_grid(m.joints, scale, only=GUIDED_CAPSULES[:2])
     touching = marker_object_distance(hands, object_points_world(m, points)).amin(-1) < CONTACT
     up = torch.zeros_like(m.object_translation)
     up[..., 2] = 1.0
