@@ -93,11 +93,15 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
 
 
 def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
-               scale: torch.Tensor | None = None) -> Motion:
+               scale: torch.Tensor | None = None, hold: bool = False) -> Motion:
     """m (B, F) with each frame's body raised just onto the floor where its lowest capsule
     point lies below z = 0 (frames above it unchanged), and the object raised with it in the
-    frames where a hand touches it (its nearest hand surface point within CONTACT)."""
+    frames where a hand touches it (its nearest hand surface point within CONTACT). ``hold``:
+    a frame is raised at least as much as the one before it (once lifted, the body does not
+    sink back), so the lift adds no downward motion."""
     lift = ground_penetration(body, m, scale)  # (B, F)
+    if hold:
+        lift = lift.cummax(1).values
     if not bool((lift > 0).any()):
         return m
     hands = body.surface_grid(m.joints, scale, only=GUIDED_CAPSULES[:2])
@@ -113,27 +117,26 @@ def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
 class GuidanceConfig:
     """How guidance runs: the terms' weights, the steps it runs at (the corrector's schedule
     up to the original timestep ``max_t``), the Gauss-Newton iterations at each, and whether
-    the last guided step also lifts the body onto the floor (``floor_lift``)."""
+    the last guided step also lifts the body onto the floor (``floor_lift``: 0 no, 1 each
+    frame as far as it sinks, 2 held from the first frame that sinks)."""
 
     weights: Weights = field(default_factory=Weights)
     max_t: int = 500
     iterations: int = 2
-    floor: bool = False
+    floor: int = 0
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """From ``KEY=VALUE`` words: a weight's name (``contact=2``), ``max_t``,
-        ``iterations``, ``floor`` (0 or 1)."""
+        ``iterations``, ``floor`` (0, 1 or 2)."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         weights, rest = {}, {}
         for w in words:
             key, _, value = w.partition("=")
             if key in Weights.__dataclass_fields__:
                 weights[key] = float(value)
-            elif key in ("max_t", "iterations"):
+            elif key in ("max_t", "iterations", "floor"):
                 rest[key] = int(value)
-            elif key == "floor":
-                rest[key] = value not in ("0", "false", "no", "")
             else:
                 raise ValueError(f"unknown guidance setting {key!r}")
         return GuidanceConfig(Weights(**weights), **rest)
@@ -165,7 +168,7 @@ class GuidanceHook:
     steps: frozenset[int]
     weights: Weights = field(default_factory=Weights)
     iterations: int = 2
-    floor: bool = False  # at the last guided step, also ``floor_lift``
+    floor: int = 0  # at the last guided step, also ``floor_lift`` (GuidanceConfig.floor)
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad.
     rate: float = 0.5
@@ -190,7 +193,7 @@ class GuidanceHook:
 
     def lifts(self, info: StepInfo) -> bool:
         """Whether this step lifts the body onto the floor: the last guided one."""
-        return self.floor and info.index == min(self.steps, default=-1)
+        return bool(self.floor) and info.index == min(self.steps, default=-1)
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return guide_many([(self, x0, info)])[0]
@@ -198,7 +201,8 @@ class GuidanceHook:
     def batch_key(self) -> tuple:
         """Hooks that guide together: the same energy, iterations and rate
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
-        return (id(self.body), self.weights, self.iterations, self.rate, self.points.shape[1:])
+        return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
+                self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -263,7 +267,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     if bool(lift.any()):
         with section("guidance: floor"):
             m = Motion.from_features(fut)
-            lifted = floor_lift(first.body, m, points, scale)
+            lifted = floor_lift(first.body, m, points, scale, hold=first.floor == 2)
             if lifted is not m:
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
                 moved |= changed

@@ -172,6 +172,10 @@ def test_floor_lift_puts_a_sunken_body_on_the_floor_and_leaves_one_above_it(cube
     assert torch.equal(out.joints[:, [0, 3]], sunk[:, [0, 3]])  # frames above: untouched
     assert torch.allclose(lifted[0, 1:3], torch.full((2, 22), 0.06), atol=1e-5)
     assert torch.equal(out.object_translation, far)  # an untouched object stays
+    held = floor_lift(BODY, m, _cube_points()[0], None, hold=True)
+    up = held.joints[0, :, 0, 2] - sunk[0, :, 0, 2]
+    # Once lifted, the body stays lifted: frame 3 (above the floor) keeps frame 2's lift.
+    assert float(up[0]) == 0 and torch.allclose(up[1:], torch.full((3,), 0.06), atol=1e-5)
 
 
 def test_floor_lift_carries_the_held_object_with_the_body(cube):
@@ -209,7 +213,7 @@ def test_the_floor_lift_acts_at_the_last_guided_step_only(cube):
     m = Motion(sunk, m.object_rotation, m.object_translation)
     x0 = norm.normalize(m.to_features())
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
-                        _only(), body=BODY, floor=True)
+                        _only(), body=BODY, floor=1)
     assert not hook(x0, sampling.StepInfo(3, 150, 1000)).applied  # not the last step
     out = hook(x0, sampling.StepInfo(0, 0, 1000))
     assert out.applied and torch.equal(out.x0[:, :PAST], x0[:, :PAST])
@@ -229,9 +233,9 @@ def test_guidance_of_several_requests_at_once_equals_each_alone(cube):
 
     def hooks():
         a = GuidanceHook(norm, m1.frame_slice(0, PAST), _cube_points(), cube,
-                         frozenset({0, 3}), body=BODY, floor=True)
+                         frozenset({0, 3}), body=BODY, floor=1)
         b = GuidanceHook(norm, m2.frame_slice(0, PAST).repeat(2), pts2, ball,
-                         frozenset({0, 3}), body=BODY, floor=True)
+                         frozenset({0, 3}), body=BODY, floor=1)
         return a, b
 
     info_a, info_b = sampling.StepInfo(3, 150, 1000), sampling.StepInfo(0, 0, 1000)
