@@ -198,6 +198,17 @@ class CapsuleBody:
         r = self._radii.to(joints) * scale[..., None]
         return Capsules(joints[..., self._start, :], ends[..., self._end, :], r)
 
+    def joint_floor(self, scale: torch.Tensor) -> torch.Tensor:
+        """(B,) body sizes -> (B, J): the lowest height of each joint at which no capsule
+        that ends at it reaches below z = 0 (its largest radius). The end segments' tips
+        are not joints, and are left out."""
+        height = torch.zeros(len(JOINT))
+        for start, end, r in zip(self._start, self._end, self._radii.tolist(), strict=True):
+            for j in (start, end):
+                if j < len(JOINT):
+                    height[j] = max(float(height[j]), r)
+        return scale[:, None] * height.to(scale)
+
     def signed_distance(self, joints: torch.Tensor, points: torch.Tensor,
                         scale: torch.Tensor | None = None, *,
                         capsules: Capsules | None = None) -> torch.Tensor:

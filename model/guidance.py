@@ -113,12 +113,25 @@ def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
                   m.object_translation + (lift * touching)[..., None] * up)
 
 
+def floor_clamp(body: CapsuleBody, m: Motion, scale: torch.Tensor) -> Motion:
+    """m (B, F) with every joint below its ``joint_floor`` height raised to it, the rest
+    unchanged: the projection onto the joint heights at which no capsule reaches below the
+    floor, so each joint moves towards any position that keeps above it (a true one)."""
+    floor = body.joint_floor(scale)[:, None]  # (B, 1, J)
+    z = m.joints[..., 2]
+    if not bool((z < floor).any()):
+        return m
+    joints = torch.cat([m.joints[..., :2], torch.maximum(z, floor)[..., None]], -1)
+    return Motion(joints, m.object_rotation, m.object_translation)
+
+
 @dataclass(frozen=True)
 class GuidanceConfig:
     """How guidance runs: the terms' weights, the steps it runs at (the corrector's schedule
     up to the original timestep ``max_t``), the Gauss-Newton iterations at each, and whether
     the last guided step also lifts the body onto the floor (``floor_lift``: 0 no, 1 each
-    frame as far as it sinks, 2 held from the first frame that sinks)."""
+    frame as far as it sinks, 2 held from the first frame that sinks, 3 each joint clamped
+    to its height, ``floor_clamp``)."""
 
     weights: Weights = field(default_factory=Weights)
     max_t: int = 500
@@ -267,7 +280,8 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     if bool(lift.any()):
         with section("guidance: floor"):
             m = Motion.from_features(fut)
-            lifted = floor_lift(first.body, m, points, scale, hold=first.floor == 2)
+            lifted = (floor_clamp(first.body, m, scale) if first.floor == 3 else
+                      floor_lift(first.body, m, points, scale, hold=first.floor == 2))
             if lifted is not m:
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
                 moved |= changed

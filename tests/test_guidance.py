@@ -19,6 +19,7 @@ from model.guidance import (
     GuidanceMode,
     Weights,
     energy,
+    floor_clamp,
     floor_lift,
     guide_many,
 )
@@ -247,3 +248,25 @@ def test_guidance_of_several_requests_at_once_equals_each_alone(cube):
         assert one.applied and both.applied
         torch.testing.assert_close(both.x0, one.x0, rtol=0, atol=1e-6)
     assert a.applied == [150] and b.applied == [0]
+
+
+def test_floor_clamp_raises_only_the_sunken_joints_and_moves_each_towards_the_truth():
+    truth = _still(3)
+    truth[..., 2] += float(ground_penetration(BODY, Motion(
+        truth, torch.eye(3).expand(1, 3, 3, 3), torch.zeros(1, 3, 3))).max()) + 0.01
+    noise = 0.15 * torch.randn(truth.shape, generator=torch.Generator().manual_seed(3))
+    guess = truth + noise
+    guess[..., 2] -= 0.1  # a guess that sinks: some joints below their floor height
+    m = Motion(guess, torch.eye(3).expand(1, 3, 3, 3), torch.zeros(1, 3, 3))
+    out = floor_clamp(BODY, m, torch.ones(1))
+    height = BODY.joint_floor(torch.ones(1))[:, None]  # (1, 1, J)
+    low = guess[..., 2] < height
+    assert low.any() and (~low).any()
+    assert torch.equal(out.joints[~low], guess[~low])  # joints above their height: as they were
+    assert torch.allclose(out.joints[..., 2][low], height.expand_as(low)[low])
+    assert torch.equal(out.joints[..., :2], guess[..., :2])  # only raised
+    # A projection onto a set the true joints lie in: no joint ends farther from the truth.
+    before = (guess - truth).norm(dim=-1)
+    after = (out.joints - truth).norm(dim=-1)
+    assert (after <= before + 1e-7).all() and (after < before).any()
+    assert float(ground_penetration(BODY, out).max()) < 1e-6
