@@ -18,7 +18,7 @@ from typing import Protocol
 
 import torch
 
-from model.body import BONE, HAND_MARKERS, SURFACE_PER_CAPSULE, CapsuleBody
+from model.body import BONE, END_SEGMENTS, HAND_MARKERS, SURFACE_PER_CAPSULE, CapsuleBody
 from model.correction import (
     CONTACT,
     HOOK_POINTS,
@@ -30,7 +30,7 @@ from model.correction import (
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
 from model.geometry import ground_penetration, marker_object_distance, object_points_world
-from model.hoi import PAST, Motion
+from model.hoi import JOINT, PAST, Motion
 from model.objects import SDFGrid
 from model.timing import section
 
@@ -113,15 +113,25 @@ def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
                   m.object_translation + (lift * touching)[..., None] * up)
 
 
-def floor_clamp(body: CapsuleBody, m: Motion, scale: torch.Tensor) -> Motion:
+def floor_clamp(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None) -> Motion:
     """m (B, F) with every joint below its ``joint_floor`` height raised to it, the rest
     unchanged: the projection onto the joint heights at which no capsule reaches below the
-    floor, so each joint moves towards any position that keeps above it (a true one)."""
-    floor = body.joint_floor(scale)[:, None]  # (B, 1, J)
-    z = m.joints[..., 2]
-    if not bool((z < floor).any()):
+    floor, so each joint moves towards any position that keeps above it (a true one).
+    ``scale``: the bodies' sizes; by default these frames' own, as the window's
+    plausibility diagnostics measure them."""
+    scale = body.scale(m.joints) if scale is None else scale
+    z = torch.maximum(m.joints[..., 2], body.joint_floor(scale)[:, None])
+    # The end segments (the hands past the wrists, the skull) end at a tip, not a joint: a
+    # tip below its radius raises its root joint by as much (the segment then tilts up, so
+    # the tip rises at least that far).
+    c = body.capsules(torch.cat([m.joints[..., :2], z[..., None]], -1), scale)
+    ends = [BONE[name] for name in END_SEGMENTS]
+    short = (c.r[..., ends] - c.b[..., ends, 2]).clamp(min=0)  # (B, F, 3)
+    z = z.index_add(-1, torch.tensor([JOINT[root] for root, _, _ in END_SEGMENTS.values()]),
+                    short)
+    if torch.equal(z, m.joints[..., 2]):
         return m
-    joints = torch.cat([m.joints[..., :2], torch.maximum(z, floor)[..., None]], -1)
+    joints = torch.cat([m.joints[..., :2], z[..., None]], -1)
     return Motion(joints, m.object_rotation, m.object_translation)
 
 
@@ -280,7 +290,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     if bool(lift.any()):
         with section("guidance: floor"):
             m = Motion.from_features(fut)
-            lifted = (floor_clamp(first.body, m, scale) if first.floor == 3 else
+            lifted = (floor_clamp(first.body, m) if first.floor == 3 else
                       floor_lift(first.body, m, points, scale, hold=first.floor == 2))
             if lifted is not m:
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)

@@ -23,7 +23,7 @@ from model.guidance import (
     floor_lift,
     guide_many,
 )
-from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
+from model.hoi import FEATURE_DIMS, FUTURE, JOINT, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.objects import ObjectAsset, sdf_grid
 from model.predictor import Normalizer
@@ -270,3 +270,18 @@ def test_floor_clamp_raises_only_the_sunken_joints_and_moves_each_towards_the_tr
     after = (out.joints - truth).norm(dim=-1)
     assert (after <= before + 1e-7).all() and (after < before).any()
     assert float(ground_penetration(BODY, out).max()) < 1e-6
+
+
+def test_floor_clamp_raises_a_hand_that_points_into_the_floor():
+    j = _still(1)
+    j[..., 2] += 0.3  # standing well above the floor ...
+    wrist, elbow = JOINT["l_wrist"], JOINT["l_elbow"]
+    j[0, 0, elbow] = torch.tensor([0.3, 0.3, 0.3])  # ... but the left arm reaching down:
+    j[0, 0, wrist] = torch.tensor([0.3, 0.3, 0.06])  # the wrist above its floor height,
+    m = Motion(j, torch.eye(3).expand(1, 1, 3, 3), torch.zeros(1, 1, 3))  # the hand's tip not
+    assert float(ground_penetration(BODY, m).max()) > 0.05
+    out = floor_clamp(BODY, m, torch.ones(1))
+    assert float(ground_penetration(BODY, out).max()) < 1e-6
+    assert float(out.joints[0, 0, wrist, 2]) > 0.06
+    others = [k for k in range(22) if k != wrist]
+    assert torch.equal(out.joints[0, 0, others], j[0, 0, others])
