@@ -155,7 +155,9 @@ class GuidanceConfig:
         words = spec.split() if isinstance(spec, str) else list(spec)
         weights, rest = {}, {}
         for w in words:
-            key, _, value = w.partition("=")
+            key, eq, value = w.partition("=")
+            if not eq or not value:
+                raise ValueError(f"guidance setting {w!r} is not KEY=VALUE")
             if key in Weights.__dataclass_fields__:
                 weights[key] = float(value)
             elif key in ("max_t", "iterations", "floor"):
@@ -164,13 +166,14 @@ class GuidanceConfig:
                 raise ValueError(f"unknown guidance setting {key!r}")
         return GuidanceConfig(Weights(**weights), **rest)
 
-    def spec(self) -> str:
-        """The words ``parse`` reads back to this config (its defaults left out)."""
+    def spec(self, full: bool = False) -> str:
+        """The words ``parse`` reads back to this config: those that differ from the
+        default, or (``full``) every one."""
         base = GuidanceConfig()
         words = [f"{k}={getattr(self.weights, k):g}" for k in Weights.__dataclass_fields__
-                 if getattr(self.weights, k) != getattr(base.weights, k)]
+                 if full or getattr(self.weights, k) != getattr(base.weights, k)]
         words += [f"{k}={int(getattr(self, k))}" for k in ("max_t", "iterations", "floor")
-                  if getattr(self, k) != getattr(base, k)]
+                  if full or getattr(self, k) != getattr(base, k)]
         return " ".join(words)
 
 

@@ -24,7 +24,7 @@ from model.consensus import medoid
 from model.correction import CONTACT, CorrectionMode, Corrector
 from model.data import procedural
 from model.geometry import plausibility
-from model.guidance import Both, GuidanceMode
+from model.guidance import Both, GuidanceConfig, GuidanceMode
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
 from model.objects import SDFGrid
 from model.predictor import Predictor
@@ -132,6 +132,7 @@ def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
 class Engine:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        self.guidance = GuidanceConfig.parse(settings.guidance)
         if settings.redis_url:
             self.store: RedisStore | DirectoryStore = RedisStore(settings.redis_url,
                                                                  settings.redis_timeout_s)
@@ -342,10 +343,10 @@ class Engine:
         if correction == "corrector":
             return corrector
         if correction == "guidance":
-            return GuidanceMode(sdf)
+            return GuidanceMode(sdf, self.guidance)
         if correction == "both":
             assert corrector is not None
-            return Both(corrector, GuidanceMode(sdf))
+            return Both(corrector, GuidanceMode(sdf, self.guidance))
         return None
 
     def _admit(self) -> None:

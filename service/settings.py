@@ -64,6 +64,10 @@ class Settings(BaseSettings):
         "corrector, guidance or both (the cross-validated choice, docs/physics.md); true / "
         "false mean corrector / none; without a loaded corrector, both falls back to guidance "
         "and corrector to none")
+    guidance: str = Field("", description="guidance's settings as KEY=VALUE words over the "
+                          "cross-validated default (model.guidance.GuidanceConfig.parse: a "
+                          "term's weight such as contact=2, max_t, iterations, floor); empty: "
+                          "that default")
     max_past_frames: int = Field(300, description="most past frames a request may send")
     max_batch: int = Field(32, description="most sample rows in one batched network call")
     max_wait_ms: float = Field(0.0, description="how long an idle batcher waits for company "
@@ -107,6 +111,15 @@ class Settings(BaseSettings):
             v = True if v in TRUE_WORDS else False if v in FALSE_WORDS else v
         if isinstance(v, bool):
             return "corrector" if v else "none"
+        return v
+
+    @field_validator("guidance")
+    @classmethod
+    def _guidance_words(cls, v: str) -> str:
+        from model.guidance import GuidanceConfig  # torch: only when guidance is configured
+
+        if v.strip():
+            GuidanceConfig.parse(v)  # an unknown word fails at start-up, not at a request
         return v
 
     @field_validator("api_keys", mode="before")

@@ -195,6 +195,8 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     c = GuidanceConfig.parse("contact=2 max_t=100 iterations=1 floor=1")
     assert c.weights.contact == 2 and c.max_t == 100 and c.iterations == 1 and c.floor
     assert GuidanceConfig.parse(c.spec()) == c and GuidanceConfig().spec() == ""
+    assert GuidanceConfig.parse(c.spec(full=True)) == c
+    assert len(GuidanceConfig().spec(full=True).split()) == 7
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
     m, norm, _ = _window(penetrating=True)

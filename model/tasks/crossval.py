@@ -134,8 +134,9 @@ def main(args) -> None:
         run = root / f"fold{fold}"
         ship, corr = train_fold(args, fold, run)
         asked = "-" + "-".join(args.variants) if args.variants else ""
-        spec = GuidanceConfig.parse(args.guidance).spec()
-        asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec) if spec else ""
+        if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
+            spec = GuidanceConfig.parse(args.guidance).spec(full=True)
+            asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
         cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
         if cached.exists():
             per_fold.append(json.loads(cached.read_text()))
