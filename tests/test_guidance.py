@@ -287,3 +287,15 @@ def test_floor_clamp_raises_a_hand_that_points_into_the_floor():
     assert float(out.joints[0, 0, wrist, 2]) > 0.06
     others = [k for k in range(22) if k != wrist]
     assert torch.equal(out.joints[0, 0, others], j[0, 0, others])
+
+
+def test_the_guidance_setting_is_read_at_start_up():
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    assert GuidanceConfig.parse(Settings(guidance="contact=2 floor=0").guidance) == \
+        GuidanceConfig.parse("contact=2 floor=0")
+    for bad in ("stiffness=2", "contact", "max_t=soon"):
+        with pytest.raises(ValidationError, match="guidance"):
+            Settings(guidance=bad)
