@@ -143,10 +143,15 @@ class GuidanceConfig:
     frame as far as it sinks, 2 held from the first frame that sinks, 3 each joint clamped
     to its height, ``floor_clamp``)."""
 
-    weights: Weights = field(default_factory=Weights)
-    max_t: int = 500
+    # The defaults are the ones the folds chose (docs/physics.md): the object kept out of
+    # the body and the hand on the held object four times the other terms' weight, the three
+    # last noise levels of the corrector's schedule (t <= 100 of 1000), each joint clamped
+    # above the floor at the last step.
+    weights: Weights = field(default_factory=lambda: Weights(object_into_body=4.0,
+                                                             contact=4.0))
+    max_t: int = 100
     iterations: int = 2
-    floor: int = 0
+    floor: int = 3
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:

@@ -201,7 +201,8 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
         GuidanceConfig.parse("stiffness=3")
     m, norm, _ = _window(penetrating=True)
     sched = respace(cosine(), 50)
-    full = GuidanceMode(cube).hook(norm, m.frame_slice(0, PAST), _cube_points(), sched)
+    full = GuidanceMode(cube, GuidanceConfig.parse("max_t=500")).hook(
+        norm, m.frame_slice(0, PAST), _cube_points(), sched)
     late = GuidanceMode(cube, c).hook(norm, m.frame_slice(0, PAST), _cube_points(), sched)
     assert full.steps == scheduled_steps(sched) and late.steps < full.steps
     nearest = {int((sched.timesteps - t).abs().argmin()) for t in (0, 50, 100)}
