@@ -90,6 +90,7 @@ def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]
 
 
 def format_report(args, per_fold: list[dict], agg: dict) -> str:
+    numbers = args.only if args.only is not None else list(range(len(per_fold)))
     first = next(iter(agg.values()), {})
     cols = tuple(c for c in (*metrics.NAMES, *metrics.SDF_NAMES, *RATIOS) if c in first)
     unit = {**metrics.UNITS, **{r: "x" for r in RATIOS}}
@@ -99,9 +100,12 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
            + (f"--variants {' '.join(args.variants)} " if args.variants else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
+           + (f"--only {' '.join(map(str, args.only))} " if args.only else "")
            + " ".join(args.overrides)).strip()
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
-             f"{args.folds} blocked folds by whole sequence; mean ± std over folds. Units: "
+             f"{args.folds} blocked folds by whole sequence"
+             + (f" (of them: {', '.join(map(str, numbers))})" if args.only else "")
+             + "; mean ± std over folds. Units: "
              "mm, Rot. Err. 1e-3 quaternion L1, Pene. and contact floating %; ratios (x) to "
              "constant velocity (cv) and to the better of zero and constant velocity (best), "
              "taken per fold.", "",
@@ -112,14 +116,14 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
                  for c in cols]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     lines += ["", "Per fold, MPJPE-H (mm) and Trans. Err. (mm):", "",
-              "| method | " + " | ".join(f"fold {i}" for i in range(len(per_fold))) + " |",
+              "| method | " + " | ".join(f"fold {i}" for i in numbers) + " |",
               "|---" * (len(per_fold) + 1) + "|"]
     for n in agg:
         lines.append(f"| {n} | " + " | ".join(
             f"{f['rows'][n]['mpjpe_h']:.1f} / {f['rows'][n]['trans_err']:.1f}"
             for f in per_fold) + " |")
     lines += ["", "Held-out sequences:", ""]
-    for i, f in enumerate(per_fold):
+    for i, f in zip(numbers, per_fold, strict=True):
         windows = {k[6:]: int(v["windows"]) for k, v in f["rows"].items()
                    if k.startswith("_cost")}
         lines.append(f"- fold {i}: {', '.join(f['held_out'])} (windows: {windows})")
@@ -129,7 +133,7 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
 def main(args) -> None:
     root = Path("runs") / "crossval" / args.name
     per_fold = []
-    folds = [args.only] if args.only is not None else range(args.folds)
+    folds = args.only if args.only is not None else range(args.folds)
     for fold in folds:
         run = root / f"fold{fold}"
         ship, corr = train_fold(args, fold, run)
@@ -144,7 +148,7 @@ def main(args) -> None:
         result = evaluate_fold(args, fold, ship, corr)
         cached.write_text(json.dumps(result, indent=1))
         per_fold.append(result)
-    if args.only is not None:
+    if args.only is not None and len(args.only) == 1:
         return
     agg = aggregate(per_fold)
     text = format_report(args, per_fold, agg)
@@ -160,7 +164,8 @@ def main(args) -> None:
 def add_arguments(p) -> None:
     p.add_argument("--name", required=True, help="the recipe's name (runs/crossval/NAME)")
     p.add_argument("--folds", type=int, default=4)
-    p.add_argument("--only", type=int, default=None, help="train and evaluate one fold only")
+    p.add_argument("--only", type=int, nargs="+", default=None,
+                   help="train and evaluate these folds only (more than one: their report)")
     p.add_argument("--config", default="default", help="named network config")
     p.add_argument("--corrector-steps", type=int, default=0,
                    help="also train a corrector per fold for this many steps (0: none)")
