@@ -1,19 +1,20 @@
 """Where a served forecast's time goes, per window: the breakdown of the served path.
 
-    python -m bench.window_profile [--requests 6] [--out docs/profile.md]
+    python -m bench.window_profile [--requests 6] [--correction both] [--out docs/profile.md]
 
 The service's own threads, in this process: the engine with its batcher on the main thread
 (as ``python -m service`` runs it) and a client thread that sends what users send through
 ``Engine.rollout`` (the OMOMO large box registered from its mesh, the past of
-``sub8_largebox_000`` while the box is held, 100 frames, 50 steps, correction on, 1 and 5
-samples) and encodes each window as the HTTP stream does (``json.dumps``). The code's named
-sections (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body
-and markers``, ``gate``, ``corrector``, ``blend``; ``sampler update``; ``window: prepare`` /
-``finish``; ``frames to lists``; ``plausibility``, the window's diagnostics) are timed on
-the torch thread; "hand-offs and waits" is the request's wall time less all of those and
-the JSON: the batcher's queue and bookkeeping and the threads' hand-offs. (The torch
-profiler adds more to each of this code's small operations than they cost: a window took
-3-4x as long under it.)
+``sub8_largebox_000`` while the box is held, 100 frames, 50 steps, the correction that
+``--correction`` names (default ``both``, the served default), 1 and 5 samples) and
+encodes each window as the HTTP stream does (``json.dumps``). The code's named sections
+(``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
+markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy``, ``gradient``,
+``floor``; ``sampler update``; ``window: prepare`` / ``finish``; ``frames to lists``;
+``plausibility``, the window's diagnostics) are timed on the torch thread; "hand-offs and
+waits" is the request's wall time less all of those and the JSON: the batcher's queue and
+bookkeeping and the threads' hand-offs. (The torch profiler adds more to each of this
+code's small operations than they cost: a window took 3-4x as long under it.)
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
           "correction: corrector", "correction: blend", "guidance: energy",
-          "guidance: gradient", "sampler update", "window: prepare",
+          "guidance: gradient", "guidance: floor", "sampler update", "window: prepare",
           "window: finish", "frames to lists", "plausibility")
 TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",
        "frames to lists", "plausibility")
@@ -102,7 +103,7 @@ def main() -> int:
     engine.batcher.serve()
     if failure:
         raise failure[0]
-    names = (*TOP[:2], *LABELS[2:8], *TOP[2:], "JSON", "hand-offs and waits")
+    names = (*TOP[:2], *LABELS[2:9], *TOP[2:], "JSON", "hand-offs and waits")
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
              f"mesh-registered box, 100 frames, 50 steps, correction {args.correction}; "
