@@ -145,7 +145,7 @@ def test_predict_http(service):
 
 def test_correction_modes(service):
     """correction: true / false as before, or none / corrector / guidance / both, over HTTP
-    and gRPC; guidance changes the forecast at the corrector's late steps only."""
+    and gRPC; guidance changes the forecast at its late steps only."""
     c = httpx.Client(base_url=service.url, timeout=120)
     oid = _register_points(c)
     outs = {}
@@ -158,7 +158,8 @@ def test_correction_modes(service):
         assert outs[mode]["summary"]["correction_mode"] == expected
         assert outs[mode]["summary"]["correction"] == (expected != "none")
     guided = outs["guidance"]["windows"][0]
-    assert guided["corrected_steps"] and max(guided["corrected_steps"]) <= 560
+    # The default guides the noise levels up to t = 100 of 1000 (of 10 steps: the nearest).
+    assert guided["corrected_steps"] and max(guided["corrected_steps"]) <= 200
     assert guided["reference"] is None  # guidance has no reference system
     assert outs["guidance"]["frames"] != outs["none"]["frames"]
     assert outs[False]["frames"] == outs["none"]["frames"]
