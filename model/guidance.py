@@ -12,6 +12,7 @@ hook first, then this one. Shape letters: B rows (windows x samples), T = H + F 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -155,10 +156,12 @@ class GuidanceConfig:
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
-        """From ``KEY=VALUE`` words: a weight's name (``contact=2``), ``max_t``,
-        ``iterations``, ``floor`` (0, 1 or 2)."""
+        """The default with what ``KEY=VALUE`` words change: a weight's name
+        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3)."""
         words = spec.split() if isinstance(spec, str) else list(spec)
-        weights, rest = {}, {}
+        base = GuidanceConfig()
+        weights: dict[str, float] = dataclasses.asdict(base.weights)
+        rest: dict[str, int] = {}
         for w in words:
             key, eq, value = w.partition("=")
             if not eq or not value:
@@ -169,7 +172,7 @@ class GuidanceConfig:
                 rest[key] = int(value)
             else:
                 raise ValueError(f"unknown guidance setting {key!r}")
-        return GuidanceConfig(Weights(**weights), **rest)
+        return dataclasses.replace(base, weights=Weights(**weights), **rest)
 
     def spec(self, full: bool = False) -> str:
         """The words ``parse`` reads back to this config: those that differ from the

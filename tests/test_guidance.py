@@ -3,6 +3,8 @@ object (or the floor, or towards the held object), guidance lowers its energy, n
 the past frames, and with zero weights is no guidance, bit for bit; the floor lift puts a
 sunken body onto the floor and carries only a held object with it; the config's steps."""
 
+import dataclasses
+
 import pytest
 import torch
 import trimesh
@@ -196,6 +198,9 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert c.weights.contact == 2 and c.max_t == 100 and c.iterations == 1 and c.floor
     assert GuidanceConfig.parse(c.spec()) == c and GuidanceConfig().spec() == ""
     assert GuidanceConfig.parse(c.spec(full=True)) == c
+    assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
+    assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
+        GuidanceConfig().weights, ground=3.0)
     assert len(GuidanceConfig().spec(full=True).split()) == 7
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")

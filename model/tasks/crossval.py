@@ -130,24 +130,28 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
     return "\n".join(lines)
 
 
+def fold_result(args, fold: int) -> dict:
+    """Fold ``fold``'s evaluation (trained and evaluated if not yet, then cached): the
+    held-out sequences and the table's rows."""
+    run = Path("runs") / "crossval" / args.name / f"fold{fold}"
+    ship, corr = train_fold(args, fold, run)
+    asked = "-" + "-".join(args.variants) if args.variants else ""
+    if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
+        spec = GuidanceConfig.parse(args.guidance).spec(full=True)
+        asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
+    if args.horizon != [25, 100] or args.samples != [1, 5]:
+        asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
+    cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    result = evaluate_fold(args, fold, ship, corr)
+    cached.write_text(json.dumps(result, indent=1))
+    return result
+
+
 def main(args) -> None:
-    root = Path("runs") / "crossval" / args.name
-    per_fold = []
     folds = args.only if args.only is not None else range(args.folds)
-    for fold in folds:
-        run = root / f"fold{fold}"
-        ship, corr = train_fold(args, fold, run)
-        asked = "-" + "-".join(args.variants) if args.variants else ""
-        if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
-            spec = GuidanceConfig.parse(args.guidance).spec(full=True)
-            asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
-        cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
-        if cached.exists():
-            per_fold.append(json.loads(cached.read_text()))
-            continue
-        result = evaluate_fold(args, fold, ship, corr)
-        cached.write_text(json.dumps(result, indent=1))
-        per_fold.append(result)
+    per_fold = [fold_result(args, fold) for fold in folds]
     if args.only is not None and len(args.only) == 1:
         return
     agg = aggregate(per_fold)

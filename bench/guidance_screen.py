@@ -1,0 +1,90 @@
+"""The screen that chose guidance's settings (issue 11): each candidate on held-out folds.
+
+    python -m bench.guidance_screen [--folds 0 1] [--out docs/crossval/guidance-screen.md]
+
+For each candidate ``GuidanceConfig`` (the words below), ``python -m model crossval`` of the
+shipped recipe (``--name residual``, its fold models and per-fold correctors, which it trains
+if they are missing) evaluates the guidance variant on each held-out fold at 100 frames, 1
+sample, 50 steps (the setting of issue 11's goals), beside no correction and the ground
+truth; the table gives the mean over the folds. Cached per fold and config under
+``runs/crossval/residual``, so a second run only prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+from bench.output import emit, stamp
+from model.data import default_data_root
+from model.guidance import GuidanceConfig
+from model.tasks import crossval
+
+# (what it tries, its words). The first version's guidance first; the served default last.
+CANDIDATES = (
+    ("first version: 10 noise levels (t <= 500), equal weights, no floor step",
+     "max_t=500 floor=0 object_into_body=1 contact=1"),
+    ("+ whole-body lift onto the floor at the last step",
+     "max_t=500 floor=1 object_into_body=1 contact=1"),
+    ("3 noise levels (t <= 100), whole-body lift", "floor=1 object_into_body=1 contact=1"),
+    ("3 noise levels, whole-body lift held once lifted", "floor=2 object_into_body=1 contact=1"),
+    ("3 noise levels, one iteration, whole-body lift",
+     "floor=1 iterations=1 object_into_body=1 contact=1"),
+    ("3 noise levels, per-joint floor clamp", "object_into_body=1 contact=1"),
+    ("3 noise levels, clamp, contact weight 4", "object_into_body=1"),
+    ("3 noise levels, clamp, object-out-of-body and contact weights 4 (served)", ""),
+)
+KEYS = ("mpjpe_h", "trans_err", "pene", "hand_inside", "contact_floating", "ground",
+        "foot_skating")
+HEAD = ("MPJPE-H mm", "Trans. mm", "object in body %", "hands in object %", "floating %",
+        "below floor mm", "skating %")
+
+
+def rows_for(folds: list[int], variant: str, words: str, data: Path) -> list[dict]:
+    """Each fold's evaluation rows of one variant and config (crossval's cache)."""
+    args = argparse.Namespace(
+        name="residual", folds=4, config="default", corrector_steps=800,
+        horizon=[100], samples=[1], steps=50, seed=0, stride=10, long_stride=30, out=None,
+        variants=[variant], guidance=words.split(), overrides=["steps=2000", "eval_every=500"],
+        data=data)
+    return [crossval.fold_result(args, fold)["rows"] for fold in folds]
+
+
+def mean_row(per_fold: list[dict], prefix: str) -> list[float]:
+    """The mean over folds of the row whose name starts with ``prefix`` (a guidance row's
+    name also gives its settings, relative to the default of the day it was computed)."""
+    rows = []
+    for f in per_fold:
+        names = [n for n in f if n.startswith(prefix) and "100 frames" in n]
+        assert len(names) == 1, (prefix, names)
+        rows.append(f[names[0]])
+    return [statistics.fmean(r[k] for r in rows) for k in KEYS]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--folds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--data", type=Path, default=default_data_root())
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    base = rows_for(args.folds, "diffusion", "", args.data)
+    table = [("ground truth", mean_row(base, "ground truth")),
+             ("no correction", mean_row(base, "diffusion without correction"))]
+    for what, words in CANDIDATES:
+        per_fold = rows_for(args.folds, "guidance", words, args.data)
+        table.append((f"{what}: `{GuidanceConfig.parse(words).spec(full=True)}`",
+                      mean_row(per_fold, "physics guidance")))
+    lines = [f"Guidance screen, {stamp()}, folds {' '.join(map(str, args.folds))} of 4 "
+             "(held out, the shipped recipe's fold models), 100 frames, 1 sample, 50 steps, "
+             f"mean over the folds; `python -m bench.guidance_screen --folds "
+             f"{' '.join(map(str, args.folds))}`", "",
+             "| guidance | " + " | ".join(HEAD) + " |", "|---" * (len(HEAD) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |"
+              for name, vals in table]
+    emit("\n".join(lines) + "\n", args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
