@@ -58,13 +58,13 @@ Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each wi
 
 
 def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
-           holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None
-           ) -> torch.Tensor:
+           holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None,
+           gap: float = CONTACT) -> torch.Tensor:
     """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
     z = 0): each term the mean over frames and points of squared penetration depths (m^2;
     the hands' and forearms' surface points inside the object, the object's points inside
     the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
-    of the hands' nearest surface point's gap to the object beyond CONTACT. ``sdf``: the
+    of the hands' nearest surface point's distance to the object beyond ``gap``. ``sdf``: the
     object's grid, or (grid, row indices) for rows of several objects."""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
@@ -88,8 +88,8 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
         total = total + weights.ground * (below ** 2).mean((1, 2))
     if weights.contact and bool(holding.any()):
         hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
-        gap = (marker_object_distance(hands, wp).amin(-1) - CONTACT).clamp(min=0)  # (B, F)
-        total = total + weights.contact * (gap ** 2).mean(1) * holding
+        beyond = (marker_object_distance(hands, wp).amin(-1) - gap).clamp(min=0)  # (B, F)
+        total = total + weights.contact * (beyond ** 2).mean(1) * holding
     return total
 
 
@@ -153,11 +153,12 @@ class GuidanceConfig:
     max_t: int = 100
     iterations: int = 2
     floor: int = 3
+    gap: float = CONTACT  # m: the contact term pulls a holding hand this near the object
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
-        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3)."""
+        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``gap`` (m)."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
@@ -170,6 +171,8 @@ class GuidanceConfig:
                 weights[key] = float(value)
             elif key in ("max_t", "iterations", "floor"):
                 rest[key] = int(value)
+            elif key == "gap":
+                rest[key] = float(value)
             else:
                 raise ValueError(f"unknown guidance setting {key!r}")
         return dataclasses.replace(base, weights=Weights(**weights), **rest)
@@ -182,6 +185,8 @@ class GuidanceConfig:
                  if full or getattr(self.weights, k) != getattr(base.weights, k)]
         words += [f"{k}={int(getattr(self, k))}" for k in ("max_t", "iterations", "floor")
                   if full or getattr(self, k) != getattr(base, k)]
+        if full or self.gap != base.gap:
+            words.append(f"gap={self.gap:g}")
         return " ".join(words)
 
 
@@ -203,6 +208,7 @@ class GuidanceHook:
     weights: Weights = field(default_factory=Weights)
     iterations: int = 2
     floor: int = 0  # at the last guided step, also ``floor_lift`` (GuidanceConfig.floor)
+    gap: float = CONTACT  # GuidanceConfig.gap
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad.
     rate: float = 0.5
@@ -236,7 +242,7 @@ class GuidanceHook:
         """Hooks that guide together: the same energy, iterations and rate
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
         return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
-                self.points.shape[1:])
+                self.gap, self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -289,7 +295,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
             fut = fut.requires_grad_(True)
             with section("guidance: energy"):
                 e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
-                           first.weights, scale)  # (B,)
+                           first.weights, scale, first.gap)  # (B,)
             if not bool((e > 0).any()):  # nothing to lower: no gradient needed
                 fut = fut.detach()
                 break
@@ -335,7 +341,7 @@ class GuidanceMode:
         c = self.config
         steps = scheduled_steps(schedule, until=c.max_t)
         return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf, steps,
-                            c.weights, c.iterations, floor=c.floor)
+                            c.weights, c.iterations, floor=c.floor, gap=c.gap)
 
 
 @dataclass

@@ -14,8 +14,9 @@ from model.correction import CONTACT, scheduled_steps
 from model.data import procedural
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
-from model.geometry import ground_penetration
+from model.geometry import ground_penetration, marker_object_distance, object_points_world
 from model.guidance import (
+    GUIDED_CAPSULES,
     GuidanceConfig,
     GuidanceHook,
     GuidanceMode,
@@ -201,7 +202,7 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 7
+    assert len(GuidanceConfig().spec(full=True).split()) == 8
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
     m, norm, _ = _window(penetrating=True)
@@ -305,3 +306,18 @@ def test_the_guidance_setting_is_read_at_start_up():
     for bad in ("stiffness=2", "contact", "max_t=soon"):
         with pytest.raises(ValidationError, match="guidance"):
             Settings(guidance=bad)
+
+
+def test_the_contact_gap_is_how_near_the_held_object_is_pulled(cube):
+    j = _still(3)
+    hand = BODY.capsules(j).b[0, 0, BONE["l_hand"]]
+    centre = hand + torch.tensor([0.0, 0.08 + HALF, 0.0])  # the cube a few cm off the hand
+    _, m = _at(j, centre)
+    hands = BODY.surface_grid(j, only=GUIDED_CAPSULES[:2])
+    near = float(marker_object_distance(hands, object_points_world(m, _cube_points()))
+                 .amin().detach())  # the hands' nearest surface point to the cube's points
+    w = _only(contact=1.0)
+    loose = energy(BODY, m, _cube_points(), cube, torch.ones(1), w, gap=near + 0.005).detach()
+    tight = energy(BODY, m, _cube_points(), cube, torch.ones(1), w, gap=near - 0.005).detach()
+    assert 0.02 < near < 0.2 and float(loose) == 0
+    assert float(tight) == pytest.approx(0.005 ** 2, rel=0.2)  # the frames' mean gap^2
