@@ -147,13 +147,13 @@ class GuidanceConfig:
     # The defaults are the ones the folds chose (docs/physics.md): the object kept out of
     # the body and the hand on the held object four times the other terms' weight, the three
     # last noise levels of the corrector's schedule (t <= 100 of 1000), each joint clamped
-    # above the floor at the last step.
+    # above the floor at the last step, a holding hand's surface pulled onto the object.
     weights: Weights = field(default_factory=lambda: Weights(object_into_body=4.0,
                                                              contact=4.0))
     max_t: int = 100
     iterations: int = 2
     floor: int = 3
-    gap: float = CONTACT  # m: the contact term pulls a holding hand this near the object
+    gap: float = 0.0  # m: the contact term pulls a holding hand this near the object
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
