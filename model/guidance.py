@@ -162,7 +162,7 @@ class GuidanceConfig:
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
-        rest: dict[str, int] = {}
+        rest: dict[str, int | float] = {}
         for w in words:
             key, eq, value = w.partition("=")
             if not eq or not value:
