@@ -162,7 +162,8 @@ class GuidanceConfig:
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
-        rest: dict[str, int | float] = {}
+        rest: dict[str, int] = {}
+        gap = base.gap
         for w in words:
             key, eq, value = w.partition("=")
             if not eq or not value:
@@ -172,10 +173,10 @@ class GuidanceConfig:
             elif key in ("max_t", "iterations", "floor"):
                 rest[key] = int(value)
             elif key == "gap":
-                rest[key] = float(value)
+                gap = float(value)
             else:
                 raise ValueError(f"unknown guidance setting {key!r}")
-        return dataclasses.replace(base, weights=Weights(**weights), **rest)
+        return dataclasses.replace(base, weights=Weights(**weights), gap=gap, **rest)
 
     def spec(self, full: bool = False) -> str:
         """The words ``parse`` reads back to this config: those that differ from the
