@@ -239,6 +239,12 @@ class CorrectionHook:
         return NODE_NAMES[max(set(self.references), key=self.references.count)]
 
 
+def per_row(sizes: Sequence[int], values: Sequence[float]) -> torch.Tensor:
+    """One value per batched call -> one per row (R,) float: each repeated over its call's
+    ``sizes`` rows."""
+    return torch.cat([torch.full((n,), float(v)) for n, v in zip(sizes, values, strict=True)])
+
+
 def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
                  ) -> list[Hooked]:
     """Apply several hooks (e.g. of concurrent requests) in one batched computation.
@@ -258,11 +264,9 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     sizes = [calls[k][1].shape[0] for k in due]
     # Each hook's own map (a residual target is bound to its pasts) to features and back.
     feats = torch.cat([calls[k][0].normalize.denormalize(calls[k][1]) for k in due])
-    per_row = lambda values: torch.cat([torch.full((n,), v) for n, v in zip(sizes, values,  # noqa: E731
-                                                                            strict=True)])
-    gate = per_row([h.gate for h in hooks]).bool()
-    relative = per_row([h.relative for h in hooks]).bool()
-    t_rows = per_row([float(calls[k][2].t) for k in due])
+    gate = per_row(sizes, [h.gate for h in hooks]).bool()
+    relative = per_row(sizes, [h.relative for h in hooks]).bool()
+    t_rows = per_row(sizes, [calls[k][2].t for k in due])
     t_max = calls[due[0]][2].num_train_timesteps
     points = torch.cat([h.points for h in hooks])
     past = Motion.concat([h.past for h in hooks], 0)

@@ -26,6 +26,7 @@ from model.correction import (
     CorrectionHook,
     CorrectionMode,
     correct_many,
+    per_row,
     scheduled_steps,
 )
 from model.diffusion.sampling import Hooked, StepInfo
@@ -272,11 +273,10 @@ def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> 
 def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
     first = calls[0][0]
     sizes = [x0.shape[0] for _, x0, _ in calls]
-    per_row = lambda values: torch.cat([torch.full((n,), float(v))  # noqa: E731
-                                        for n, v in zip(sizes, values, strict=True)])
     # The share of each row's Gauss-Newton step: the rate times the fade with noise.
-    share = per_row([h.rate * (1 - info.t / info.num_train_timesteps) for h, _, info in calls])
-    lift = per_row([h.lifts(info) for h, _, info in calls]).bool()
+    share = per_row(sizes, [h.rate * (1 - info.t / info.num_train_timesteps)
+                            for h, _, info in calls])
+    lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
     states = [h.past_state() for h, _, _ in calls]
     scale = torch.cat([st[0] for st in states])
     holding = torch.cat([st[1] for st in states])
