@@ -17,7 +17,8 @@ def test_per_object_variant_runs_each_object_with_its_grid_and_keeps_window_orde
     grids = {n: f"grid of {n}" for n in set(names)}
     seen = []
 
-    def fake_forecast(pred, sub, pts, horizon, samples, steps, seed, correction=None):
+    def fake_forecast(pred, sub, pts, horizon, samples, steps, seed, correction=None,
+                      sampler=None):
         seen.append((correction, sub.joints[:, 0, 0, 0].tolist()))
         n = sub.joints.shape[0]
         window = sub.joints[:, :1, :1, :1].repeat_interleave(samples, 0)  # element-major
@@ -40,3 +41,31 @@ def test_per_object_variant_runs_each_object_with_its_grid_and_keeps_window_orde
     expect_sample = torch.arange(s).repeat(b).float()
     assert torch.equal(out.joints[:, 0, 0, 0], expect_window)
     assert torch.equal(out.joints[:, 0, 0, 1], expect_sample)
+
+
+def test_deterministic_ddim_rows_are_named_and_all_samples_agree(data_root, tmp_path):
+    """DDIM at temperature 0 draws no noise, so every sample of a window is the same
+    forecast: best of 2 equals 1 sample; the default DDPM's two samples differ."""
+    import pytest
+
+    from model.data import omomo
+    from model.predictor import Predictor
+    from tests.servers import tiny_checkpoint
+
+    pred = Predictor.load(tiny_checkpoint(tmp_path / "tiny.pt"))
+    seqs = [s for s in omomo.load_all(data_root / "omomo")][:1]
+    points = omomo.load_all_object_points(data_root / "omomo")
+
+    def table(sampler):
+        return evaluate.evaluate_sequences(pred, {"diffusion": None}, seqs, points, [25],
+                                           [1, 2], 3, stride=60, sampler=sampler)
+
+    ddim = table(evaluate.Sampler(ddim=True, temperature=0.0))
+    name = "diffusion without correction [ddim, temperature 0], 25 frames"
+    one, best = ddim[f"{name}, 1 sample"], ddim[f"{name}, 2 samples"]
+    assert one["mpjpe_h"] == pytest.approx(best["mpjpe_h"], abs=1e-6)
+    ddpm = table(None)
+    plain = "diffusion without correction, 25 frames"
+    assert ddpm[f"{plain}, 2 samples"]["mpjpe_h"] < ddpm[f"{plain}, 1 sample"]["mpjpe_h"]
+    with pytest.raises(ValueError):
+        evaluate.Sampler.parse("euler", 1.0)

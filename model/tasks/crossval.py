@@ -20,7 +20,7 @@ from pathlib import Path
 from model import metrics
 from model.guidance import GuidanceConfig
 from model.predictor import DEFAULT_STEPS
-from model.tasks.evaluate import VARIANTS, evaluate
+from model.tasks.evaluate import VARIANTS, Sampler, add_sampler_arguments, evaluate
 from model.tasks.train import data_split, run_training
 
 log = logging.getLogger(__name__)
@@ -53,12 +53,16 @@ def variants_of(args) -> list[str]:
     return ["diffusion", "full"] if args.corrector_steps else ["diffusion"]
 
 
+def sampler_of(args) -> Sampler:
+    return Sampler.parse(getattr(args, "sampler", "ddpm"), getattr(args, "temperature", 1.0))
+
+
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
     """``evaluate`` on the held-out fold, refusing models that saw any of its takes."""
     rows = evaluate(args.data, ship, f"fold:{fold}", args.horizon, args.samples, args.steps,
                     args.seed, corr, tuple(variants_of(args)), args.stride, args.long_stride,
                     args.folds, require_held_out=True,
-                    guidance=GuidanceConfig.parse(args.guidance))
+                    guidance=GuidanceConfig.parse(args.guidance), sampler=sampler_of(args))
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
@@ -100,6 +104,8 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
            + (f"--variants {' '.join(args.variants)} " if args.variants else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
+           + (f"--sampler {args.sampler} --temperature {args.temperature:g} "
+              if sampler_of(args) != Sampler() else "")
            + (f"--only {' '.join(map(str, args.only))} " if args.only else "")
            + " ".join(args.overrides)).strip()
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
@@ -139,6 +145,8 @@ def fold_result(args, fold: int) -> dict:
     if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
         spec = GuidanceConfig.parse(args.guidance).spec(full=True)
         asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
+    if sampler_of(args) != Sampler():
+        asked += f"-{args.sampler}{args.temperature:g}"
     if args.horizon != [25, 100] or args.samples != [1, 5]:
         asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
     cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
@@ -182,6 +190,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
                    help="the evaluated variants (default: diffusion, and full with a corrector)")
+    add_sampler_arguments(p)
     p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
                    help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE for the diffusion recipe")

@@ -41,14 +41,17 @@ SDF_RESOLUTION = 64  # the service's default (INTERDIFF_SDF_RESOLUTION)
 
 def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
                        samples: int, steps: int, seed: int, batch: int = 64,
-                       correction: CorrectionMode | None = None) -> Motion:
+                       correction: CorrectionMode | None = None,
+                       sampler: Sampler | None = None) -> Motion:
     """(B, H) pasts -> (B*S, horizon) futures, in chunks of ``batch`` windows."""
+    sampler = sampler or Sampler()
     outs = []
     for s in range(0, past.joints.shape[0], batch):
         chunk = Motion(past.joints[s:s + batch], past.object_rotation[s:s + batch],
                        past.object_translation[s:s + batch])
         windows = pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
-                               steps=steps, seed=seed + s, correction=correction)
+                               steps=steps, seed=seed + s, correction=correction,
+                               ddim=sampler.ddim, temperature=sampler.temperature)
         outs.append(Motion.concat([w.future for w in windows], 1))
     return Motion.concat(outs, 0)
 
@@ -60,6 +63,29 @@ def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
     keep = (torch.arange(b)[:, None] * samples + torch.arange(k)).reshape(-1)  # (B*k,)
     return medoids(Motion(f.joints[keep], f.object_rotation[keep], f.object_translation[keep]),
                    k)
+
+
+@dataclass(frozen=True)
+class Sampler:
+    """How the reverse process samples: the DDPM posterior (served by default) or
+    deterministic DDIM updates, the initial and per-step noise scaled by ``temperature``
+    (``model.diffusion.sampling.reverse_process``)."""
+
+    ddim: bool = False
+    temperature: float = 1.0
+
+    @staticmethod
+    def parse(name: str, temperature: float) -> Sampler:
+        if name not in ("ddpm", "ddim") or temperature < 0:
+            raise ValueError(f"sampler must be ddpm or ddim, temperature >= 0: {name}, "
+                             f"{temperature}")
+        return Sampler(name == "ddim", temperature)
+
+    def label(self) -> str:
+        """'' for the served default, else e.g. 'ddim, temperature 0'."""
+        if self == Sampler():
+            return ""
+        return f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}"
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
@@ -103,12 +129,13 @@ def correction_modes(corrector_path: Path | None, variants: list[str],
 
 def forecast_variant(pred: Predictor, past: Motion, pts: torch.Tensor, names: list[str],
                      horizon: int, samples: int, steps: int, seed: int, mode: Variant,
-                     sdfs: dict[str, SDFGrid] | None) -> Motion:
+                     sdfs: dict[str, SDFGrid] | None, sampler: Sampler | None = None
+                     ) -> Motion:
     """``forecast_diffusion`` under a variant; a ``PerObject`` one runs each object's windows
     with that object's grid and puts the rows back in window order (element-major)."""
     if not isinstance(mode, PerObject):
         return forecast_diffusion(pred, past, pts, horizon, samples, steps, seed,
-                                  correction=mode)
+                                  correction=mode, sampler=sampler)
     if sdfs is None or any(n not in sdfs for n in names):
         raise ValueError("guidance variants need every object's SDF grid (sdf_resolution > 0)")
     parts: list[tuple[torch.Tensor, Motion]] = []
@@ -116,7 +143,7 @@ def forecast_variant(pred: Predictor, past: Motion, pts: torch.Tensor, names: li
         idx = torch.tensor([i for i, n in enumerate(names) if n == name])
         sub = Motion(past.joints[idx], past.object_rotation[idx], past.object_translation[idx])
         f = forecast_diffusion(pred, sub, pts[idx], horizon, samples, steps, seed,
-                               correction=mode.make(sdfs[name]))
+                               correction=mode.make(sdfs[name]), sampler=sampler)
         parts.append((idx, f))
     order = torch.cat([(idx[:, None] * samples + torch.arange(samples)).reshape(-1)
                        for idx, _ in parts])  # where each row of the concatenation belongs
@@ -131,12 +158,13 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
                        points: dict[str, torch.Tensor], horizons: list[int], samples: list[int],
                        steps: int, seed: int = 0, stride: int = 10, long_stride: int = 30,
                        sdfs: dict[str, SDFGrid] | None = None,
-                       labels: dict[str, str] | None = None
+                       labels: dict[str, str] | None = None, sampler: Sampler | None = None
                        ) -> dict[str, dict[str, float]]:
     """The table's rows on the windows of ``chosen`` sequences (see module doc); with the
     objects' SDF grids, also the body's penetration into them (``metrics.SDF_NAMES``).
-    ``labels``: each variant's name in the rows (default ``VARIANT_NAMES``)."""
-    labels = labels or VARIANT_NAMES
+    ``labels``: each variant's name in the rows (default ``VARIANT_NAMES``); ``sampler``:
+    how the forecasts sample (default: the served DDPM)."""
+    labels = labels or guidance_labels(None, sampler)
     body = CapsuleBody()
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
@@ -159,7 +187,8 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
             rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
         for variant, mode in modes.items():
             t0 = time.perf_counter()
-            f = forecast_variant(pred, past, pts, names, h, max_s, steps, seed, mode, sdfs)
+            f = forecast_variant(pred, past, pts, names, h, max_s, steps, seed, mode, sdfs,
+                                 sampler)
             secs = time.perf_counter() - t0
             per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body,
                                          grids)  # (B, S)
@@ -181,8 +210,8 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              samples: list[int], steps: int, seed: int = 0, corrector: Path | None = None,
              variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
              long_stride: int = 30, folds: int = 4, require_held_out: bool = False,
-             sdf_resolution: int = SDF_RESOLUTION, guidance: GuidanceConfig | None = None
-             ) -> dict[str, dict[str, float]]:
+             sdf_resolution: int = SDF_RESOLUTION, guidance: GuidanceConfig | None = None,
+             sampler: Sampler | None = None) -> dict[str, dict[str, float]]:
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
     (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
     checkpoint trained on some of the split's sequences is warned about, or refused with
@@ -190,12 +219,13 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     resolution as the service derives them (``omomo.object_sdfs``), give the body's
     penetration into them and let the guidance variants run (0: left out). ``guidance``: the
     guidance variants' config (default ``GuidanceConfig()``), named in their rows when not
-    the default."""
+    the default. ``sampler``: how the forecasts sample, named in the model rows when not the
+    served DDPM."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
     modes = correction_modes(corrector, list(variants), guidance)
-    labels = guidance_labels(guidance)
+    labels = guidance_labels(guidance, sampler)
     seqs = omomo.load_all(data_root / "omomo")
     if split.startswith("fold:"):
         names = data_split(data_root, folds, int(split.split(":")[1]))["val"]
@@ -213,16 +243,18 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     points = omomo.load_all_object_points(data_root / "omomo")
     sdfs = omomo.object_sdfs(data_root / "omomo", sdf_resolution) if sdf_resolution else None
     return evaluate_sequences(pred, modes, chosen, points, horizons, samples, steps, seed,
-                              stride, long_stride, sdfs, labels)
+                              stride, long_stride, sdfs, labels, sampler)
 
 
-def guidance_labels(guidance: GuidanceConfig | None) -> dict[str, str]:
-    """The variants' row names, the guidance config's words in those that guide."""
+def guidance_labels(guidance: GuidanceConfig | None, sampler: Sampler | None = None
+                    ) -> dict[str, str]:
+    """The variants' row names: the sampler in every one when not the served default, the
+    guidance config's words in those that guide."""
     spec = guidance.spec() if guidance else ""
-    if not spec:
-        return VARIANT_NAMES
-    return {k: f"{v} ({spec})" if k in ("guidance", "both") else v
-            for k, v in VARIANT_NAMES.items()}
+    how = sampler.label() if sampler else ""
+    labels = {k: f"{v} ({spec})" if spec and k in ("guidance", "both") else v
+              for k, v in VARIANT_NAMES.items()}
+    return {k: f"{v} [{how}]" if how else v for k, v in labels.items()}
 
 
 def main(args) -> None:
@@ -233,9 +265,11 @@ def main(args) -> None:
         return
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
-                    args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance))
+                    args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance),
+                    sampler=Sampler.parse(args.sampler, args.temperature))
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
+           f"--sampler {args.sampler} --temperature {args.temperature:g} "
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "") +
            f"--horizon {' '.join(map(str, args.horizon))} "
            f"--samples {' '.join(map(str, args.samples))} --steps {args.steps} "
@@ -265,6 +299,7 @@ def add_arguments(p) -> None:
     p.add_argument("--long-stride", type=int, default=30, help="the same beyond one window")
     p.add_argument("--corrector", type=Path, default=Path("checkpoints/corrector.pt"))
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    add_sampler_arguments(p)
     p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
                    help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")
 
@@ -324,3 +359,10 @@ def correction_analysis(data_root: Path, checkpoint: Path, corrector_path: Path,
     out["diffusion wrist error (mm)"] = float(
         (f.joints[:, :, wrists] - truth.joints[:, :, wrists]).norm(dim=-1).mean() * 1000)
     return out
+
+
+def add_sampler_arguments(p) -> None:
+    p.add_argument("--sampler", default="ddpm", choices=("ddpm", "ddim"),
+                   help="the reverse process (default: DDPM, as served)")
+    p.add_argument("--temperature", type=float, default=1.0,
+                   help="scales the initial and per-step noise (0 with ddim: deterministic)")
