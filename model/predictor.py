@@ -23,7 +23,8 @@ from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDecoder
 from model.timing import section
 
-SHAPE_POINTS = 256  # points the shape encoder sees per window (a seeded subset)
+SHAPE_POINTS = 256  # points the shape encoder sees per window (a fixed subset)
+POINTS_SEED = 0  # the subset: the same for every request, so only the noise draws on a seed
 DEFAULT_STEPS = 50
 
 
@@ -148,7 +149,8 @@ class Predictor:
             past_x = past_c.to_features().repeat_interleave(samples, 0)  # (B*S, H, D)
             feats = self.normalizer.normalize(past_x)
             target = self.target.bind(past_x)
-            pts = subsample_points(points, SHAPE_POINTS, generator).repeat_interleave(samples, 0)
+            pts = subsample_points(points, SHAPE_POINTS, torch.Generator().manual_seed(
+                POINTS_SEED)).repeat_interleave(samples, 0)
             schedule = respace(self.base_schedule, steps)
             past_s = past_c.repeat(samples)
             hook = correction.hook(target, past_s, pts, schedule) if correction else None

@@ -64,6 +64,22 @@ class PredictParams:
 SAMPLERS = ("ddpm", "ddim")
 
 
+def resolve_sampler(sampler: str | None, temperature: float | None, samples: int,
+                    policy: str) -> tuple[str, float]:
+    """A request's sampler and temperature, unset ones filled by the server's policy
+    (``INTERDIFF_DEFAULT_SAMPLER``). ``auto``: one sample is the point forecast, DDIM at
+    temperature 0 (the same answer for every seed, and the most accurate one by
+    cross-validation); several are samples of the model's distribution, DDPM at temperature
+    1. ``ddpm`` / ``ddim``: that sampler at temperature 1. A given sampler or temperature is
+    kept as it is."""
+    point = sampler is None and policy == "auto" and samples == 1
+    if sampler is None:
+        sampler = ("ddim" if point else "ddpm") if policy == "auto" else policy
+    if temperature is None:
+        return sampler, 0.0 if point else 1.0
+    return sampler, float(temperature)
+
+
 @dataclass(frozen=True)
 class ValidRequest:
     """A checked request: the last H past frames, every default filled in."""
@@ -312,10 +328,10 @@ class Engine:
         seed = secrets.randbits(63) if p.seed is None else int(p.seed)
         if not 0 <= seed < 2**63:
             raise InvalidArgument("seed", "must be in [0, 2^63)")
-        sampler = p.sampler or "ddpm"
-        if sampler not in SAMPLERS:
-            raise InvalidArgument("sampler", f"one of {', '.join(SAMPLERS)}, got {sampler!r}")
-        temperature = 1.0 if p.temperature is None else float(p.temperature)
+        if p.sampler and p.sampler not in SAMPLERS:
+            raise InvalidArgument("sampler", f"one of {', '.join(SAMPLERS)}, got {p.sampler!r}")
+        sampler, temperature = resolve_sampler(p.sampler or None, p.temperature, samples,
+                                               s.default_sampler)
         if not 0.0 <= temperature <= 1.0:  # NaN fails too
             raise InvalidArgument("temperature", f"must be between 0 and 1, got {temperature}")
         return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],

@@ -67,10 +67,13 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         seed: int | None = Field(None, ge=0, lt=2**63, description="seed for reproducible "
                                  "samples (default: random, echoed in the summary)")
         sampler: Literal["ddpm", "ddim"] | None = Field(
-            None, description='"ddpm" (default: samples from the model\'s distribution) or '
-            '"ddim" (deterministic updates; with temperature 0 a point forecast)')
+            None, description='"ddpm" (samples from the model\'s distribution) or "ddim" '
+            '(deterministic updates; with temperature 0 a point forecast); default '
+            f'{s.default_sampler}' + (': one sample is the point forecast (ddim, temperature '
+            '0), several are ddpm samples' if s.default_sampler == "auto" else ""))
         temperature: float | None = Field(None, ge=0.0, le=1.0, description="0 to 1, scales "
-                                          "the sampler's noise (default 1)")
+                                          "the sampler's noise (default 1, or 0 for the "
+                                          "point forecast)")
 
     class PointsBody(BaseModel):
         model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{

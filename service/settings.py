@@ -27,6 +27,7 @@ def redacted(url: str) -> str:
 # What corrects each x0 estimate: nothing, the interaction corrector, physics guidance
 # (model/guidance.py), or the corrector then guidance.
 CorrectionName = Literal["none", "corrector", "guidance", "both"]
+SamplerPolicy = Literal["auto", "ddpm", "ddim"]
 CORRECTIONS: tuple[str, ...] = get_args(CorrectionName)
 # The words that still mean a boolean ``correction``: true is the corrector, false is none.
 TRUE_WORDS, FALSE_WORDS = ("true", "1", "yes"), ("false", "0", "no")
@@ -64,6 +65,11 @@ class Settings(BaseSettings):
         "corrector, guidance or both (the cross-validated choice, docs/physics.md); true / "
         "false mean corrector / none; without a loaded corrector, both falls back to guidance "
         "and corrector to none")
+    default_sampler: SamplerPolicy = Field(
+        "auto", description="the sampler of a request that does not say: auto (one sample: "
+        "ddim at temperature 0, the point forecast; several: ddpm at temperature 1, samples "
+        "of the model's distribution; the cross-validated choice, docs/generalisation.md), "
+        "ddpm or ddim (temperature 1 unless the request gives one)")
     guidance: str = Field("", description="guidance's settings as KEY=VALUE words over the "
                           "cross-validated default (model.guidance.GuidanceConfig.parse: a "
                           "term's weight such as contact=2, max_t, iterations, floor); empty: "

@@ -138,6 +138,17 @@ def test_predict_http(service):
                                         "sampler": "ddim", "temperature": 0}).json()
     assert point["frames"][0] == point["frames"][1]
     assert point["summary"]["sampler"] == "ddim" and point["summary"]["temperature"] == 0
+    # One sample, sampler unset: the point forecast (DDIM at temperature 0), which no seed
+    # changes; a given sampler is kept.
+    ones = [c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 30,
+                                        "steps": 10, "seed": seed}).json() for seed in (1, 2)]
+    assert ones[0]["frames"] == ones[1]["frames"]
+    assert ones[0]["summary"]["sampler"] == "ddim" and ones[0]["summary"]["temperature"] == 0
+    drawn = [c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 30,
+                                         "steps": 10, "seed": seed, "sampler": "ddpm"}).json()
+             for seed in (1, 2)]
+    assert drawn[0]["frames"] != drawn[1]["frames"]
+    assert drawn[0]["summary"]["sampler"] == "ddpm" and drawn[0]["summary"]["temperature"] == 1
     for bad, field in (({"sampler": "euler"}, "sampler"), ({"temperature": 1.5}, "temperature")):
         r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), **bad})
         assert r.status_code == 422 and r.json()["field"] == field, r.text
