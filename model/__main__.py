@@ -27,7 +27,8 @@ def main(argv: list[str] | None = None) -> None:
         "crossval", help="train and evaluate a recipe on blocked folds by whole sequence"))
     an = sub.add_parser("annotate", help="store cross-validated figures in a checkpoint")
     an.add_argument("checkpoint", type=Path)
-    an.add_argument("--crossval", type=Path, required=True, help="a crossval .json")
+    an.add_argument("--crossval", type=Path, nargs="+", required=True,
+                    help="crossval .json tables of the recipe (several: their rows merged)")
     be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
     be.add_argument("--configs", nargs="+", default=["default", "paper"])
     be.add_argument("--repeats", type=int, default=3)

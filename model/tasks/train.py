@@ -87,16 +87,19 @@ def annotate(args) -> None:
     ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
     ck["crossval"] = crossval_entry(args.crossval)
     torch.save(ck, args.checkpoint)
-    print(f"{args.checkpoint}: crossval figures of {args.crossval} stored")
+    print(f"{args.checkpoint}: crossval figures of {' '.join(map(str, args.crossval))} stored")
 
 
-def crossval_entry(path: Path) -> dict:
-    cv = json.loads(Path(path).read_text())
-    return {"source": str(path), "command": cv.get("command"),
-            "figures": {row: {k: v[0] for k, v in cols.items()}
-                        for row, cols in cv["mean_std"].items()},
-            "spread": {row: {k: v[1] for k, v in cols.items()}
-                       for row, cols in cv["mean_std"].items()}}
+def crossval_entry(paths: Path | list[Path]) -> dict:
+    """The figures (fold means) and spreads (fold stds) of one or more crossval tables of the
+    same recipe (e.g. under several samplers, whose rows are named apart), merged by row."""
+    paths = [paths] if isinstance(paths, Path | str) else paths
+    tables = [json.loads(Path(p).read_text()) for p in paths]
+    rows = {row: cols for cv in tables for row, cols in cv["mean_std"].items()}
+    return {"source": ", ".join(map(str, paths)),
+            "command": "; ".join(str(cv.get("command")) for cv in tables),
+            "figures": {row: {k: v[0] for k, v in cols.items()} for row, cols in rows.items()},
+            "spread": {row: {k: v[1] for k, v in cols.items()} for row, cols in rows.items()}}
 
 
 def annotations(args) -> dict:
