@@ -61,8 +61,9 @@ class Settings(BaseSettings):
     default_samples: int = Field(1, description="samples when not given")
     max_samples: int = Field(10, description="most samples a request may ask for")
     default_correction: CorrectionName = Field(
-        "both", description="what corrects a forecast whose request does not say: none, "
-        "corrector, guidance or both (the cross-validated choice, docs/physics.md); true / "
+        "guidance", description="what corrects a forecast whose request does not say: none, "
+        "corrector, guidance or both (guidance: the cross-validated choice, docs/physics.md: "
+        "the corrector worsens the object's position in every fold); true / "
         "false mean corrector / none; without a loaded corrector, both falls back to guidance "
         "and corrector to none")
     default_sampler: SamplerPolicy = Field(

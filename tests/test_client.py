@@ -65,7 +65,7 @@ def test_register_predict_and_stream(client, data_root, past):
     assert [w["frames"] for w in f.windows] == [25, 5]
     assert all(len(w["plausibility"]) == 2 for w in f.windows)
     assert f.summary["seed"] == 11 and f.consensus in (0, 1) and f.past is past
-    assert f.summary["correction_mode"] == "both"  # the default the folds chose (issue 11)
+    assert f.summary["correction_mode"] == "guidance"  # the default the folds chose (issue 11)
     # The stream of the same seeded request: the same frames, window by window.
     stream = client.stream(past, mesh["object_id"], horizon=30, samples=2, steps=4, seed=11)
     windows = list(stream)

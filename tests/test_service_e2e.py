@@ -109,14 +109,15 @@ def test_predict_http(service):
     c = httpx.Client(base_url=service.url, timeout=120)
     oid = _register_points(c)
     r = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
-                                    "samples": 3, "steps": 10, "seed": 5})
+                                    "samples": 3, "steps": 10, "seed": 5,
+                                    "correction": "corrector"})
     assert r.status_code == 200, r.text
     out = r.json()
     assert len(out["frames"]) == 3 and all(len(s) == 60 for s in out["frames"])
     assert all(_frame_shapes_ok(f) for f in out["frames"][0])
     assert [w["first_frame"] for w in out["windows"]] == [0, 25, 50]
     assert out["summary"]["seed"] == 5 and out["summary"]["steps"] == 10
-    assert out["summary"]["correction"] is True  # the default with a corrector loaded
+    assert out["summary"]["correction"] is True
     assert out["summary"]["consensus_sample"] == _medoid(
         [[f["joints"] + [f["object_translation"]] for f in s] for s in out["frames"]])
     # 10 steps: the 11 scheduled noise levels fall on the 6 steps of the second half.
@@ -129,7 +130,8 @@ def test_predict_http(service):
     assert all(not w["corrected_steps"] and w["reference"] is None for w in off["windows"])
     _check_plausibility(out)
     again = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 60,
-                                        "samples": 3, "steps": 10, "seed": 5}).json()
+                                        "samples": 3, "steps": 10, "seed": 5,
+                                        "correction": "corrector"}).json()
     assert again["frames"] == out["frames"]  # reproducible under a seed
     assert out["summary"]["sampler"] == "ddpm" and out["summary"]["temperature"] == 1.0
     # The point forecast: deterministic DDIM with no noise gives every sample one answer.
@@ -144,6 +146,7 @@ def test_predict_http(service):
                                         "steps": 10, "seed": seed}).json() for seed in (1, 2)]
     assert ones[0]["frames"] == ones[1]["frames"]
     assert ones[0]["summary"]["sampler"] == "ddim" and ones[0]["summary"]["temperature"] == 0
+    assert ones[0]["summary"]["correction_mode"] == "guidance"  # the default (issue 11)
     drawn = [c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 30,
                                          "steps": 10, "seed": seed, "sampler": "ddpm"}).json()
              for seed in (1, 2)]
