@@ -67,14 +67,15 @@ SAMPLERS = ("ddpm", "ddim")
 def resolve_sampler(sampler: str | None, temperature: float | None, samples: int,
                     policy: str) -> tuple[str, float]:
     """A request's sampler and temperature, unset ones filled by the server's policy
-    (``INTERDIFF_DEFAULT_SAMPLER``). ``auto``: one sample is the point forecast, DDIM at
-    temperature 0 (the same answer for every seed, and the most accurate one by
-    cross-validation); several are samples of the model's distribution, DDPM at temperature
-    1. ``ddpm`` / ``ddim``: that sampler at temperature 1. A given sampler or temperature is
-    kept as it is."""
+    (``INTERDIFF_DEFAULT_SAMPLER``). ``auto``: DDIM; one sample is the point forecast, at
+    temperature 0 (the same answer for every seed, and the most accurate single forecast by
+    cross-validation); several are at temperature 1 (each from its own initial noise: by
+    cross-validation they cover the real future better than DDPM's, best of 5 in every fold).
+    ``ddpm`` / ``ddim``: that sampler at temperature 1. A given sampler or temperature is kept
+    as it is."""
     point = sampler is None and policy == "auto" and samples == 1
     if sampler is None:
-        sampler = ("ddim" if point else "ddpm") if policy == "auto" else policy
+        sampler = "ddim" if policy == "auto" else policy
     if temperature is None:
         return sampler, 0.0 if point else 1.0
     return sampler, float(temperature)

@@ -69,8 +69,8 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         sampler: Literal["ddpm", "ddim"] | None = Field(
             None, description='"ddpm" (samples from the model\'s distribution) or "ddim" '
             '(deterministic updates; with temperature 0 a point forecast); default '
-            f'{s.default_sampler}' + (': one sample is the point forecast (ddim, temperature '
-            '0), several are ddpm samples' if s.default_sampler == "auto" else ""))
+            f'{s.default_sampler}' + (' (ddim; one sample at temperature 0, the point '
+            'forecast; several at temperature 1)' if s.default_sampler == "auto" else ""))
         temperature: float | None = Field(None, ge=0.0, le=1.0, description="0 to 1, scales "
                                           "the sampler's noise (default 1, or 0 for the "
                                           "point forecast)")

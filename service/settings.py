@@ -67,10 +67,10 @@ class Settings(BaseSettings):
         "false mean corrector / none; without a loaded corrector, both falls back to guidance "
         "and corrector to none")
     default_sampler: SamplerPolicy = Field(
-        "auto", description="the sampler of a request that does not say: auto (one sample: "
-        "ddim at temperature 0, the point forecast; several: ddpm at temperature 1, samples "
-        "of the model's distribution; the cross-validated choice, docs/generalisation.md), "
-        "ddpm or ddim (temperature 1 unless the request gives one)")
+        "auto", description="the sampler of a request that does not say: auto (ddim; one "
+        "sample at temperature 0, the point forecast; several at temperature 1; the "
+        "cross-validated choice, docs/generalisation.md), ddpm or ddim (temperature 1 unless "
+        "the request gives one)")
     guidance: str = Field("", description="guidance's settings as KEY=VALUE words over the "
                           "cross-validated default (model.guidance.GuidanceConfig.parse: a "
                           "term's weight such as contact=2, max_t, iterations, floor); empty: "

@@ -133,7 +133,8 @@ def test_predict_http(service):
                                         "samples": 3, "steps": 10, "seed": 5,
                                         "correction": "corrector"}).json()
     assert again["frames"] == out["frames"]  # reproducible under a seed
-    assert out["summary"]["sampler"] == "ddpm" and out["summary"]["temperature"] == 1.0
+    # Several samples, sampler unset: DDIM at temperature 1 (the server's auto policy).
+    assert out["summary"]["sampler"] == "ddim" and out["summary"]["temperature"] == 1.0
     # The point forecast: deterministic DDIM with no noise gives every sample one answer.
     point = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 30,
                                         "samples": 2, "steps": 10, "seed": 1,

@@ -180,12 +180,12 @@ def test_cancelling_one_of_several_jobs_leaves_the_others_running(net):
 
 
 def test_unset_sampler_follows_the_servers_policy():
-    """auto: one sample is DDIM at temperature 0 (the point forecast), several are DDPM at
-    temperature 1; a named policy or a request's own choice is kept."""
+    """auto: DDIM, one sample at temperature 0 (the point forecast), several at temperature
+    1; a named policy or a request's own choice is kept."""
     from service.engine import resolve_sampler
 
     assert resolve_sampler(None, None, 1, "auto") == ("ddim", 0.0)
-    assert resolve_sampler(None, None, 5, "auto") == ("ddpm", 1.0)
+    assert resolve_sampler(None, None, 5, "auto") == ("ddim", 1.0)
     assert resolve_sampler(None, 0.5, 1, "auto") == ("ddim", 0.5)
     assert resolve_sampler("ddpm", None, 1, "auto") == ("ddpm", 1.0)
     assert resolve_sampler(None, None, 1, "ddpm") == ("ddpm", 1.0)
