@@ -163,7 +163,7 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
     """The table's rows on the windows of ``chosen`` sequences (see module doc); with the
     objects' SDF grids, also the body's penetration into them (``metrics.SDF_NAMES``).
     ``labels``: each variant's name in the rows (default ``VARIANT_NAMES``); ``sampler``:
-    how the forecasts sample (default: the served DDPM)."""
+    how the forecasts sample (default: DDPM at temperature 1)."""
     labels = labels or guidance_labels(None, sampler)
     body = CapsuleBody()
     rows: dict[str, dict[str, float]] = {}
@@ -219,8 +219,8 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     resolution as the service derives them (``omomo.object_sdfs``), give the body's
     penetration into them and let the guidance variants run (0: left out). ``guidance``: the
     guidance variants' config (default ``GuidanceConfig()``), named in their rows when not
-    the default. ``sampler``: how the forecasts sample, named in the model rows when not the
-    served DDPM."""
+    the default. ``sampler``: how the forecasts sample, named in the model rows when not
+    DDPM at temperature 1 (the service's own default is its sampler policy)."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
@@ -363,6 +363,6 @@ def correction_analysis(data_root: Path, checkpoint: Path, corrector_path: Path,
 
 def add_sampler_arguments(p) -> None:
     p.add_argument("--sampler", default="ddpm", choices=("ddpm", "ddim"),
-                   help="the reverse process (default: DDPM, as served)")
+                   help="the reverse process (default: DDPM; the service serves DDIM by default)")
     p.add_argument("--temperature", type=float, default=1.0,
                    help="scales the initial and per-step noise (0 with ddim: deterministic)")
