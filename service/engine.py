@@ -23,6 +23,7 @@ from model.body import MARKER_NAMES, CapsuleBody
 from model.consensus import medoid
 from model.correction import CONTACT, CorrectionMode, Corrector
 from model.data import procedural
+from model.diffusion.sampling import SAMPLERS
 from model.geometry import plausibility
 from model.guidance import Both, GuidanceConfig, GuidanceMode
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
@@ -59,9 +60,6 @@ class PredictParams:
     seed: int | None = None
     sampler: str | None = None
     temperature: float | None = None
-
-
-SAMPLERS = ("ddpm", "ddim")
 
 
 def resolve_sampler(sampler: str | None, temperature: float | None, samples: int,

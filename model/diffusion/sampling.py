@@ -24,6 +24,7 @@ import torch
 from model.diffusion.schedule import Schedule
 from model.timing import section
 
+SAMPLERS = ("ddpm", "ddim")  # the DDPM posterior, or deterministic DDIM updates (``ddim=``)
 
 class Denoiser(Protocol):
     def encode(self, condition: Any) -> Any: ...

@@ -54,7 +54,7 @@ def variants_of(args) -> list[str]:
 
 
 def sampler_of(args) -> Sampler:
-    return Sampler.parse(getattr(args, "sampler", "ddpm"), getattr(args, "temperature", 1.0))
+    return Sampler.parse(args.sampler, args.temperature)
 
 
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:

@@ -26,6 +26,7 @@ from model.consensus import medoids
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
+from model.diffusion.sampling import SAMPLERS
 from model.guidance import Both, GuidanceConfig, GuidanceMode
 from model.hoi import PAST, Motion
 from model.objects import SDFGrid
@@ -76,7 +77,7 @@ class Sampler:
 
     @staticmethod
     def parse(name: str, temperature: float) -> Sampler:
-        if name not in ("ddpm", "ddim") or temperature < 0:
+        if name not in SAMPLERS or temperature < 0:
             raise ValueError(f"sampler must be ddpm or ddim, temperature >= 0: {name}, "
                              f"{temperature}")
         return Sampler(name == "ddim", temperature)
@@ -362,7 +363,7 @@ def correction_analysis(data_root: Path, checkpoint: Path, corrector_path: Path,
 
 
 def add_sampler_arguments(p) -> None:
-    p.add_argument("--sampler", default="ddpm", choices=("ddpm", "ddim"),
+    p.add_argument("--sampler", default="ddpm", choices=SAMPLERS,
                    help="the reverse process (default: DDPM; the service serves DDIM by default)")
     p.add_argument("--temperature", type=float, default=1.0,
                    help="scales the initial and per-step noise (0 with ddim: deterministic)")
