@@ -6,6 +6,7 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py low-noise          # x0 estimate precision by noise level (fold 0)
     python bench/diagnose.py sampling           # samplers and temperatures (fold 0)
     python bench/diagnose.py folds              # DDIM point forecast and stillness gate, 4 folds
+    python bench/diagnose.py hold --runs runs/crossval/long6k  # the point forecast held, 4 folds
     python bench/diagnose.py ground             # the floor and foot skating on the ground truth
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
@@ -28,7 +29,7 @@ from model import baselines  # noqa: E402
 from model.data import default_data_root, omomo  # noqa: E402
 from model.data.windows import make_windows  # noqa: E402
 from model.diffusion.schedule import cosine  # noqa: E402
-from model.geometry import FOOT_CONTACT_HEIGHT, hand_object_distance  # noqa: E402
+from model.geometry import FOOT_CONTACT_HEIGHT, hold_until_touched  # noqa: E402
 from model.hoi import PAST, Motion, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
 from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
@@ -124,18 +125,43 @@ def sampling(args) -> None:
               f"{float(t.min(1).values.mean()):.1f} |")
 
 
-def gate(f: Fold, m: Motion, radius: float) -> Motion:
+def gate(f: Fold, m: Motion, radius: float, carry: bool = False) -> Motion:
     """Hold the object at its last pose until a forecast wrist comes within ``radius``."""
-    last = f.past.frame_slice(-1)
-    near_last = hand_object_distance(last, f.pts).min(-1).values[:, 0] < radius
-    held = Motion(m.joints, last.object_rotation.expand(-1, 25, -1, -1),
-                  last.object_translation.expand(-1, 25, -1))
-    near = hand_object_distance(held, f.pts).min(-1).values < radius  # (B, F)
-    touched = torch.cummax((near | near_last[:, None]).int(), 1).values.bool()
-    return Motion(m.joints,
-                  torch.where(touched[..., None, None], m.object_rotation, last.object_rotation),
-                  torch.where(touched[..., None], m.object_translation,
-                              last.object_translation))
+    return hold_until_touched(f.past, m, f.pts, radius, carry=carry)
+
+
+def summarise(rows: dict[str, list[tuple[float, float, float, float]]], what: str) -> None:
+    """Each row's mean ± std over the folds of (MPJPE-H, / CV, Trans. Err., / CV)."""
+    print(f"| {what} | MPJPE-H @25 (mm) | / CV | Trans. Err. @25 (mm) | / CV |")
+    print("|---|---|---|---|---|")
+    for name, v in rows.items():
+        columns = enumerate(zip(*v, strict=True))  # mm, ratio, mm, ratio
+        cells = [f"{statistics.fmean(c):.{2 if i % 2 else 1}f} ± "
+                 f"{statistics.stdev(c):.{2 if i % 2 else 1}f}" for i, c in columns]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+def hold(args) -> None:
+    """The point forecast (DDIM, temperature 0) held until touched, at several radii, the
+    object jumping to the forecast's pose at the touch or carried on from the held pose; one
+    window of 25 frames, every held-out window of each fold."""
+    rows: dict[str, list[tuple[float, float, float, float]]] = {}
+    for k in range(4):
+        f = Fold(args, k, 10)
+        cj, ct = (float(e.mean()) for e in f.errors(f.cv))
+        point = f.forecast(ddim=True, temperature=0.0)
+        variants = {"point forecast": point,
+                    "damped velocity (the reference)": baselines.damped_velocity(
+                        f.past, 25, 0.93, 0.97)}
+        for r in (0.1, 0.15, 0.2, 0.25, 0.3):
+            for carry in (False, True):
+                how = "carried on" if carry else "jumps"
+                variants[f"held, r = {r * 100:.0f} cm, {how}"] = gate(f, point, r, carry)
+        for name, m in variants.items():
+            j, t = (float(e.mean()) for e in f.errors(m))
+            rows.setdefault(name, []).append((j, j / cj, t, t / ct))
+        print(f"fold {k}: {len(f.w)} windows", flush=True)
+    summarise(rows, "point forecast / post-process")
 
 
 def folds(args) -> None:
@@ -151,13 +177,7 @@ def folds(args) -> None:
         for name, m in variants.items():
             j, t = (float(e.mean()) for e in f.errors(m))
             rows.setdefault(name, []).append((j, j / cj, t, t / ct))
-    print("| sampler / post-process | MPJPE-H @25 (mm) | / CV | Trans. Err. @25 (mm) | / CV |")
-    print("|---|---|---|---|---|")
-    for name, v in rows.items():
-        columns = enumerate(zip(*v, strict=True))  # mm, ratio, mm, ratio
-        cells = [f"{statistics.fmean(c):.{2 if i % 2 else 1}f} ± "
-                 f"{statistics.stdev(c):.{2 if i % 2 else 1}f}" for i, c in columns]
-        print(f"| {name} | " + " | ".join(cells) + " |")
+    summarise(rows, "sampler / post-process")
 
 
 def ground(args) -> None:
@@ -185,13 +205,13 @@ def ground(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
-                                     "ground"])
+                                     "hold", "ground"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
-     "folds": folds, "ground": ground}[args.probe](args)
+     "folds": folds, "hold": hold, "ground": ground}[args.probe](args)
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ def rows_for(folds: list[int], variant: str, words: str, data: Path) -> list[dic
         name="residual", folds=4, config="default", corrector_steps=800,
         horizon=[100], samples=[1], steps=50, seed=0, stride=10, long_stride=30, out=None,
         variants=[variant], guidance=words.split(), overrides=["steps=2000", "eval_every=500"],
-        data=data, sampler="ddpm", temperature=1.0)
+        data=data, sampler="ddpm", temperature=1.0, hold=0.0)
     return [crossval.fold_result(args, fold)["rows"] for fold in folds]
 
 

@@ -60,6 +60,40 @@ def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
     return marker_object_distance(wrists, object_points_world(m, points)).clamp(max=HAND_REACH)
 
 
+
+def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radius: float,
+                       carry: bool = True) -> Motion:
+    """An object nobody touches stays where it is: the forecast object held at its last
+    past pose until a forecast wrist comes within ``radius`` (m) of the held object's
+    surface points (or one already was in the past's last frame); the body is untouched.
+
+    past (B, >= 1) and future (B, F) frames, points (B, P, 3) object-frame. From the first
+    touched frame k on, ``carry``: the object moves as the forecast moves it from frame
+    k - 1 on, starting from the held pose (no jump); else it takes the forecast's own pose
+    at k. Never touched: held for all F frames. ``radius`` 0 returns ``future`` itself.
+    """
+    if radius <= 0:
+        return future
+    last = past.frame_slice(-1)
+    frames = future.frames
+    held = Motion(future.joints, last.object_rotation.expand(-1, frames, -1, -1),
+                  last.object_translation.expand(-1, frames, -1))
+    near = hand_object_distance(held, points).amin(-1) < radius  # (B, F)
+    near[:, 0] |= hand_object_distance(last, points).amin(-1)[:, 0] < radius
+    touched = torch.cummax(near.int(), 1).values.bool()  # (B, F)
+    rot, tr = future.object_rotation, future.object_translation
+    if carry:  # the forecast's motion from the frame before the touch, applied to the held pose
+        first = torch.where(touched.any(1), touched.int().argmax(1), 0)  # (B,)
+        prev = last.cat(future)  # frame k - 1 of the future is row k here
+        rows = torch.arange(len(first))
+        ref_r, ref_t = prev.object_rotation[rows, first], prev.object_translation[rows, first]
+        rot = rot @ (ref_r.transpose(-1, -2) @ last.object_rotation[:, 0])[:, None]
+        tr = tr - ref_t[:, None] + last.object_translation
+    return Motion(future.joints,
+                  torch.where(touched[..., None, None], rot, last.object_rotation),
+                  torch.where(touched[..., None], tr, last.object_translation))
+
+
 # Plausibility: penetration both ways, the ground, foot skating. Shape letters as above; N
 # body surface points (``CapsuleBody.surface_grid``).
 

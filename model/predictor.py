@@ -18,7 +18,7 @@ from model.diffusion import sampling
 from model.diffusion.preconditioning import denoiser
 from model.diffusion.schedule import Schedule, cosine, respace
 from model.diffusion.target import Target
-from model.geometry import hand_object_distance
+from model.geometry import hand_object_distance, hold_until_touched
 from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDecoder
 from model.timing import section
@@ -138,6 +138,7 @@ class Predictor:
         ddim: bool = False,
         correction: Correction | None = None,
         temperature: float = 1.0,
+        hold: float = 0.0,
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
@@ -162,6 +163,7 @@ class Predictor:
         out = yield job
         with torch.no_grad(), section("window: finish"):
             m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
+            m = hold_until_touched(past_s, m, pts, hold)
             rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                               frame.yaw.repeat_interleave(samples, 0))
             future = from_canonical(m, rep)
@@ -190,6 +192,7 @@ class Predictor:
         ddim: bool = False,
         correction: Correction | None = None,
         temperature: float = 1.0,
+        hold: float = 0.0,
         run: Runner | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
@@ -201,6 +204,8 @@ class Predictor:
             steps: reverse steps (the schedule respaced to this many).
             correction: the interaction correction (None: off).
             temperature: scales the sampler's noise (1: the model's distribution).
+            hold: an object no forecast wrist comes within this many metres of stays at
+                its last pose (``model.geometry.hold_until_touched``; 0: off).
             run: drives the window (``run_here`` when None; a batcher's runner shares the
                 network with other requests).
         Returns:
@@ -208,7 +213,7 @@ class Predictor:
         """
         return (run or self.run_here)(self.window(
             past, points, samples=samples, steps=steps, generator=generator, ddim=ddim,
-            correction=correction, temperature=temperature))
+            correction=correction, temperature=temperature, hold=hold))
 
     def rollout(
         self,
@@ -222,6 +227,7 @@ class Predictor:
         ddim: bool = False,
         correction: Correction | None = None,
         temperature: float = 1.0,
+        hold: float = 0.0,
         run: Runner | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
@@ -239,7 +245,7 @@ class Predictor:
             start = time.perf_counter()
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
                                     ddim=ddim, correction=correction, temperature=temperature,
-                                    run=run)
+                                    hold=hold, run=run)
             take = min(FUTURE, horizon - produced)
             fut = r.future if take == FUTURE else r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,

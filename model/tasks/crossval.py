@@ -54,7 +54,7 @@ def variants_of(args) -> list[str]:
 
 
 def sampler_of(args) -> Sampler:
-    return Sampler.parse(args.sampler, args.temperature)
+    return Sampler.parse(args.sampler, args.temperature, args.hold)
 
 
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
@@ -104,8 +104,7 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
            + (f"--variants {' '.join(args.variants)} " if args.variants else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
-           + (f"--sampler {args.sampler} --temperature {args.temperature:g} "
-              if sampler_of(args) != Sampler() else "")
+           + (sampler_of(args).argv() + " " if sampler_of(args) != Sampler() else "")
            + (f"--only {' '.join(map(str, args.only))} " if args.only else "")
            + " ".join(args.overrides)).strip()
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
@@ -147,6 +146,7 @@ def fold_result(args, fold: int) -> dict:
         asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
     if sampler_of(args) != Sampler():
         asked += f"-{args.sampler}{args.temperature:g}"
+        asked += f"-hold{args.hold:g}" if args.hold else ""
     if args.horizon != [25, 100] or args.samples != [1, 5]:
         asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
     cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"

@@ -52,7 +52,8 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
                        past.object_translation[s:s + batch])
         windows = pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
                                steps=steps, seed=seed + s, correction=correction,
-                               ddim=sampler.ddim, temperature=sampler.temperature)
+                               ddim=sampler.ddim, temperature=sampler.temperature,
+                               hold=sampler.hold)
         outs.append(Motion.concat([w.future for w in windows], 1))
     return Motion.concat(outs, 0)
 
@@ -68,25 +69,37 @@ def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class Sampler:
-    """How the reverse process samples: the DDPM posterior (served by default) or
+    """How the forecasts are drawn: the DDPM posterior (the evaluation's default) or
     deterministic DDIM updates, the initial and per-step noise scaled by ``temperature``
-    (``model.diffusion.sampling.reverse_process``)."""
+    (``model.diffusion.sampling.reverse_process``); ``hold``: the radius (m) within which a
+    forecast wrist must come before the object may move (``model.geometry.
+    hold_until_touched``; 0: off)."""
 
     ddim: bool = False
     temperature: float = 1.0
+    hold: float = 0.0
 
     @staticmethod
-    def parse(name: str, temperature: float) -> Sampler:
-        if name not in SAMPLERS or temperature < 0:
-            raise ValueError(f"sampler must be ddpm or ddim, temperature >= 0: {name}, "
-                             f"{temperature}")
-        return Sampler(name == "ddim", temperature)
+    def parse(name: str, temperature: float, hold: float = 0.0) -> Sampler:
+        if name not in SAMPLERS or temperature < 0 or hold < 0:
+            raise ValueError(f"sampler must be ddpm or ddim, temperature and hold >= 0: {name}, "
+                             f"{temperature}, {hold}")
+        return Sampler(name == "ddim", temperature, hold)
 
     def label(self) -> str:
-        """'' for the served default, else e.g. 'ddim, temperature 0'."""
+        """'' for the evaluation's default, else e.g. 'ddim, temperature 0, hold 20 cm'."""
         if self == Sampler():
             return ""
-        return f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}"
+        hold = f", hold {self.hold * 100:g} cm" if self.hold else ""
+        return f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}{hold}"
+
+    def argv(self) -> str:
+        """The command-line arguments that give this sampler ('' for the default)."""
+        if self == Sampler():
+            return ""
+        hold = f" --hold {self.hold:g}" if self.hold else ""
+        return f"--sampler {'ddim' if self.ddim else 'ddpm'} --temperature {self.temperature:g}" \
+            + hold
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
@@ -267,10 +280,11 @@ def main(args) -> None:
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
                     args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance),
-                    sampler=Sampler.parse(args.sampler, args.temperature))
+                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold))
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--sampler {args.sampler} --temperature {args.temperature:g} "
+           + (f"--hold {args.hold:g} " if args.hold else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "") +
            f"--horizon {' '.join(map(str, args.horizon))} "
            f"--samples {' '.join(map(str, args.samples))} --steps {args.steps} "
@@ -367,3 +381,6 @@ def add_sampler_arguments(p) -> None:
                    help="the reverse process (default: DDPM; the service serves DDIM by default)")
     p.add_argument("--temperature", type=float, default=1.0,
                    help="scales the initial and per-step noise (0 with ddim: deterministic)")
+    p.add_argument("--hold", type=float, default=0.0, metavar="METRES",
+                   help="hold each object still until a forecast wrist comes this near "
+                        "(model.geometry.hold_until_touched; default 0: off)")

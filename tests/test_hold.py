@@ -1,0 +1,77 @@
+"""An object nobody touches stays still (``model.geometry.hold_until_touched``), on a
+constructed case whose answer is worked out by hand: an object forecast to slide 0.1 m and
+turn 10 degrees per frame, and wrists that come within reach only at frame 2."""
+
+import math
+
+import pytest
+import torch
+
+from model.geometry import HAND_JOINTS, hold_until_touched
+from model.hoi import JOINT, Motion
+
+POINTS = torch.zeros(1, 1, 3)  # the object is one surface point at its origin
+
+
+def rz(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def motion(wrist_x: list[float], obj_x: list[float], obj_deg: list[float]) -> Motion:
+    t = len(wrist_x)
+    joints = torch.zeros(1, t, 22, 3)
+    for j in HAND_JOINTS:
+        joints[0, :, JOINT[j], 0] = torch.tensor(wrist_x)
+    trans = torch.zeros(1, t, 3)
+    trans[0, :, 0] = torch.tensor(obj_x)
+    return Motion(joints, torch.stack([rz(d) for d in obj_deg])[None], trans)
+
+
+PAST = motion([-1.0], [1.0], [0.0])  # wrists 2 m from the object, which stands at x = 1
+FORECAST_X = [1.1, 1.2, 1.3, 1.4, 1.5]  # the forecast slides it 0.1 m a frame ...
+FORECAST_DEG = [10.0, 20.0, 30.0, 40.0, 50.0]  # ... and turns it 10 degrees a frame
+# The wrists reach 0.15 m from the held object at frame 2 (within 0.2 m, not within 0.1 m).
+REACHING = motion([-1.0, -0.5, 0.85, 0.9, 0.95], FORECAST_X, FORECAST_DEG)
+
+
+def test_untouched_object_is_held_for_every_frame():
+    far = motion([-1.0] * 5, FORECAST_X, FORECAST_DEG)
+    out = hold_until_touched(PAST, far, POINTS, 0.2)
+    assert torch.allclose(out.object_translation[0, :, 0], torch.ones(5))
+    assert torch.allclose(out.object_rotation, torch.eye(3).expand(1, 5, 3, 3))
+    assert torch.equal(out.joints, far.joints)
+
+
+def test_touched_object_moves_on_from_where_it_was_held():
+    out = hold_until_touched(PAST, REACHING, POINTS, 0.2)
+    # Held for frames 0-1; from frame 2 the forecast's own step (0.1 m, 10 degrees a frame,
+    # counted from frame 1) is applied to the held pose: no jump.
+    assert torch.allclose(out.object_translation[0, :, 0],
+                          torch.tensor([1.0, 1.0, 1.1, 1.2, 1.3]), atol=1e-6)
+    for frame, deg in enumerate([0.0, 0.0, 10.0, 20.0, 30.0]):
+        assert torch.allclose(out.object_rotation[0, frame], rz(deg), atol=1e-6)
+    assert torch.equal(out.joints, REACHING.joints)
+
+
+def test_without_carry_the_object_takes_the_forecast_pose_at_the_touch():
+    out = hold_until_touched(PAST, REACHING, POINTS, 0.2, carry=False)
+    assert torch.allclose(out.object_translation[0, :, 0],
+                          torch.tensor([1.0, 1.0, 1.3, 1.4, 1.5]), atol=1e-6)
+
+
+@pytest.mark.parametrize("radius", [0.1, 0.0])
+def test_smaller_radius_or_zero(radius):
+    out = hold_until_touched(PAST, REACHING, POINTS, radius)
+    if radius == 0:  # off: the forecast itself
+        assert out is REACHING
+    else:  # 0.1 m: first reached at frame 4 (0.05 m)
+        assert torch.allclose(out.object_translation[0, :, 0],
+                              torch.tensor([1.0, 1.0, 1.0, 1.0, 1.1]), atol=1e-6)
+
+
+def test_object_in_hand_at_the_end_of_the_past_is_free():
+    holding = motion([0.9], [1.0], [0.0])  # the wrist 0.1 m from it in the last past frame
+    out = hold_until_touched(holding, motion([-1.0] * 5, FORECAST_X, FORECAST_DEG), POINTS,
+                             0.2)
+    assert torch.allclose(out.object_translation[0, :, 0], torch.tensor(FORECAST_X))
