@@ -24,7 +24,7 @@ from model.consensus import medoid
 from model.correction import CONTACT, CorrectionMode, Corrector
 from model.data import procedural
 from model.diffusion.sampling import SAMPLERS
-from model.geometry import plausibility
+from model.geometry import HAND_REACH, plausibility
 from model.guidance import Both, GuidanceConfig, GuidanceMode
 from model.hoi import FUTURE, NUM_JOINTS, PAST, Motion
 from model.objects import SDFGrid
@@ -60,6 +60,7 @@ class PredictParams:
     seed: int | None = None
     sampler: str | None = None
     temperature: float | None = None
+    hold: float | None = None  # m; 0: off
 
 
 def resolve_sampler(sampler: str | None, temperature: float | None, samples: int,
@@ -94,6 +95,7 @@ class ValidRequest:
     seed: int
     sampler: str = "ddpm"
     temperature: float = 1.0
+    hold: float = 0.0  # m (model.geometry.hold_until_touched; 0: off)
 
 
 @dataclass
@@ -122,6 +124,7 @@ class RolloutSummary:
     sampler: str = "ddpm"
     temperature: float = 1.0
     correction_mode: str = "none"  # one of CORRECTIONS
+    hold: float = 0.0  # m: the object held still until a forecast wrist came this near
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -333,9 +336,12 @@ class Engine:
                                                s.default_sampler)
         if not 0.0 <= temperature <= 1.0:  # NaN fails too
             raise InvalidArgument("temperature", f"must be between 0 and 1, got {temperature}")
+        hold = s.default_hold if p.hold is None else float(p.hold)
+        if not 0.0 <= hold <= HAND_REACH:  # NaN fails too
+            raise InvalidArgument("hold", f"must be between 0 and {HAND_REACH:g} m, got {hold}")
         return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
                              trans[-PAST:], horizon, samples, steps, correction, seed, sampler,
-                             temperature)
+                             temperature, hold)
 
     def _correction(self, value: bool | str | None) -> str:
         """A request's correction as one of CORRECTIONS (unset: the server's default)."""
@@ -399,7 +405,8 @@ class Engine:
             diag_points = pts[:, :DIAGNOSTIC_POINTS]
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
                                      p.correction != "none", p.seed, sampler=p.sampler,
-                                     temperature=p.temperature, correction_mode=p.correction)
+                                     temperature=p.temperature, correction_mode=p.correction,
+                                     hold=p.hold)
             mode = self._mode(p.correction, geo.sdf)
             t0 = time.perf_counter()
             parts: list[Motion] = []
@@ -411,7 +418,7 @@ class Engine:
             for w in predictor.rollout(past, pts, p.horizon, samples=p.samples, steps=p.steps,
                                        seed=p.seed, run=run,
                                        correction=mode, ddim=p.sampler == "ddim",
-                                       temperature=p.temperature):
+                                       temperature=p.temperature, hold=p.hold):
                 out = batcher.call(functools.partial(_window_out, w.future, diag_points,
                                                      geo.sdf, self.body))
                 if out is None:

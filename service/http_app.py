@@ -313,7 +313,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         return PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
                              body.past.object_translation, body.horizon, body.samples,
                              body.steps, body.correction, body.seed, body.sampler,
-                             body.temperature)
+                             body.temperature, body.hold)
 
     def forecast(engine: Engine, params: PredictParams, request: Request
                  ) -> tuple[AsyncIterator, threading.Event]:

@@ -39,7 +39,8 @@ OUTPUTS: dict[str, tuple[str, list[int], str]] = {
 # counts as a number for none of them, and is one of ``correction``'s own types.
 PARAMETERS: dict[str, tuple[type, ...]] = {
     "horizon": (int,), "samples": (int,), "steps": (int,), "seed": (int,),
-    "correction": (str, bool), "sampler": (str,), "temperature": (float, int)}
+    "correction": (str, bool), "sampler": (str,), "temperature": (float, int),
+    "hold": (float, int)}
 NUMPY = {"FP32": np.float32, "INT32": np.int32, "INT64": np.int64}
 _TENSOR = {"type": "object", "required": ["name", "datatype", "shape"], "properties": {
     "name": {"type": "string"}, "datatype": {"type": "string"},
@@ -55,7 +56,8 @@ REQUEST_SCHEMA = {"type": "object", "required": ["inputs"], "properties": {
         "horizon": {"type": "integer"}, "samples": {"type": "integer"},
         "steps": {"type": "integer"}, "seed": {"type": "integer"},
         "correction": {"type": ["string", "boolean"]}, "sampler": {"type": "string"},
-        "temperature": {"type": "number"}, "binary_data_output": {"type": "boolean"}}}}}
+        "temperature": {"type": "number"}, "hold": {"type": "number"},
+        "binary_data_output": {"type": "boolean"}}}}}
 RESPONSE_SCHEMA = {"type": "object", "required": ["model_name", "outputs"], "properties": {
     "model_name": {"type": "string"}, "model_version": {"type": "string"},
     "id": {"type": "string"}, "outputs": {"type": "array", "items": _TENSOR}}}

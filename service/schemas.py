@@ -74,6 +74,9 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         temperature: float | None = Field(None, ge=0.0, le=1.0, description="0 to 1, scales "
                                           "the sampler's noise (default 1, or 0 for the "
                                           "point forecast)")
+        hold: float | None = Field(None, ge=0.0, le=1.0, description=(
+            "metres: the forecast object stays at its last pose until a forecast wrist comes "
+            f"this near it; 0: off (default {s.default_hold:g})"))
 
     class PointsBody(BaseModel):
         model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{

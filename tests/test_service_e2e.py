@@ -158,6 +158,43 @@ def test_predict_http(service):
         assert r.status_code == 422 and r.json()["field"] == field, r.text
 
 
+def _far_past(frames=12, away=5.0):
+    """A walk past a box standing ``away`` metres to the side: out of any hand's reach."""
+    seq = procedural.untouched(frames=frames)
+    trans = seq.object_translation + torch.tensor([0.0, away, 0.0])
+    return {"joints": seq.joints.tolist(), "object_rotation": seq.object_rotation.tolist(),
+            "object_translation": trans.tolist()}
+
+
+def test_hold_keeps_an_untouched_object_still(service):
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    past = _far_past()
+    last = np.asarray(past["object_translation"][-1])
+    body = {"object_id": oid, "past": past, "horizon": 30, "samples": 2, "steps": 6,
+            "seed": 4, "correction": "none"}
+    held = c.post("/v1/predict", json={**body, "hold": 0.5}).json()
+    assert held["summary"]["hold"] == 0.5
+    moved = c.post("/v1/predict", json={**body, "hold": 0}).json()
+    assert moved["summary"]["hold"] == 0
+    held_t = np.array([[f["object_translation"] for f in s] for s in held["frames"]])
+    moved_t = np.array([[f["object_translation"] for f in s] for s in moved["frames"]])
+    # Five metres from every hand: held at its last pose in every frame of both windows,
+    # while the same forecast without the hold moves it; the first window's body is the same
+    # either way (the second's past holds a different object pose).
+    assert np.abs(held_t - last).max() < 1e-5
+    assert np.abs(moved_t - last).max() > 1e-4
+    assert held["frames"][0][24]["joints"] == moved["frames"][0][24]["joints"]
+    r = c.post("/v1/predict", json={**body, "hold": 2.0})
+    assert r.status_code == 422 and r.json()["field"] == "hold", r.text
+    stub = pb_grpc.InterDiffStub(grpc.insecure_channel(service.grpc_target))
+    resp = stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(past), horizon=25,
+                                          steps=6, correction_mode="none", hold=0.5))
+    assert resp.summary.hold == pytest.approx(0.5)
+    assert np.abs(np.array([f.object_translation for f in resp.samples[0].frames])
+                  - last).max() < 1e-5
+
+
 def test_correction_modes(service):
     """correction: true / false as before, or none / corrector / guidance / both, over HTTP
     and gRPC; guidance changes the forecast at its late steps only."""

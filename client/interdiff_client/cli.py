@@ -86,7 +86,8 @@ def cmd_predict(c: Client, args) -> int:
     past = read_past(args.past, args.start, args.frames)
     options = {k: v for k, v in (("steps", args.steps), ("correction", args.correction),
                                  ("seed", args.seed), ("sampler", args.sampler),
-                                 ("temperature", args.temperature)) if v is not None}
+                                 ("temperature", args.temperature), ("hold", args.hold))
+               if v is not None}
     progress = Progress(args.horizon, sys.stderr.isatty() and not args.quiet)
     stream = c.stream(past, args.object, args.horizon, args.samples, **options)
     try:
@@ -153,6 +154,8 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int)
     f.add_argument("--sampler", choices=("ddpm", "ddim"))
     f.add_argument("--temperature", type=float)
+    f.add_argument("--hold", type=float, metavar="METRES",
+                   help="hold the object still until a forecast wrist comes this near (0: off)")
     f.add_argument("--out", type=Path, default=Path("forecast.npz"))
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     e = sub.add_parser("export", help="a saved forecast to .glb, .gif or .mp4")

@@ -152,7 +152,9 @@ class Client:
             past: at least 10 frames (``interdiff_client.readers`` read them from files).
             object_id: a registered object's id.
             options: ``steps``, ``correction`` ("none", "corrector", "guidance", "both" or a
-                bool), ``seed``, ``sampler`` ("ddpm", "ddim"), ``temperature``.
+                bool), ``seed``, ``sampler`` ("ddpm", "ddim"), ``temperature``, ``hold``
+                (metres: the object held still until a forecast wrist comes this near; 0:
+                off).
         Returns:
             The ``Forecast``: (S, F, ...) arrays, each window's diagnostics, the summary
             (its ``consensus_sample`` is ``Forecast.consensus``).
@@ -304,7 +306,7 @@ def points_source(points, name: str) -> ObjectSource:
 
 def request_body(past: Past, object_id: str, horizon: int | None, samples: int | None,
                  options: dict[str, Any]) -> dict[str, Any]:
-    allowed = {"steps", "correction", "seed", "sampler", "temperature"}
+    allowed = {"steps", "correction", "seed", "sampler", "temperature", "hold"}
     unknown = set(options) - allowed
     if unknown:
         raise TypeError(f"unknown option(s) {sorted(unknown)}; expected {sorted(allowed)}")
