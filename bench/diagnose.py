@@ -29,8 +29,13 @@ from model import baselines  # noqa: E402
 from model.data import default_data_root, omomo  # noqa: E402
 from model.data.windows import make_windows  # noqa: E402
 from model.diffusion.schedule import cosine  # noqa: E402
-from model.geometry import FOOT_CONTACT_HEIGHT, hold_until_touched  # noqa: E402
-from model.hoi import PAST, Motion, canonical_window  # noqa: E402
+from model.geometry import (  # noqa: E402
+    FOOT_CONTACT_HEIGHT,
+    HAND_JOINTS,
+    hand_object_distance,
+    hold_until_touched,
+)
+from model.hoi import JOINT, PAST, Motion, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
 from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
 from model.tasks.train import data_split  # noqa: E402
@@ -130,6 +135,19 @@ def gate(f: Fold, m: Motion, radius: float, carry: bool = False) -> Motion:
     return hold_until_touched(f.past, m, f.pts, radius, carry=carry)
 
 
+def attach(f: Fold, m: Motion, radius: float) -> Motion:
+    """Where a wrist is within ``radius`` of the object in the past's last frame, the object's
+    forecast translation follows that wrist's forecast displacement (rotation as forecast)."""
+    last = f.past.frame_slice(-1)
+    d = hand_object_distance(last, f.pts)[:, 0]  # (B, 2)
+    near, which = d.amin(-1) < radius, d.argmin(-1)
+    idx, rows = [JOINT[j] for j in HAND_JOINTS], torch.arange(len(which))
+    wrist = m.joints[:, :, idx][rows, :, which]  # (B, F, 3)
+    follow = last.object_translation + wrist - last.joints[:, 0, idx][rows, which][:, None]
+    return Motion(m.joints, m.object_rotation,
+                  torch.where(near[:, None, None], follow, m.object_translation))
+
+
 def summarise(rows: dict[str, list[tuple[float, float, float, float]]], what: str) -> None:
     """Each row's mean ± std over the folds of (MPJPE-H, / CV, Trans. Err., / CV)."""
     print(f"| {what} | MPJPE-H @25 (mm) | / CV | Trans. Err. @25 (mm) | / CV |")
@@ -146,7 +164,7 @@ def hold(args) -> None:
     object jumping to the forecast's pose at the touch or carried on from the held pose; one
     window of 25 frames, every held-out window of each fold."""
     rows: dict[str, list[tuple[float, float, float, float]]] = {}
-    for k in range(4):
+    for k in args.folds:
         f = Fold(args, k, 10)
         cj, ct = (float(e.mean()) for e in f.errors(f.cv))
         point = f.forecast(ddim=True, temperature=0.0)
@@ -157,6 +175,8 @@ def hold(args) -> None:
             for carry in (False, True):
                 how = "carried on" if carry else "jumps"
                 variants[f"held, r = {r * 100:.0f} cm, {how}"] = gate(f, point, r, carry)
+        for r in (0.1, 0.15, 0.2):
+            variants[f"attached to the wrist within {r * 100:.0f} cm"] = attach(f, point, r)
         for name, m in variants.items():
             j, t = (float(e.mean()) for e in f.errors(m))
             rows.setdefault(name, []).append((j, j / cj, t, t / ct))
@@ -208,6 +228,8 @@ def main() -> None:
                                      "hold", "ground"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
+    p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
+                   help="the folds the hold probe reads")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
