@@ -60,7 +60,6 @@ def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
     return marker_object_distance(wrists, object_points_world(m, points)).clamp(max=HAND_REACH)
 
 
-
 def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radius: float,
                        carry: bool = True) -> Motion:
     """An object nobody touches stays where it is: the forecast object held at its last
