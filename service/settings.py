@@ -72,9 +72,10 @@ class Settings(BaseSettings):
         "cross-validated choice, docs/generalisation.md), ddpm or ddim (temperature 1 unless "
         "the request gives one)")
     default_hold: float = Field(
-        0.0, ge=0.0, le=1.0, description="metres: a request that does not say holds the "
+        0.2, ge=0.0, le=1.0, description="metres: a request that does not say holds the "
         "forecast object still until a forecast wrist comes this near it (an object nobody "
-        "touches does not move; model.geometry.hold_until_touched); 0: off")
+        "touches does not move; model.geometry.hold_until_touched; 0.2: the cross-validated "
+        "choice, docs/generalisation.md); 0: off")
     guidance: str = Field("", description="guidance's settings as KEY=VALUE words over the "
                           "cross-validated default (model.guidance.GuidanceConfig.parse: a "
                           "term's weight such as contact=2, max_t, iterations, floor); empty: "
