@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model import baselines  # noqa: E402
+from model.body import HAND_MARKERS, BodyConfig, CapsuleBody  # noqa: E402
 from model.data import default_data_root, omomo  # noqa: E402
 from model.data.windows import make_windows  # noqa: E402
 from model.diffusion.schedule import cosine  # noqa: E402
@@ -34,6 +35,8 @@ from model.geometry import (  # noqa: E402
     HAND_JOINTS,
     hand_object_distance,
     hold_until_touched,
+    marker_object_distance,
+    object_points_world,
 )
 from model.hoi import JOINT, PAST, Motion, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
@@ -130,9 +133,20 @@ def sampling(args) -> None:
               f"{float(t.min(1).values.mean()):.1f} |")
 
 
-def gate(f: Fold, m: Motion, radius: float, carry: bool = False) -> Motion:
-    """Hold the object at its last pose until a forecast wrist comes within ``radius``."""
-    return hold_until_touched(f.past, m, f.pts, radius, carry=carry)
+def gate(f: Fold, m: Motion, radius: float, carry: bool = False, reach=None) -> Motion:
+    """Hold the object at its last pose until a forecast wrist (or ``reach``'s hand
+    points) comes within ``radius``."""
+    return hold_until_touched(f.past, m, f.pts, radius, carry=carry,
+                              **({"reach": reach} if reach else {}))
+
+
+BODY = CapsuleBody(BodyConfig())
+
+
+def hand_markers_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
+    """(B, T, M) each hand surface marker's distance to the nearest object point."""
+    markers = BODY.markers(m.joints, only=list(HAND_MARKERS))
+    return marker_object_distance(markers, object_points_world(m, points))
 
 
 def attach(f: Fold, m: Motion, radius: float) -> Motion:
@@ -177,6 +191,9 @@ def hold(args) -> None:
                 variants[f"held, r = {r * 100:.0f} cm, {how}"] = gate(f, point, r, carry)
         for r in (0.1, 0.15, 0.2):
             variants[f"attached to the wrist within {r * 100:.0f} cm"] = attach(f, point, r)
+        for r in (0.05, 0.1, 0.15):
+            variants[f"held until a hand marker is within {r * 100:.0f} cm, carried on"] = gate(
+                f, point, r, True, hand_markers_distance)
         for name, m in variants.items():
             j, t = (float(e.mean()) for e in f.errors(m))
             rows.setdefault(name, []).append((j, j / cj, t, t / ct))
