@@ -5,6 +5,7 @@ Shape letters: B batch, T frames, M markers, P object points.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -61,7 +62,9 @@ def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
 
 
 def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radius: float,
-                       carry: bool = True, reach=hand_object_distance) -> Motion:
+                       carry: bool = True,
+                       reach: Callable[[Motion, torch.Tensor], torch.Tensor] = hand_object_distance
+                       ) -> Motion:
     """An object nobody touches stays where it is: the forecast object held at its last
     past pose until a forecast wrist comes within ``radius`` (m) of the held object's
     surface points (or one already was in the past's last frame); the body is untouched.
