@@ -133,11 +133,11 @@ def sampling(args) -> None:
               f"{float(t.min(1).values.mean()):.1f} |")
 
 
-def gate(f: Fold, m: Motion, radius: float, carry: bool = False, reach=None) -> Motion:
+def gate(f: Fold, m: Motion, radius: float, carry: bool = False,
+         reach=hand_object_distance) -> Motion:
     """Hold the object at its last pose until a forecast wrist (or ``reach``'s hand
     points) comes within ``radius``."""
-    return hold_until_touched(f.past, m, f.pts, radius, carry=carry,
-                              **({"reach": reach} if reach else {}))
+    return hold_until_touched(f.past, m, f.pts, radius, carry=carry, reach=reach)
 
 
 BODY = CapsuleBody(BodyConfig())

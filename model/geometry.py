@@ -88,9 +88,9 @@ def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radiu
     rot, tr = future.object_rotation, future.object_translation
     if carry:  # the forecast's motion from the frame before the touch, applied to the held pose
         first = torch.where(touched.any(1), touched.int().argmax(1), 0)  # (B,)
-        prev = last.cat(future)  # frame k - 1 of the future is row k here
-        rows = torch.arange(len(first))
-        ref_r, ref_t = prev.object_rotation[rows, first], prev.object_translation[rows, first]
+        rows = torch.arange(len(first))  # frame k - 1 of the future is row k below
+        ref_r = torch.cat([last.object_rotation, rot], 1)[rows, first]
+        ref_t = torch.cat([last.object_translation, tr], 1)[rows, first]
         rot = rot @ (ref_r.transpose(-1, -2) @ last.object_rotation[:, 0])[:, None]
         tr = tr - ref_t[:, None] + last.object_translation
     return Motion(future.joints,

@@ -144,9 +144,7 @@ def fold_result(args, fold: int) -> dict:
     if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
         spec = GuidanceConfig.parse(args.guidance).spec(full=True)
         asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
-    if sampler_of(args) != Sampler():
-        asked += f"-{args.sampler}{args.temperature:g}"
-        asked += f"-hold{args.hold:g}" if args.hold else ""
+    asked += sampler_of(args).tag()
     if args.horizon != [25, 100] or args.samples != [1, 5]:
         asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
     cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"

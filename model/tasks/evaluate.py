@@ -101,6 +101,14 @@ class Sampler:
         return f"--sampler {'ddim' if self.ddim else 'ddpm'} --temperature {self.temperature:g}" \
             + hold
 
+    def tag(self) -> str:
+        """The sampler in a cached evaluation's file name ('' for the default), e.g.
+        '-ddim0-hold0.2'."""
+        if self == Sampler():
+            return ""
+        hold = f"-hold{self.hold:g}" if self.hold else ""
+        return f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}"
+
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
 VARIANT_NAMES = {"diffusion": "diffusion without correction", "full": "InterDiff (full)",
