@@ -1,13 +1,15 @@
 """The screen that chose guidance's settings (issue 11): each candidate on held-out folds.
 
-    python -m bench.guidance_screen [--folds 0 1] [--out docs/crossval/guidance-screen.md]
+    python -m bench.guidance_screen [--recipe residual|long6k] [--folds 0 1] [--out FILE]
 
-For each candidate ``GuidanceConfig`` (the words below), ``python -m model crossval`` of the
-shipped recipe (``--name residual``, its fold models and per-fold correctors, which it trains
-if they are missing) evaluates the guidance variant on each held-out fold at 100 frames, 1
-sample, 50 steps (the setting of issue 11's goals), beside no correction and the ground
-truth; the table gives the mean over the folds. Cached per fold and config under
-``runs/crossval/residual``, so a second run only prints.
+For each candidate ``GuidanceConfig`` (the words below), ``python -m model crossval`` of a
+recipe's fold models and per-fold correctors (trained if they are missing) evaluates the
+guidance variant on each held-out fold at 100 frames, 1 sample, 50 steps (the setting of
+issue 11's goals), beside no correction and the ground truth; the table gives the mean over
+the folds. ``residual``: the 2,000-step recipe with DDPM, the screen of session 6
+(docs/crossval/guidance-screen.md); ``long6k``: the shipped 6,000-step recipe as it is
+served (the DDIM point forecast, the hold), with the candidates of session 9. Cached per fold
+and config under ``runs/crossval/NAME``, so a second run only prints.
 """
 
 from __future__ import annotations
@@ -40,19 +42,38 @@ CANDIDATES = (
     ("the same, contact weight 16", "gap=0.01 contact=16"),
     ("the same, the hand pulled onto the object (served)", ""),
 )
+# The same screen of the served recipe (session 9): a margin the penetration terms push
+# points out to, the whole Gauss-Newton step, and fewer noise levels (the cost).
+SERVED_CANDIDATES = (
+    ("served (session 6's choice)", ""),
+    ("+ 1 cm margin", "margin=0.01"),
+    ("+ 1 cm margin, the Gauss-Newton step that removes a depth", "margin=0.01 rate=2"),
+    ("the last noise level only", "max_t=0"),
+    ("the last noise level only, 1 cm margin, rate 2", "max_t=0 margin=0.01 rate=2"),
+    ("the last noise level only, 1 cm margin, rate 2, 3 iterations",
+     "max_t=0 margin=0.01 rate=2 iterations=3"),
+)
+# name, training overrides, sampler (name, temperature, hold), candidates
+RECIPES = {
+    "residual": ("residual", ["steps=2000", "eval_every=500"], ("ddpm", 1.0, 0.0), CANDIDATES),
+    "long6k": ("long6k", ["steps=6000", "eval_every=1000"], ("ddim", 0.0, 0.2),
+               SERVED_CANDIDATES),
+}
 KEYS = ("mpjpe_h", "trans_err", "pene", "hand_inside", "contact_floating", "ground",
         "foot_skating")
 HEAD = ("MPJPE-H mm", "Trans. mm", "object in body %", "hands in object %", "floating %",
         "below floor mm", "skating %")
 
 
-def rows_for(folds: list[int], variant: str, words: str, data: Path) -> list[dict]:
+def rows_for(recipe: str, folds: list[int], variant: str, words: str, data: Path
+             ) -> list[dict]:
     """Each fold's evaluation rows of one variant and config (crossval's cache)."""
+    name, overrides, (sampler, temperature, hold), _ = RECIPES[recipe]
     args = argparse.Namespace(
-        name="residual", folds=4, config="default", corrector_steps=800,
+        name=name, folds=4, config="default", corrector_steps=800,
         horizon=[100], samples=[1], steps=50, seed=0, stride=10, long_stride=30, out=None,
-        variants=[variant], guidance=words.split(), overrides=["steps=2000", "eval_every=500"],
-        data=data, sampler="ddpm", temperature=1.0, hold=0.0)
+        variants=[variant], guidance=words.split(), overrides=overrides,
+        data=data, sampler=sampler, temperature=temperature, hold=hold)
     return [crossval.fold_result(args, fold)["rows"] for fold in folds]
 
 
@@ -69,21 +90,22 @@ def mean_row(per_fold: list[dict], prefix: str) -> list[float]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="residual")
     ap.add_argument("--folds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--data", type=Path, default=default_data_root())
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    base = rows_for(args.folds, "diffusion", "", args.data)
+    base = rows_for(args.recipe, args.folds, "diffusion", "", args.data)
     table = [("ground truth", mean_row(base, "ground truth")),
              ("no correction", mean_row(base, "diffusion without correction"))]
-    for what, words in CANDIDATES:
-        per_fold = rows_for(args.folds, "guidance", words, args.data)
+    for what, words in RECIPES[args.recipe][3]:
+        per_fold = rows_for(args.recipe, args.folds, "guidance", words, args.data)
         table.append((f"{what}: `{GuidanceConfig.parse(words).spec(full=True)}`",
                       mean_row(per_fold, "physics guidance")))
-    lines = [f"Guidance screen, {stamp()}, folds {' '.join(map(str, args.folds))} of 4 "
-             "(held out, the shipped recipe's fold models), 100 frames, 1 sample, 50 steps, "
-             f"mean over the folds; `python -m bench.guidance_screen --folds "
-             f"{' '.join(map(str, args.folds))}`", "",
+    folds = " ".join(map(str, args.folds))
+    lines = [f"Guidance screen, {stamp()}, folds {folds} of 4 (held out, the {args.recipe} "
+             "recipe's fold models), 100 frames, 1 sample, 50 steps, mean over the folds; "
+             f"`python -m bench.guidance_screen --recipe {args.recipe} --folds {folds}`", "",
              "| guidance | " + " | ".join(HEAD) + " |", "|---" * (len(HEAD) + 1) + "|"]
     lines += [f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |"
               for name, vals in table]

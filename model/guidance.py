@@ -60,13 +60,16 @@ Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each wi
 
 def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
            holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None,
-           gap: float = CONTACT) -> torch.Tensor:
+           gap: float = CONTACT, margin: float = 0.0) -> torch.Tensor:
     """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
     z = 0): each term the mean over frames and points of squared penetration depths (m^2;
     the hands' and forearms' surface points inside the object, the object's points inside
     the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
     of the hands' nearest surface point's distance to the object beyond ``gap``. ``sdf``: the
-    object's grid, or (grid, row indices) for rows of several objects."""
+    object's grid, or (grid, row indices) for rows of several objects. ``margin`` (m): the
+    object-into-body term counts an object point as inside until it is this far out of the
+    body (0: the surface), so that its steps carry points out, not just onto the surface (the
+    body-into-object term has none: it would fight the contact term's pull onto the object)."""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
     c = body.capsules(m.joints, scale)  # one capsule set for every term
@@ -83,7 +86,7 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
                 total = total.index_add(0, rows, weights.body_into_object * inside)
     if weights.object_into_body:
         d = body.signed_distance(m.joints, wp, capsules=c)
-        total = total + weights.object_into_body * ((-d).clamp(min=0) ** 2).mean((1, 2))
+        total = total + weights.object_into_body * ((margin - d).clamp(min=0) ** 2).mean((1, 2))
     if weights.ground:
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
@@ -155,29 +158,31 @@ class GuidanceConfig:
     iterations: int = 2
     floor: int = 3
     gap: float = 0.0  # m: the contact term pulls a holding hand this near the object
+    margin: float = 0.0  # m: the object's points are pushed this far out of the body
+    rate: float = 0.5  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
-        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``gap`` (m)."""
+        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``gap`` and
+        ``margin`` (m), ``rate``."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
-        rest: dict[str, int] = {}
-        gap = base.gap
+        rest: dict[str, int | float] = {}
         for w in words:
             key, eq, value = w.partition("=")
             if not eq or not value:
                 raise ValueError(f"guidance setting {w!r} is not KEY=VALUE")
             if key in Weights.__dataclass_fields__:
                 weights[key] = float(value)
-            elif key in ("max_t", "iterations", "floor"):
+            elif key in _INTS:
                 rest[key] = int(value)
-            elif key == "gap":
-                gap = float(value)
+            elif key in _FLOATS:
+                rest[key] = float(value)
             else:
                 raise ValueError(f"unknown guidance setting {key!r}")
-        return dataclasses.replace(base, weights=Weights(**weights), gap=gap, **rest)
+        return dataclasses.replace(base, weights=Weights(**weights), **rest)
 
     def spec(self, full: bool = False) -> str:
         """The words ``parse`` reads back to this config: those that differ from the
@@ -185,11 +190,15 @@ class GuidanceConfig:
         base = GuidanceConfig()
         words = [f"{k}={getattr(self.weights, k):g}" for k in Weights.__dataclass_fields__
                  if full or getattr(self.weights, k) != getattr(base.weights, k)]
-        words += [f"{k}={int(getattr(self, k))}" for k in ("max_t", "iterations", "floor")
+        words += [f"{k}={int(getattr(self, k))}" for k in _INTS
                   if full or getattr(self, k) != getattr(base, k)]
-        if full or self.gap != base.gap:
-            words.append(f"gap={self.gap:g}")
+        words += [f"{k}={getattr(self, k):g}" for k in _FLOATS
+                  if full or getattr(self, k) != getattr(base, k)]
         return " ".join(words)
+
+
+_INTS = ("max_t", "iterations", "floor")  # GuidanceConfig's settings besides the weights
+_FLOATS = ("gap", "margin", "rate")
 
 
 class _Normalizer(Protocol):
@@ -211,8 +220,10 @@ class GuidanceHook:
     iterations: int = 2
     floor: int = 0  # at the last guided step, also ``floor_lift`` (GuidanceConfig.floor)
     gap: float = CONTACT  # GuidanceConfig.gap
+    margin: float = 0.0  # GuidanceConfig.margin
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
-    # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad.
+    # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad. The
+    # energies are squared depths, so (linearised) rate 1 halves a depth and rate 2 removes it.
     rate: float = 0.5
     body: CapsuleBody = field(default_factory=CapsuleBody)
     applied: list[int] = field(default_factory=list)
@@ -244,7 +255,7 @@ class GuidanceHook:
         """Hooks that guide together: the same energy, iterations and rate
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
         return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
-                self.gap, self.points.shape[1:])
+                self.gap, self.margin, self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -296,7 +307,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
             fut = fut.requires_grad_(True)
             with section("guidance: energy"):
                 e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
-                           first.weights, scale, first.gap)  # (B,)
+                           first.weights, scale, first.gap, first.margin)  # (B,)
             if not bool((e > 0).any()):  # nothing to lower: no gradient needed
                 fut = fut.detach()
                 break
@@ -342,7 +353,8 @@ class GuidanceMode:
         c = self.config
         steps = scheduled_steps(schedule, until=c.max_t)
         return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf, steps,
-                            c.weights, c.iterations, floor=c.floor, gap=c.gap)
+                            c.weights, c.iterations, floor=c.floor, gap=c.gap,
+                            margin=c.margin, rate=c.rate)
 
 
 @dataclass

@@ -202,7 +202,10 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 8
+    assert len(GuidanceConfig().spec(full=True).split()) == 10
+    pushed = GuidanceConfig.parse("margin=0.01 rate=2")
+    assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
+        pushed.spec()) == pushed
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
     m, norm, _ = _window(penetrating=True)
@@ -321,3 +324,24 @@ def test_the_contact_gap_is_how_near_the_held_object_is_pulled(cube):
     tight = energy(BODY, m, _cube_points(), cube, torch.ones(1), w, gap=near - 0.005).detach()
     assert 0.02 < near < 0.2 and float(loose) == 0
     assert float(tight) == pytest.approx(0.005 ** 2, rel=0.2)  # the frames' mean gap^2
+
+
+def test_the_margin_keeps_pushing_until_the_object_is_that_far_out_of_the_body(cube):
+    j = _still(3)
+    c = BODY.capsules(j)
+    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
+    front = chest + torch.tensor([float(c.r[0, 0, BONE["chest"]]), 0.0, 0.0])  # its surface
+    w = _only(object_into_body=1.0)
+    one = torch.zeros(1, 1, 3)  # a single object point, at the cube's origin
+
+    def at(gap: float, margin: float) -> tuple[float, torch.Tensor]:
+        t, m = _at(j, front + torch.tensor([gap, 0.0, 0.0]))
+        e = energy(BODY, m, one, cube, torch.zeros(1), w, margin=margin).sum()
+        (g,) = torch.autograd.grad(e, t)
+        return float(e.detach()), g
+
+    assert at(0.004, 0.0)[0] == 0  # 4 mm out of the chest: nothing to lower without a margin
+    e, g = at(0.004, 0.01)
+    assert e == pytest.approx(0.006 ** 2, rel=0.05)  # 6 mm short of the 1 cm margin
+    assert (-g[0, :, 0] > 0).all()  # pushed forwards, further out
+    assert at(0.012, 0.01)[0] == 0  # beyond the margin: nothing
