@@ -42,16 +42,21 @@ CANDIDATES = (
     ("the same, contact weight 16", "gap=0.01 contact=16"),
     ("the same, the hand pulled onto the object (served)", ""),
 )
-# The same screen of the served recipe (session 9): a margin the penetration terms push
-# points out to, the whole Gauss-Newton step, and fewer noise levels (the cost).
+# The same screen of the served recipe (session 9): a margin the object's points are pushed
+# out of the body to, the Gauss-Newton step that removes a depth, the hand pulled onto the
+# object in every frame the forecast brings it near (not only where the past ends holding),
+# and fewer noise levels (the cost).
 SERVED_CANDIDATES = (
     ("served (session 6's choice)", ""),
-    ("+ 1 cm margin", "margin=0.01"),
-    ("+ 1 cm margin, the Gauss-Newton step that removes a depth", "margin=0.01 rate=2"),
+    ("+ 1 cm margin, rate 2", "margin=0.01 rate=2"),
+    ("+ reach 5 cm", "reach=0.05"),
+    ("+ reach 10 cm", "reach=0.1"),
+    ("+ 1 cm margin, rate 2, reach 5 cm", "margin=0.01 rate=2 reach=0.05"),
     ("the last noise level only", "max_t=0"),
-    ("the last noise level only, 1 cm margin, rate 2", "max_t=0 margin=0.01 rate=2"),
-    ("the last noise level only, 1 cm margin, rate 2, 3 iterations",
-     "max_t=0 margin=0.01 rate=2 iterations=3"),
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm",
+     "max_t=0 margin=0.01 rate=2 reach=0.05"),
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, 3 iterations",
+     "max_t=0 margin=0.01 rate=2 reach=0.05 iterations=3"),
 )
 # name, training overrides, sampler (name, temperature, hold), candidates
 RECIPES = {

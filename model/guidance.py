@@ -60,12 +60,14 @@ Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each wi
 
 def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
            holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None,
-           gap: float = CONTACT, margin: float = 0.0) -> torch.Tensor:
+           gap: float = CONTACT, margin: float = 0.0, reach: float = 0.0) -> torch.Tensor:
     """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
     z = 0): each term the mean over frames and points of squared penetration depths (m^2;
     the hands' and forearms' surface points inside the object, the object's points inside
     the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
-    of the hands' nearest surface point's distance to the object beyond ``gap``. ``sdf``: the
+    of the hands' nearest surface point's distance to the object beyond ``gap`` (and, with
+    ``reach`` > 0, in every frame whose nearest hand point is within ``reach`` of it: a
+    contact the forecast itself makes). ``sdf``: the
     object's grid, or (grid, row indices) for rows of several objects. ``margin`` (m): the
     object-into-body term counts an object point as inside until it is this far out of the
     body (0: the surface), so that its steps carry points out, not just onto the surface (the
@@ -90,10 +92,15 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     if weights.ground:
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
-    if weights.contact and bool(holding.any()):
+    if weights.contact and (reach > 0 or bool(holding.any())):
         hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
-        beyond = (marker_object_distance(hands, wp).amin(-1) - gap).clamp(min=0)  # (B, F)
-        total = total + weights.contact * (beyond ** 2).mean(1) * holding
+        near = marker_object_distance(hands, wp).amin(-1)  # (B, F)
+        beyond = (near - gap).clamp(min=0)
+        if reach > 0:  # the frames that hold: the whole row, or where the hand reaches
+            frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
+            total = total + weights.contact * (beyond ** 2 * frames).mean(1)
+        else:
+            total = total + weights.contact * (beyond ** 2).mean(1) * holding
     return total
 
 
@@ -159,13 +166,14 @@ class GuidanceConfig:
     floor: int = 3
     gap: float = 0.0  # m: the contact term pulls a holding hand this near the object
     margin: float = 0.0  # m: the object's points are pushed this far out of the body
+    reach: float = 0.0  # m: a frame whose hand is this near the object holds it (``energy``)
     rate: float = 0.5  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
         (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``gap`` and
-        ``margin`` (m), ``rate``."""
+        ``margin`` and ``reach`` (m), ``rate``."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
@@ -198,7 +206,7 @@ class GuidanceConfig:
 
 
 _INTS = ("max_t", "iterations", "floor")  # GuidanceConfig's settings besides the weights
-_FLOATS = ("gap", "margin", "rate")
+_FLOATS = ("gap", "margin", "reach", "rate")
 
 
 class _Normalizer(Protocol):
@@ -221,6 +229,7 @@ class GuidanceHook:
     floor: int = 0  # at the last guided step, also ``floor_lift`` (GuidanceConfig.floor)
     gap: float = CONTACT  # GuidanceConfig.gap
     margin: float = 0.0  # GuidanceConfig.margin
+    reach: float = 0.0  # GuidanceConfig.reach
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad. The
     # energies are squared depths, so (linearised) rate 1 halves a depth and rate 2 removes it.
@@ -255,7 +264,7 @@ class GuidanceHook:
         """Hooks that guide together: the same energy, iterations and rate
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
         return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
-                self.gap, self.margin, self.points.shape[1:])
+                self.gap, self.margin, self.reach, self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -307,7 +316,8 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
             fut = fut.requires_grad_(True)
             with section("guidance: energy"):
                 e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
-                           first.weights, scale, first.gap, first.margin)  # (B,)
+                           first.weights, scale, first.gap, first.margin,
+                           first.reach)  # (B,)
             if not bool((e > 0).any()):  # nothing to lower: no gradient needed
                 fut = fut.detach()
                 break
@@ -354,7 +364,7 @@ class GuidanceMode:
         steps = scheduled_steps(schedule, until=c.max_t)
         return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf, steps,
                             c.weights, c.iterations, floor=c.floor, gap=c.gap,
-                            margin=c.margin, rate=c.rate)
+                            margin=c.margin, reach=c.reach, rate=c.rate)
 
 
 @dataclass

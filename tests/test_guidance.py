@@ -202,7 +202,7 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 10
+    assert len(GuidanceConfig().spec(full=True).split()) == 11
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
@@ -345,3 +345,24 @@ def test_the_margin_keeps_pushing_until_the_object_is_that_far_out_of_the_body(c
     assert e == pytest.approx(0.006 ** 2, rel=0.05)  # 6 mm short of the 1 cm margin
     assert (-g[0, :, 0] > 0).all()  # pushed forwards, further out
     assert at(0.012, 0.01)[0] == 0  # beyond the margin: nothing
+
+
+def test_reach_pulls_only_the_frames_whose_hand_the_forecast_brings_near(cube):
+    j = _still(3)
+    c = BODY.capsules(j)
+    hand, r = c.b[0, 0, BONE["l_hand"]], float(c.r[0, 0, BONE["l_hand"]])
+    hands = BODY.surface_grid(j, only=GUIDED_CAPSULES[:2])
+    # The cube's face 4 cm beyond the hand's tip in frame 0, 30 cm in frames 1 and 2.
+    offsets = torch.tensor([[0.0, 0.04, 0.0], [0.0, 0.3, 0.0], [0.0, 0.3, 0.0]])
+    centres = hand + torch.tensor([0.0, HALF + r, 0.0]) + offsets
+    t = centres[None].clone().requires_grad_(True)
+    m = Motion(j, torch.eye(3).expand(1, 3, 3, 3), t)
+    near = marker_object_distance(hands, object_points_world(m, _cube_points())).amin(-1)[0]
+    assert float(near[0].detach()) < 0.05 < 0.2 < float(near[1].detach())
+    w, free = _only(contact=1.0), torch.zeros(1)  # the past does not end holding it
+    assert float(energy(BODY, m, _cube_points(), cube, free, w, gap=0.0).detach()) == 0
+    e = energy(BODY, m, _cube_points(), cube, free, w, gap=0.0, reach=0.05).sum()
+    (g,) = torch.autograd.grad(e, t)
+    assert float(e.detach()) == pytest.approx(float(near[0].detach()) ** 2 / 3, rel=1e-4)
+    assert torch.dot(-g[0, 0], hand - centres[0]) > 0  # frame 0 pulled to the hand
+    assert (g[0, 1:] == 0).all()  # the far frames are left alone
