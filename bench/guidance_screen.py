@@ -57,6 +57,25 @@ SERVED_CANDIDATES = (
      "max_t=0 margin=0.01 rate=2 reach=0.05"),
     ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, 3 iterations",
      "max_t=0 margin=0.01 rate=2 reach=0.05 iterations=3"),
+    ("+ 1 cm margin, rate 2, the object's 256 points (64 before)",
+     "margin=0.01 rate=2 points=256"),
+    ("+ 1 cm margin, rate 2, reach 5 cm, 256 points", "margin=0.01 rate=2 reach=0.05 points=256"),
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, 256 points",
+     "max_t=0 margin=0.01 rate=2 reach=0.05 points=256"),
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, the whole body",
+     "max_t=0 margin=0.01 rate=2 reach=0.05 whole_body=1"),
+    # The pull onto the object pushes the object into the hand and arm (one Gauss-Newton
+    # step follows the sum of the terms): the penetration terms weighted up against it.
+    ("the last noise level only, 1 cm margin, rate 2, object out of body 16",
+     "max_t=0 margin=0.01 rate=2 object_into_body=16"),
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, object out of body 16",
+     "max_t=0 margin=0.01 rate=2 reach=0.05 object_into_body=16"),
+    ("the same, 3 iterations", "max_t=0 margin=0.01 rate=2 reach=0.05 object_into_body=16 "
+     "iterations=3"),
+    ("the same (2 iterations), body out of object 4 too",
+     "max_t=0 margin=0.01 rate=2 reach=0.05 object_into_body=16 body_into_object=4"),
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, pulled to 1 cm",
+     "max_t=0 margin=0.01 rate=2 reach=0.05 gap=0.01"),
 )
 # name, training overrides, sampler (name, temperature, hold), candidates
 RECIPES = {

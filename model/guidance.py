@@ -39,6 +39,8 @@ from model.timing import section
 # The body parts that handle objects, whose surface guidance keeps out of the object: the
 # hands first (the contact term uses their points), then the forearms.
 GUIDED_CAPSULES = [BONE[n] for n in ("l_hand", "r_hand", "l_forearm", "r_forearm")]
+# The same first, then every other capsule (``GuidanceConfig.whole_body``).
+WHOLE_BODY = GUIDED_CAPSULES + [k for k in BONE.values() if k not in GUIDED_CAPSULES]
 
 
 @dataclass(frozen=True)
@@ -60,14 +62,16 @@ Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each wi
 
 def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
            holding: torch.Tensor, weights: Weights, scale: torch.Tensor | None = None,
-           gap: float = CONTACT, margin: float = 0.0, reach: float = 0.0) -> torch.Tensor:
+           gap: float = CONTACT, margin: float = 0.0, reach: float = 0.0,
+           whole_body: bool = False) -> torch.Tensor:
     """The guidance energy (B,) of future frames m (B, F) in the canonical frame (floor
     z = 0): each term the mean over frames and points of squared penetration depths (m^2;
     the hands' and forearms' surface points inside the object, the object's points inside
     the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
     of the hands' nearest surface point's distance to the object beyond ``gap`` (and, with
     ``reach`` > 0, in every frame whose nearest hand point is within ``reach`` of it: a
-    contact the forecast itself makes). ``sdf``: the
+    contact the forecast itself makes). ``whole_body``: the body's points inside the object
+    are every capsule's, not only the hands' and forearms'. ``sdf``: the
     object's grid, or (grid, row indices) for rows of several objects. ``margin`` (m): the
     object-into-body term counts an object point as inside until it is this far out of the
     body (0: the surface), so that its steps carry points out, not just onto the surface (the
@@ -75,7 +79,8 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
     c = body.capsules(m.joints, scale)  # one capsule set for every term
-    arms = body.surface_grid(m.joints, only=GUIDED_CAPSULES, capsules=c)  # (B, F, N, 3)
+    arms = body.surface_grid(m.joints, only=WHOLE_BODY if whole_body else GUIDED_CAPSULES,
+                             capsules=c)  # (B, F, N, 3)
     if weights.body_into_object:
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
                              arms - m.object_translation[:, :, None])
@@ -167,12 +172,15 @@ class GuidanceConfig:
     gap: float = 0.0  # m: the contact term pulls a holding hand this near the object
     margin: float = 0.0  # m: the object's points are pushed this far out of the body
     reach: float = 0.0  # m: a frame whose hand is this near the object holds it (``energy``)
+    points: int = HOOK_POINTS  # how many of the request's object points the energy sees
+    whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
     rate: float = 0.5  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
-        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``gap`` and
+        (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``points``,
+        ``whole_body`` (0 or 1), ``gap`` and
         ``margin`` and ``reach`` (m), ``rate``."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
@@ -205,7 +213,8 @@ class GuidanceConfig:
         return " ".join(words)
 
 
-_INTS = ("max_t", "iterations", "floor")  # GuidanceConfig's settings besides the weights
+# GuidanceConfig's settings besides the weights
+_INTS = ("max_t", "iterations", "floor", "points", "whole_body")
 _FLOATS = ("gap", "margin", "reach", "rate")
 
 
@@ -230,6 +239,7 @@ class GuidanceHook:
     gap: float = CONTACT  # GuidanceConfig.gap
     margin: float = 0.0  # GuidanceConfig.margin
     reach: float = 0.0  # GuidanceConfig.reach
+    whole_body: bool = False  # GuidanceConfig.whole_body
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad. The
     # energies are squared depths, so (linearised) rate 1 halves a depth and rate 2 removes it.
@@ -264,7 +274,7 @@ class GuidanceHook:
         """Hooks that guide together: the same energy, iterations and rate
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
         return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
-                self.gap, self.margin, self.reach, self.points.shape[1:])
+                self.gap, self.margin, self.reach, self.whole_body, self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -317,7 +327,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
             with section("guidance: energy"):
                 e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
                            first.weights, scale, first.gap, first.margin,
-                           first.reach)  # (B,)
+                           first.reach, first.whole_body)  # (B,)
             if not bool((e > 0).any()):  # nothing to lower: no gradient needed
                 fut = fut.detach()
                 break
@@ -362,9 +372,10 @@ class GuidanceMode:
              schedule: Schedule) -> GuidanceHook:
         c = self.config
         steps = scheduled_steps(schedule, until=c.max_t)
-        return GuidanceHook(normalizer, past, points[:, :HOOK_POINTS], self.sdf, steps,
+        return GuidanceHook(normalizer, past, points[:, :c.points], self.sdf, steps,
                             c.weights, c.iterations, floor=c.floor, gap=c.gap,
-                            margin=c.margin, reach=c.reach, rate=c.rate)
+                            margin=c.margin, reach=c.reach, whole_body=bool(c.whole_body),
+                            rate=c.rate)
 
 
 @dataclass

@@ -202,7 +202,7 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 11
+    assert len(GuidanceConfig().spec(full=True).split()) == 13
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
@@ -366,3 +366,17 @@ def test_reach_pulls_only_the_frames_whose_hand_the_forecast_brings_near(cube):
     assert float(e.detach()) == pytest.approx(float(near[0].detach()) ** 2 / 3, rel=1e-4)
     assert torch.dot(-g[0, 0], hand - centres[0]) > 0  # frame 0 pulled to the hand
     assert (g[0, 1:] == 0).all()  # the far frames are left alone
+
+
+def test_whole_body_keeps_a_leg_out_of_the_object_where_the_arms_term_sees_nothing(cube):
+    j = _still(3)
+    c = BODY.capsules(j)
+    shin = 0.5 * (c.a[0, 0, BONE["l_shank"]] + c.b[0, 0, BONE["l_shank"]])
+    centre = shin + torch.tensor([HALF, 0.0, 0.0])  # its back face through the left shin
+    t, m = _at(j, centre)
+    w, free = _only(body_into_object=1.0), torch.zeros(1)
+    arms = energy(BODY, m, _cube_points(), cube, free, w)
+    assert float(arms.detach()) == 0  # no hand or forearm point is inside the cube
+    e = energy(BODY, m, _cube_points(), cube, free, w, whole_body=True).sum()
+    (g,) = torch.autograd.grad(e, t)
+    assert float(e.detach()) > 0 and -g[0, 0, 0] > 0  # the cube pushed forwards, off the shin
