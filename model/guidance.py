@@ -160,21 +160,23 @@ class GuidanceConfig:
     frame as far as it sinks, 2 held from the first frame that sinks, 3 each joint clamped
     to its height, ``floor_clamp``)."""
 
-    # The defaults are the ones the folds chose (docs/physics.md): the object kept out of
-    # the body and the hand on the held object four times the other terms' weight, the three
-    # last noise levels of the corrector's schedule (t <= 100 of 1000), each joint clamped
-    # above the floor at the last step, a holding hand's surface pulled onto the object.
-    weights: Weights = field(default_factory=lambda: Weights(object_into_body=4.0,
+    # The defaults are the ones the folds chose (docs/physics.md; session 6's screen, then
+    # session 9's of the served recipe): the last noise level of the corrector's schedule
+    # only (t = 0), two Gauss-Newton steps that would each remove a depth (rate 2), the
+    # object's points pushed 1 cm out of the body at 16 times the weight of the other terms,
+    # the hand pulled onto the object (weight 4) in every frame where the past ends holding
+    # it or the forecast brings a hand within 5 cm of it, each joint clamped above the floor.
+    weights: Weights = field(default_factory=lambda: Weights(object_into_body=16.0,
                                                              contact=4.0))
-    max_t: int = 100
+    max_t: int = 0
     iterations: int = 2
     floor: int = 3
     gap: float = 0.0  # m: the contact term pulls a holding hand this near the object
-    margin: float = 0.0  # m: the object's points are pushed this far out of the body
-    reach: float = 0.0  # m: a frame whose hand is this near the object holds it (``energy``)
+    margin: float = 0.01  # m: the object's points are pushed this far out of the body
+    reach: float = 0.05  # m: a frame whose hand is this near the object holds it (``energy``)
+    rate: float = 2.0  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
     points: int = HOOK_POINTS  # how many of the request's object points the energy sees
     whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
-    rate: float = 0.5  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
 
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
