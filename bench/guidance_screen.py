@@ -23,6 +23,10 @@ from model.data import default_data_root
 from model.guidance import GuidanceConfig
 from model.tasks import crossval
 
+# Every candidate's words are read over session 6's default (what each row says it changes
+# is relative to it), so that the rows stay the configs they were when the default moves on.
+SESSION6 = ("object_into_body=4 contact=4 max_t=100 iterations=2 floor=3 gap=0 margin=0 "
+            "reach=0 rate=0.5 points=64 whole_body=0")
 # (what it tries, its words). The first version's guidance first; the served default last.
 CANDIDATES = (
     ("first version: 10 noise levels (t <= 500), equal weights, no floor step",
@@ -40,14 +44,14 @@ CANDIDATES = (
     ("3 noise levels, clamp, object-out-of-body and contact weights 4", "gap=0.05"),
     ("the same, the hand pulled within 1 cm of the object (5 cm before)", "gap=0.01"),
     ("the same, contact weight 16", "gap=0.01 contact=16"),
-    ("the same, the hand pulled onto the object (served)", ""),
+    ("the same, the hand pulled onto the object (served from session 6)", ""),
 )
 # The same screen of the served recipe (session 9): a margin the object's points are pushed
 # out of the body to, the Gauss-Newton step that removes a depth, the hand pulled onto the
 # object in every frame the forecast brings it near (not only where the past ends holding),
 # and fewer noise levels (the cost).
 SERVED_CANDIDATES = (
-    ("served (session 6's choice)", ""),
+    ("served before (session 6's choice)", ""),
     ("+ 1 cm margin, rate 2", "margin=0.01 rate=2"),
     ("+ reach 5 cm", "reach=0.05"),
     ("+ reach 10 cm", "reach=0.1"),
@@ -68,7 +72,7 @@ SERVED_CANDIDATES = (
     # step follows the sum of the terms): the penetration terms weighted up against it.
     ("the last noise level only, 1 cm margin, rate 2, object out of body 16",
      "max_t=0 margin=0.01 rate=2 object_into_body=16"),
-    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, object out of body 16",
+    ("the last noise level only, 1 cm margin, rate 2, reach 5 cm, object out of body 16 (served)",
      "max_t=0 margin=0.01 rate=2 reach=0.05 object_into_body=16"),
     ("the same, 3 iterations", "max_t=0 margin=0.01 rate=2 reach=0.05 object_into_body=16 "
      "iterations=3"),
@@ -122,7 +126,8 @@ def main() -> int:
     base = rows_for(args.recipe, args.folds, "diffusion", "", args.data)
     table = [("ground truth", mean_row(base, "ground truth")),
              ("no correction", mean_row(base, "diffusion without correction"))]
-    for what, words in RECIPES[args.recipe][3]:
+    for what, change in RECIPES[args.recipe][3]:
+        words = f"{SESSION6} {change}"
         per_fold = rows_for(args.recipe, args.folds, "guidance", words, args.data)
         table.append((f"{what}: `{GuidanceConfig.parse(words).spec(full=True)}`",
                       mean_row(per_fold, "physics guidance")))
