@@ -70,12 +70,12 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     the body, the body's capsules below the floor) or, for rows that ``holding`` (B,) marks,
     of the hands' nearest surface point's distance to the object beyond ``gap`` (and, with
     ``reach`` > 0, in every frame whose nearest hand point is within ``reach`` of it: a
-    contact the forecast itself makes). ``whole_body``: the body's points inside the object
-    are every capsule's, not only the hands' and forearms'. ``sdf``: the
-    object's grid, or (grid, row indices) for rows of several objects. ``margin`` (m): the
-    object-into-body term counts an object point as inside until it is this far out of the
-    body (0: the surface), so that its steps carry points out, not just onto the surface (the
-    body-into-object term has none: it would fight the contact term's pull onto the object)."""
+    contact the forecast itself makes). ``sdf``: the object's grid, or (grid, row indices)
+    for rows of several objects. ``margin`` (m): the object-into-body term counts an object
+    point as inside until it is this far out of the body (0: the surface), so that its steps
+    carry points out, not just onto the surface (the body-into-object term has none: it would
+    fight the contact term's pull onto the object). ``whole_body``: the body's points kept
+    out of the object are every capsule's, not only the hands' and forearms'."""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
     c = body.capsules(m.joints, scale)  # one capsule set for every term
@@ -178,12 +178,22 @@ class GuidanceConfig:
     points: int = HOOK_POINTS  # how many of the request's object points the energy sees
     whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
 
+    def __post_init__(self) -> None:
+        bad = [f"{k}={getattr(self, k)}" for k, ok in (
+            ("max_t", self.max_t >= 0), ("iterations", self.iterations >= 0),
+            ("floor", self.floor in (0, 1, 2, 3)), ("points", self.points >= 1),
+            ("whole_body", self.whole_body in (0, 1)), ("gap", self.gap >= 0),
+            ("margin", self.margin >= 0), ("reach", self.reach >= 0), ("rate", self.rate > 0))
+            if not ok]
+        if bad:
+            raise ValueError(f"guidance setting out of range: {' '.join(bad)}")
+
     @staticmethod
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
         (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``points``,
-        ``whole_body`` (0 or 1), ``gap`` and
-        ``margin`` and ``reach`` (m), ``rate``."""
+        ``whole_body`` (0 or 1), ``gap``, ``margin`` and ``reach`` (m), ``rate``; values out
+        of range are refused."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)

@@ -208,6 +208,9 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
         pushed.spec()) == pushed
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
+    for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4"):
+        with pytest.raises(ValueError, match=wrong.split("=")[0]):
+            GuidanceConfig.parse(wrong)
     m, norm, _ = _window(penetrating=True)
     sched = respace(cosine(), 50)
     full = GuidanceMode(cube, GuidanceConfig.parse("max_t=500")).hook(
