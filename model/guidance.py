@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 
@@ -197,7 +197,7 @@ class GuidanceConfig:
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
-        rest: dict[str, int | float] = {}
+        rest: dict[str, Any] = {}
         for w in words:
             key, eq, value = w.partition("=")
             if not eq or not value:
