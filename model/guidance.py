@@ -101,11 +101,9 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
         hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
         near = marker_object_distance(hands, wp).amin(-1)  # (B, F)
         beyond = (near - gap).clamp(min=0)
-        if reach > 0:  # the frames that hold: the whole row, or where the hand reaches
-            frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
-            total = total + weights.contact * (beyond ** 2 * frames).mean(1)
-        else:
-            total = total + weights.contact * (beyond ** 2).mean(1) * holding
+        # The frames that hold (0 or 1): the whole row's, or where the hand reaches.
+        frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
+        total = total + weights.contact * (beyond ** 2 * frames).mean(1)
     return total
 
 
@@ -225,9 +223,9 @@ class GuidanceConfig:
         return " ".join(words)
 
 
-# GuidanceConfig's settings besides the weights
-_INTS = ("max_t", "iterations", "floor", "points", "whole_body")
-_FLOATS = ("gap", "margin", "reach", "rate")
+# GuidanceConfig's settings besides the weights, by type, in their order.
+_INTS = tuple(f.name for f in dataclasses.fields(GuidanceConfig) if f.type == "int")
+_FLOATS = tuple(f.name for f in dataclasses.fields(GuidanceConfig) if f.type == "float")
 
 
 class _Normalizer(Protocol):
