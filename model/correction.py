@@ -314,10 +314,14 @@ class CorrectionMode:
     corrector: Corrector
     relative: bool = True
     scheduled: bool = True  # False: every second-half step, and no gate
+    # The schedule's noise levels up to this original timestep (``scheduled_steps``' until;
+    # None: up to T/2, the paper's 11 of 1000).
+    max_t: int | None = None
 
     def hook(self, normalizer: _Normalizer, past: Motion, points: torch.Tensor,
              schedule: Schedule) -> CorrectionHook:
-        steps = scheduled_steps(schedule) if self.scheduled else second_half_steps(schedule)
+        steps = (scheduled_steps(schedule, until=self.max_t) if self.scheduled
+                 else second_half_steps(schedule))
         # The points are a random subset already; 64 of them suffice for contact and
         # penetration tests and keep the hook cheap.
         return CorrectionHook(self.corrector, normalizer, past, points[:, :HOOK_POINTS], steps,

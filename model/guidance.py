@@ -19,7 +19,14 @@ from typing import Any, Protocol
 
 import torch
 
-from model.body import BONE, END_SEGMENTS, HAND_MARKERS, SURFACE_PER_CAPSULE, CapsuleBody
+from model.body import (
+    BONE,
+    END_SEGMENTS,
+    HAND_MARKERS,
+    SURFACE_PER_CAPSULE,
+    CapsuleBody,
+    capsule_sdf,
+)
 from model.correction import (
     CONTACT,
     HOOK_POINTS,
@@ -150,6 +157,35 @@ def floor_clamp(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None)
     return Motion(joints, m.object_rotation, m.object_translation)
 
 
+def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float = 0.0,
+             iterations: int = 3, scale: torch.Tensor | None = None) -> Motion:
+    """m (B, F) with each frame's object moved rigidly (its translation only) out of the
+    body: ``iterations`` Gauss-Newton steps on the frame's translation that carry its points
+    (B, P, 3) inside the capsule body, or nearer than ``margin`` (m) to its surface, out to
+    ``margin`` (the least-squares step over those points, each along its outward normal).
+    Frames with no such point keep their translation; with none in any frame, m itself is
+    returned. The body is not moved: the pose the forecast gives the hands and arms stays."""
+    c = body.capsules(m.joints, scale)
+    t = m.object_translation
+    moved = False
+    ridge = 1e-4 * torch.eye(3, dtype=t.dtype)  # keeps a step along no point's normal at 0
+    for _ in range(iterations):
+        with torch.enable_grad():
+            wp = object_points_world(Motion(m.joints, m.object_rotation, t),
+                                     points).detach().requires_grad_(True)
+            d = capsule_sdf(c, wp)  # (B, F, P)
+            (normal,) = torch.autograd.grad(d.sum(), wp)  # each point's own gradient
+        short = (margin - d.detach()).clamp(min=0)  # how far each point must move out
+        if not bool((short > 0).any()):
+            break
+        active = (short > 0).to(t.dtype)
+        jtj = torch.einsum("bfp,bfpi,bfpj->bfij", active, normal, normal) + ridge
+        step = torch.linalg.solve(jtj, torch.einsum("bfp,bfpi->bfi", short, normal))
+        t = t + step
+        moved = True
+    return Motion(m.joints, m.object_rotation, t) if moved else m
+
+
 @dataclass(frozen=True)
 class GuidanceConfig:
     """How guidance runs: the terms' weights, the steps it runs at (the corrector's schedule
@@ -175,12 +211,14 @@ class GuidanceConfig:
     rate: float = 2.0  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
     points: int = HOOK_POINTS  # how many of the request's object points the energy sees
     whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
+    push: int = 0  # at the last guided step, this many ``push_out`` iterations (0: none)
 
     def __post_init__(self) -> None:
         bad = [f"{k}={getattr(self, k)}" for k, ok in (
             ("max_t", self.max_t >= 0), ("iterations", self.iterations >= 0),
             ("floor", self.floor in (0, 1, 2, 3)), ("points", self.points >= 1),
-            ("whole_body", self.whole_body in (0, 1)), ("gap", self.gap >= 0),
+            ("whole_body", self.whole_body in (0, 1)), ("push", self.push >= 0),
+            ("gap", self.gap >= 0),
             ("margin", self.margin >= 0), ("reach", self.reach >= 0), ("rate", self.rate > 0))
             if not ok]
         if bad:
@@ -190,8 +228,8 @@ class GuidanceConfig:
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
         (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``points``,
-        ``whole_body`` (0 or 1), ``gap``, ``margin`` and ``reach`` (m), ``rate``; values out
-        of range are refused."""
+        ``whole_body`` (0 or 1), ``push``, ``gap``, ``margin`` and ``reach`` (m), ``rate``;
+        values out of range are refused."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
         weights: dict[str, float] = dataclasses.asdict(base.weights)
@@ -250,6 +288,7 @@ class GuidanceHook:
     margin: float = 0.0  # GuidanceConfig.margin
     reach: float = 0.0  # GuidanceConfig.reach
     whole_body: bool = False  # GuidanceConfig.whole_body
+    push: int = 0  # at the last guided step, also ``push_out`` (GuidanceConfig.push)
     # Each iteration takes the Gauss-Newton step that would bring the row's energy this
     # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad. The
     # energies are squared depths, so (linearised) rate 1 halves a depth and rate 2 removes it.
@@ -271,11 +310,16 @@ class GuidanceHook:
         return self._past_state
 
     def due(self, info: StepInfo) -> bool:
-        return info.index in self.steps and (self.weights.any() or self.lifts(info))
+        return info.index in self.steps and (self.weights.any() or self.lifts(info)
+                                             or self.pushes(info))
 
     def lifts(self, info: StepInfo) -> bool:
         """Whether this step lifts the body onto the floor: the last guided one."""
         return bool(self.floor) and info.index == min(self.steps, default=-1)
+
+    def pushes(self, info: StepInfo) -> bool:
+        """Whether this step pushes the object out of the body: the last guided one."""
+        return bool(self.push) and info.index == min(self.steps, default=-1)
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return guide_many([(self, x0, info)])[0]
@@ -284,7 +328,8 @@ class GuidanceHook:
         """Hooks that guide together: the same energy, iterations and rate
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
         return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
-                self.gap, self.margin, self.reach, self.whole_body, self.points.shape[1:])
+                self.gap, self.margin, self.reach, self.whole_body, self.push,
+                self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -317,6 +362,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     share = per_row(sizes, [h.rate * (1 - info.t / info.num_train_timesteps)
                             for h, _, info in calls])
     lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
+    push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()
     states = [h.past_state() for h, _, _ in calls]
     scale = torch.cat([st[0] for st in states])
     holding = torch.cat([st[1] for st in states])
@@ -355,6 +401,18 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
                 moved |= changed
                 fut = torch.where(changed[:, None, None], lifted.to_features(), fut)
+    if bool(push.any()):
+        with section("guidance: push out"):
+            m = Motion.from_features(fut)
+            pushed = push_out(first.body, m, points, first.margin, first.push)
+            if pushed is not m:
+                changed = push & (pushed.object_translation != m.object_translation
+                                  ).flatten(1).any(1)
+                moved |= changed
+                # Only the translation's features: the rotation's stay as they were.
+                fut = fut.clone()
+                fut[..., -3:] = torch.where(changed[:, None, None],
+                                            pushed.object_translation, m.object_translation)
     out = []
     start = 0
     for (h, x0, info), n in zip(calls, sizes, strict=True):
@@ -385,7 +443,7 @@ class GuidanceMode:
         return GuidanceHook(normalizer, past, points[:, :c.points], self.sdf, steps,
                             c.weights, c.iterations, floor=c.floor, gap=c.gap,
                             margin=c.margin, reach=c.reach, whole_body=bool(c.whole_body),
-                            rate=c.rate)
+                            push=c.push, rate=c.rate)
 
 
 @dataclass

@@ -360,7 +360,8 @@ class Engine:
         return value
 
     def _mode(self, correction: str, sdf: SDFGrid) -> CorrectionMode | GuidanceMode | Both | None:
-        corrector = CorrectionMode(self.corrector) if self.corrector else None
+        corrector = (CorrectionMode(self.corrector, max_t=self.settings.corrector_max_t)
+                     if self.corrector else None)
         if correction == "corrector":
             return corrector
         if correction == "guidance":

@@ -76,6 +76,10 @@ class Settings(BaseSettings):
         "forecast object still until a forecast wrist comes this near it (an object nobody "
         "touches does not move; model.geometry.hold_until_touched; 0.2: the cross-validated "
         "choice, docs/generalisation.md); 0: off")
+    corrector_max_t: int = Field(
+        500, ge=0, le=999, description="the interaction corrector runs at its schedule's noise "
+        "levels up to this original timestep (of 1000; 500: the paper's, 11 noise levels; "
+        "model.correction.scheduled_steps)")
     guidance: str = Field("", description="guidance's settings as KEY=VALUE words over the "
                           "cross-validated default (model.guidance.GuidanceConfig.parse: a "
                           "term's weight such as contact=2, max_t, iterations, floor); empty: "

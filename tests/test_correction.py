@@ -4,6 +4,7 @@ from model import rotations
 from model.body import HAND_MARKERS, MARKER_NAMES, CapsuleBody
 from model.correction import (
     CorrectionHook,
+    CorrectionMode,
     Corrector,
     blend,
     choose_reference,
@@ -96,6 +97,28 @@ def test_schedule_maps_onto_respacings():
             assert min(abs(t - target) for t in ts) <= spacing / 2 + 1
     half = second_half_steps(respace(cosine(), 50))
     assert all(int(respace(cosine(), 50).timesteps[i]) <= 500 for i in half)
+
+
+def test_the_correctors_schedule_can_stop_at_a_lower_noise_level():
+    from service.settings import Settings
+
+    s = respace(cosine(), 50)
+    net = InteractionPredictor(CorrectorConfig(hidden=8, blocks=1))
+    m = Motion.from_sequences([procedural.carry(frames=PAST + 25)])
+    norm = Normalizer(torch.zeros(m.to_features().shape[-1]),
+                      torch.ones(m.to_features().shape[-1]))
+    points = torch.from_numpy(procedural.box_points(BOX, count=64))[None]
+
+    def levels(mode: CorrectionMode) -> list[int]:
+        hook = mode.hook(norm, m.frame_slice(0, PAST), points, s)
+        return sorted(int(s.timesteps[i]) for i in hook.steps)
+
+    paper = levels(CorrectionMode(Corrector(net)))
+    low = levels(CorrectionMode(Corrector(net), max_t=100))
+    assert len(paper) == 11 and max(paper) >= 480  # up to T/2
+    assert len(low) == 3 and max(low) <= 120 and set(low) <= set(paper)  # 0, 50, 100's
+    assert Settings().corrector_max_t == 500 and Settings(corrector_max_t=100).corrector_max_t \
+        == 100
 
 
 def _hook(gate: bool, steps, relative=True):

@@ -25,6 +25,7 @@ from model.guidance import (
     floor_clamp,
     floor_lift,
     guide_many,
+    push_out,
 )
 from model.hoi import FEATURE_DIMS, FUTURE, JOINT, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
@@ -202,13 +203,13 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 13
+    assert len(GuidanceConfig().spec(full=True).split()) == 14
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
-    for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4"):
+    for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4", "push=-1"):
         with pytest.raises(ValueError, match=wrong.split("=")[0]):
             GuidanceConfig.parse(wrong)
     m, norm, _ = _window(penetrating=True)
@@ -383,3 +384,50 @@ def test_whole_body_keeps_a_leg_out_of_the_object_where_the_arms_term_sees_nothi
     e = energy(BODY, m, _cube_points(), cube, free, w, whole_body=True).sum()
     (g,) = torch.autograd.grad(e, t)
     assert float(e.detach()) > 0 and -g[0, 0, 0] > 0  # the cube pushed forwards, off the shin
+
+
+def test_push_out_carries_the_object_out_of_the_chest_to_the_margin_and_moves_nothing_else():
+    j = _still(3)
+    c = BODY.capsules(j)
+    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
+    # A 10 cm cube (small enough to meet only the chest): in frames 0 and 1 its back face 3
+    # and 6 cm deep in the chest, in frame 2 clear of it.
+    half = 0.05
+    points = torch.from_numpy(procedural.box_points((2 * half,) * 3, count=200))[None]
+    centres = chest + torch.tensor([[half + r, 0.0, 0.0] for r in (0.0, 0.0, 0.3)])
+    centres[:2, 0] += float(c.r[0, 0, BONE["chest"]]) - torch.tensor([0.03, 0.06])
+    m = Motion(j, torch.eye(3).expand(1, 3, 3, 3), centres[None].clone())
+    before = BODY.signed_distance(j, object_points_world(m, points)).amin(-1)[0]
+    assert float(before[0]) == pytest.approx(-0.03, abs=2e-3)
+    assert float(before[1]) == pytest.approx(-0.06, abs=2e-3) and float(before[2]) > 0.05
+    out = push_out(BODY, m, points, margin=0.01, iterations=4)
+    after = BODY.signed_distance(j, object_points_world(out, points)).amin(-1)[0]
+    # Out of the body, near the margin (each step moves by the active points' mean shortfall,
+    # so it reaches the margin from below).
+    assert (after[:2] > 0.007).all() and (after[:2] < 0.013).all()
+    step = out.object_translation - m.object_translation
+    # Forwards, mostly: the chest's capsule is short and round, so its top cap, met by the
+    # cube's upper edge, also pushes a little up.
+    assert (step[0, :2, 0] > 0.035).all()
+    assert (step[0, :2, 1:].abs() < 0.6 * step[0, :2, :1]).all()
+    assert torch.equal(out.object_translation[:, 2], m.object_translation[:, 2])
+    assert out.joints is m.joints and out.object_rotation is m.object_rotation
+    clear = Motion(j, m.object_rotation, m.object_translation[:, 2:].expand(1, 3, 3))
+    assert push_out(BODY, clear, points, margin=0.01) is clear  # nothing inside: itself
+
+
+def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
+    m, norm, x0 = _window(penetrating=True)
+    hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
+                        _only(), body=BODY, push=3, margin=0.01)
+    assert hook.due(sampling.StepInfo(0, 0, 1000)) and not hook.due(
+        sampling.StepInfo(3, 150, 1000))
+    out = hook(x0, sampling.StepInfo(0, 0, 1000))
+    assert out.applied and torch.equal(out.x0[:, :PAST], x0[:, :PAST])
+    before = Motion.from_features(norm.denormalize(x0)[:, PAST:])
+    after = Motion.from_features(norm.denormalize(out.x0)[:, PAST:])
+    assert torch.allclose(after.joints, before.joints, atol=1e-6)
+    assert torch.allclose(after.object_rotation, before.object_rotation, atol=1e-6)
+    inside = BODY.signed_distance(after.joints, object_points_world(after, _cube_points()))
+    assert float(BODY.signed_distance(before.joints, object_points_world(
+        before, _cube_points())).amin()) < -0.01 and float(inside.amin()) > 0.008

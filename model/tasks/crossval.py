@@ -20,7 +20,13 @@ from pathlib import Path
 from model import metrics
 from model.guidance import GuidanceConfig
 from model.predictor import DEFAULT_STEPS
-from model.tasks.evaluate import VARIANTS, Sampler, add_sampler_arguments, evaluate
+from model.tasks.evaluate import (
+    VARIANTS,
+    Sampler,
+    add_corrector_max_t_argument,
+    add_sampler_arguments,
+    evaluate,
+)
 from model.tasks.train import data_split, run_training
 
 log = logging.getLogger(__name__)
@@ -62,7 +68,8 @@ def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
     rows = evaluate(args.data, ship, f"fold:{fold}", args.horizon, args.samples, args.steps,
                     args.seed, corr, tuple(variants_of(args)), args.stride, args.long_stride,
                     args.folds, require_held_out=True,
-                    guidance=GuidanceConfig.parse(args.guidance), sampler=sampler_of(args))
+                    guidance=GuidanceConfig.parse(args.guidance), sampler=sampler_of(args),
+                    corrector_max_t=args.corrector_max_t)
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
@@ -104,6 +111,8 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
            + (f"--variants {' '.join(args.variants)} " if args.variants else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
+           + (f"--corrector-max-t {args.corrector_max_t} "
+              if args.corrector_max_t is not None else "")
            + (sampler_of(args).argv() + " " if sampler_of(args) != Sampler() else "")
            + (f"--only {' '.join(map(str, args.only))} " if args.only else "")
            + " ".join(args.overrides)).strip()
@@ -144,6 +153,9 @@ def fold_result(args, fold: int) -> dict:
     if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
         spec = GuidanceConfig.parse(args.guidance).spec(full=True)
         asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
+    if args.corrector_max_t is not None and {"full", "no-relative", "both"} & set(
+            variants_of(args)):
+        asked += f"-cmax{args.corrector_max_t}"
     asked += sampler_of(args).tag()
     if args.horizon != [25, 100] or args.samples != [1, 5]:
         asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
@@ -188,6 +200,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
                    help="the evaluated variants (default: diffusion, and full with a corrector)")
+    add_corrector_max_t_argument(p)
     add_sampler_arguments(p)
     p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
                    help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")

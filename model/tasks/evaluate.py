@@ -129,7 +129,10 @@ Variant = CorrectionMode | PerObject | None
 
 
 def correction_modes(corrector_path: Path | None, variants: list[str],
-                     guidance: GuidanceConfig | None = None) -> dict[str, Variant]:
+                     guidance: GuidanceConfig | None = None,
+                     corrector_max_t: int | None = None) -> dict[str, Variant]:
+    """Each variant's correction; ``corrector_max_t``: the corrector's schedule up to that
+    original timestep (``CorrectionMode.max_t``; None: the paper's, up to T/2)."""
     corr = Corrector.load(corrector_path) if corrector_path and corrector_path.exists() else None
     g = guidance or GuidanceConfig()
     modes: dict[str, Variant] = {}
@@ -141,11 +144,11 @@ def correction_modes(corrector_path: Path | None, variants: list[str],
         elif corr is None:
             log.warning("no corrector at %s: skipping variant %s", corrector_path, v)
         elif v == "both":
-            first = CorrectionMode(corr)
+            first = CorrectionMode(corr, max_t=corrector_max_t)
             modes[v] = PerObject(lambda sdf, c=first: Both(c, GuidanceMode(sdf, g)), corr)
         else:
             modes[v] = CorrectionMode(corr, relative=v != "no-relative",
-                                      scheduled=v != "no-schedule")
+                                      scheduled=v != "no-schedule", max_t=corrector_max_t)
     return modes
 
 
@@ -233,7 +236,8 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
              long_stride: int = 30, folds: int = 4, require_held_out: bool = False,
              sdf_resolution: int = SDF_RESOLUTION, guidance: GuidanceConfig | None = None,
-             sampler: Sampler | None = None) -> dict[str, dict[str, float]]:
+             sampler: Sampler | None = None, corrector_max_t: int | None = None
+             ) -> dict[str, dict[str, float]]:
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
     (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
     checkpoint trained on some of the split's sequences is warned about, or refused with
@@ -242,12 +246,14 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     penetration into them and let the guidance variants run (0: left out). ``guidance``: the
     guidance variants' config (default ``GuidanceConfig()``), named in their rows when not
     the default. ``sampler``: how the forecasts sample, named in the model rows when not
-    DDPM at temperature 1 (the service's own default is its sampler policy)."""
+    DDPM at temperature 1 (the service's own default is its sampler policy).
+    ``corrector_max_t``: the corrector's schedule up to that original timestep (None: the
+    paper's, T/2), named in the rows that correct when given."""
     from model.tasks.train import data_split
 
     pred = Predictor.load(checkpoint)
-    modes = correction_modes(corrector, list(variants), guidance)
-    labels = guidance_labels(guidance, sampler)
+    modes = correction_modes(corrector, list(variants), guidance, corrector_max_t)
+    labels = guidance_labels(guidance, sampler, corrector_max_t)
     seqs = omomo.load_all(data_root / "omomo")
     if split.startswith("fold:"):
         names = data_split(data_root, folds, int(split.split(":")[1]))["val"]
@@ -268,14 +274,18 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
                               stride, long_stride, sdfs, labels, sampler)
 
 
-def guidance_labels(guidance: GuidanceConfig | None, sampler: Sampler | None = None
-                    ) -> dict[str, str]:
+def guidance_labels(guidance: GuidanceConfig | None, sampler: Sampler | None = None,
+                    corrector_max_t: int | None = None) -> dict[str, str]:
     """The variants' row names: the sampler in every one when not the served default, the
-    guidance config's words in those that guide."""
+    guidance config's words in those that guide, the corrector's schedule in those that run
+    it on a schedule when not the paper's."""
     spec = guidance.spec() if guidance else ""
     how = sampler.label() if sampler else ""
     labels = {k: f"{v} ({spec})" if spec and k in ("guidance", "both") else v
               for k, v in VARIANT_NAMES.items()}
+    if corrector_max_t is not None:
+        labels = {k: f"{v} (corrector t <= {corrector_max_t})"
+                  if k in ("full", "no-relative", "both") else v for k, v in labels.items()}
     return {k: f"{v} [{how}]" if how else v for k, v in labels.items()}
 
 
@@ -288,12 +298,15 @@ def main(args) -> None:
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
                     args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance),
-                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold))
+                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold),
+                    corrector_max_t=args.corrector_max_t)
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--sampler {args.sampler} --temperature {args.temperature:g} "
            + (f"--hold {args.hold:g} " if args.hold else "")
-           + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "") +
+           + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
+           + (f"--corrector-max-t {args.corrector_max_t} "
+              if args.corrector_max_t is not None else "") +
            f"--horizon {' '.join(map(str, args.horizon))} "
            f"--samples {' '.join(map(str, args.samples))} --steps {args.steps} "
            f"--stride {args.stride} --long-stride {args.long_stride}")
@@ -322,6 +335,7 @@ def add_arguments(p) -> None:
     p.add_argument("--long-stride", type=int, default=30, help="the same beyond one window")
     p.add_argument("--corrector", type=Path, default=Path("checkpoints/corrector.pt"))
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    add_corrector_max_t_argument(p)
     add_sampler_arguments(p)
     p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
                    help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")
@@ -382,6 +396,12 @@ def correction_analysis(data_root: Path, checkpoint: Path, corrector_path: Path,
     out["diffusion wrist error (mm)"] = float(
         (f.joints[:, :, wrists] - truth.joints[:, :, wrists]).norm(dim=-1).mean() * 1000)
     return out
+
+
+def add_corrector_max_t_argument(p) -> None:
+    p.add_argument("--corrector-max-t", type=int, default=None, metavar="T",
+                   help="run the corrector at its schedule's noise levels up to original "
+                        "timestep T (default: the paper's, up to T/2 = 500)")
 
 
 def add_sampler_arguments(p) -> None:
