@@ -134,10 +134,10 @@ def sampling(args) -> None:
 
 
 def gate(f: Fold, m: Motion, radius: float, carry: bool = False,
-         reach=hand_object_distance) -> Motion:
-    """Hold the object at its last pose until a forecast wrist (or ``reach``'s hand
+         distance=hand_object_distance) -> Motion:
+    """Hold the object at its last pose until a forecast wrist (or ``distance``'s hand
     points) comes within ``radius``."""
-    return hold_until_touched(f.past, m, f.pts, radius, carry=carry, reach=reach)
+    return hold_until_touched(f.past, m, f.pts, radius, carry=carry, distance=distance)
 
 
 BODY = CapsuleBody(BodyConfig())

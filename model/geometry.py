@@ -63,8 +63,8 @@ def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
 
 def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radius: float,
                        carry: bool = True,
-                       reach: Callable[[Motion, torch.Tensor], torch.Tensor] = hand_object_distance
-                       ) -> Motion:
+                       distance: Callable[[Motion, torch.Tensor], torch.Tensor]
+                       = hand_object_distance) -> Motion:
     """An object nobody touches stays where it is: the forecast object held at its last
     past pose until a forecast wrist comes within ``radius`` (m) of the held object's
     surface points (or one already was in the past's last frame); the body is untouched.
@@ -73,7 +73,7 @@ def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radiu
     touched frame k on, ``carry``: the object moves as the forecast moves it from frame
     k - 1 on, starting from the held pose (no jump); else it takes the forecast's own pose
     at k. Never touched: held for all F frames. ``radius`` 0 returns ``future`` itself.
-    ``reach``: (frames, points) -> (B, T, K) the hand's distances to the object (default:
+    ``distance``: (frames, points) -> (B, T, K) the hand's distances to the object (default:
     the wrists').
     """
     if radius <= 0:
@@ -82,8 +82,8 @@ def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radiu
     frames = future.frames
     held = Motion(future.joints, last.object_rotation.expand(-1, frames, -1, -1),
                   last.object_translation.expand(-1, frames, -1))
-    near = reach(held, points).amin(-1) < radius  # (B, F)
-    near[:, 0] |= reach(last, points).amin(-1)[:, 0] < radius
+    near = distance(held, points).amin(-1) < radius  # (B, F)
+    near[:, 0] |= distance(last, points).amin(-1)[:, 0] < radius
     touched = torch.cummax(near.int(), 1).values.bool()  # (B, F)
     rot, tr = future.object_rotation, future.object_translation
     if carry:  # the forecast's motion from the frame before the touch, applied to the held pose

@@ -274,25 +274,17 @@ class _Normalizer(Protocol):
 
 @dataclass
 class GuidanceHook:
-    """Maps the sampler's x0 estimate (normalised canonical features) to a guided one."""
+    """Maps the sampler's x0 estimate (normalised canonical features) to a guided one: the
+    ``config``'s energy, Gauss-Newton iterations (each the step that would bring the row's
+    energy ``config.rate`` of the way to zero, were it linear, times the fade with noise) and,
+    at the last guided step, its floor step and push out of the body."""
 
     normalize: _Normalizer
     past: Motion  # (B, H) canonical past
     points: torch.Tensor  # (B, P, 3) object points
     sdf: SDFGrid
     steps: frozenset[int]
-    weights: Weights = field(default_factory=Weights)
-    iterations: int = 2
-    floor: int = 0  # at the last guided step, also ``floor_lift`` (GuidanceConfig.floor)
-    gap: float = CONTACT  # GuidanceConfig.gap
-    margin: float = 0.0  # GuidanceConfig.margin
-    reach: float = 0.0  # GuidanceConfig.reach
-    whole_body: bool = False  # GuidanceConfig.whole_body
-    push: int = 0  # at the last guided step, also ``push_out`` (GuidanceConfig.push)
-    # Each iteration takes the Gauss-Newton step that would bring the row's energy this
-    # share of the way to zero (were it linear), times the fade: e / |grad|^2 * grad. The
-    # energies are squared depths, so (linearised) rate 1 halves a depth and rate 2 removes it.
-    rate: float = 0.5
+    config: GuidanceConfig = field(default_factory=GuidanceConfig)
     body: CapsuleBody = field(default_factory=CapsuleBody)
     applied: list[int] = field(default_factory=list)
     _past_state: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
@@ -310,26 +302,24 @@ class GuidanceHook:
         return self._past_state
 
     def due(self, info: StepInfo) -> bool:
-        return info.index in self.steps and (self.weights.any() or self.lifts(info)
+        return info.index in self.steps and (self.config.weights.any() or self.lifts(info)
                                              or self.pushes(info))
 
     def lifts(self, info: StepInfo) -> bool:
         """Whether this step lifts the body onto the floor: the last guided one."""
-        return bool(self.floor) and info.index == min(self.steps, default=-1)
+        return bool(self.config.floor) and info.index == min(self.steps, default=-1)
 
     def pushes(self, info: StepInfo) -> bool:
         """Whether this step pushes the object out of the body: the last guided one."""
-        return bool(self.push) and info.index == min(self.steps, default=-1)
+        return bool(self.config.push) and info.index == min(self.steps, default=-1)
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return guide_many([(self, x0, info)])[0]
 
     def batch_key(self) -> tuple:
-        """Hooks that guide together: the same energy, iterations and rate
+        """Hooks that guide together: the same body and settings
         (``sampling.BatchedX0Hook``); their objects' grids may differ."""
-        return (id(self.body), self.weights, self.iterations, self.rate, self.floor,
-                self.gap, self.margin, self.reach, self.whole_body, self.push,
-                self.points.shape[1:])
+        return (id(self.body), self.config, self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]
@@ -357,9 +347,10 @@ def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> 
 
 def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
     first = calls[0][0]
+    c = first.config  # every hook's (their batch key)
     sizes = [x0.shape[0] for _, x0, _ in calls]
     # The share of each row's Gauss-Newton step: the rate times the fade with noise.
-    share = per_row(sizes, [h.rate * (1 - info.t / info.num_train_timesteps)
+    share = per_row(sizes, [c.rate * (1 - info.t / info.num_train_timesteps)
                             for h, _, info in calls])
     lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
     push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()
@@ -378,12 +369,12 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     fut = feats[:, PAST:].detach()
     moved = torch.zeros(feats.shape[0], dtype=torch.bool)
     with torch.enable_grad():
-        for _ in range(first.iterations if first.weights.any() else 0):
+        for _ in range(c.iterations if c.weights.any() else 0):
             fut = fut.requires_grad_(True)
             with section("guidance: energy"):
                 e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
-                           first.weights, scale, first.gap, first.margin,
-                           first.reach, first.whole_body)  # (B,)
+                           c.weights, scale, c.gap, c.margin, c.reach,
+                           bool(c.whole_body))  # (B,)
             if not bool((e > 0).any()):  # nothing to lower: no gradient needed
                 fut = fut.detach()
                 break
@@ -395,8 +386,8 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     if bool(lift.any()):
         with section("guidance: floor"):
             m = Motion.from_features(fut)
-            lifted = (floor_clamp(first.body, m) if first.floor == 3 else
-                      floor_lift(first.body, m, points, scale, hold=first.floor == 2))
+            lifted = (floor_clamp(first.body, m) if c.floor == 3 else
+                      floor_lift(first.body, m, points, scale, hold=c.floor == 2))
             if lifted is not m:
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
                 moved |= changed
@@ -404,7 +395,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     if bool(push.any()):
         with section("guidance: push out"):
             m = Motion.from_features(fut)
-            pushed = push_out(first.body, m, points, first.margin, first.push)
+            pushed = push_out(first.body, m, points, c.margin, c.push)
             if pushed is not m:
                 changed = push & (pushed.object_translation != m.object_translation
                                   ).flatten(1).any(1)
@@ -440,10 +431,7 @@ class GuidanceMode:
              schedule: Schedule) -> GuidanceHook:
         c = self.config
         steps = scheduled_steps(schedule, until=c.max_t)
-        return GuidanceHook(normalizer, past, points[:, :c.points], self.sdf, steps,
-                            c.weights, c.iterations, floor=c.floor, gap=c.gap,
-                            margin=c.margin, reach=c.reach, whole_body=bool(c.whole_body),
-                            push=c.push, rate=c.rate)
+        return GuidanceHook(normalizer, past, points[:, :c.points], self.sdf, steps, c)
 
 
 @dataclass

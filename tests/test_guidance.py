@@ -61,6 +61,15 @@ def _only(**w) -> Weights:
                                                  "ground", "contact")})
 
 
+def _settings(weights: Weights | None = None, **changes) -> GuidanceConfig:
+    """The settings these tests' hooks guide with, unless they say: every weight 1, two
+    iterations of half a Gauss-Newton step, a holding hand pulled to within CONTACT, no
+    margin, reach, floor step or push."""
+    return dataclasses.replace(GuidanceConfig(
+        weights=weights or Weights(), iterations=2, floor=0, gap=CONTACT, margin=0.0,
+        reach=0.0, rate=0.5, push=0), **changes)
+
+
 def test_body_into_object_gradient_pushes_the_object_off_the_hand(cube):
     j = _still(3)
     c = BODY.capsules(j)
@@ -127,7 +136,7 @@ def test_guidance_lowers_its_energy_and_keeps_the_past(cube):
     m, norm, x0 = _window(penetrating=True)
     steps = frozenset({0})
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, steps,
-                        _only(object_into_body=1.0), body=BODY)
+                        _settings(_only(object_into_body=1.0)), body=BODY)
     out = hook(x0, sampling.StepInfo(0, 0, 1000))
     assert out.applied and hook.applied == [0]
     assert torch.equal(out.x0[:, :PAST], x0[:, :PAST])  # the past, bit for bit
@@ -145,7 +154,7 @@ def test_guidance_lowers_its_energy_and_keeps_the_past(cube):
 def test_zero_weights_are_no_guidance_bit_for_bit(cube):
     m, norm, x0 = _window(penetrating=True)
     zero = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0}),
-                        Weights(0.0, 0.0, 0.0, 0.0), body=BODY)
+                        _settings(Weights(0.0, 0.0, 0.0, 0.0)), body=BODY)
     out = zero(x0, sampling.StepInfo(0, 0, 1000))
     assert not out.applied and out.x0 is x0
     torch.manual_seed(0)
@@ -153,7 +162,8 @@ def test_zero_weights_are_no_guidance_bit_for_bit(cube):
     cond = Condition(x0[:, :PAST], _cube_points()[:, :64])
     sched = respace(cosine(), 10)
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube,
-                        frozenset(range(10)), Weights(0.0, 0.0, 0.0, 0.0), body=BODY)
+                        frozenset(range(10)), _settings(Weights(0.0, 0.0, 0.0, 0.0)),
+                        body=BODY)
     with torch.no_grad():
         a = sampling.sample(net, sched, cond, x0.shape, torch.Generator().manual_seed(2),
                             x0_hook=hook)
@@ -220,7 +230,7 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert full.steps == scheduled_steps(sched) and late.steps < full.steps
     nearest = {int((sched.timesteps - t).abs().argmin()) for t in (0, 50, 100)}
     assert late.steps == nearest  # the corrector's noise levels up to t = 100
-    assert late.iterations == 1 and late.floor
+    assert late.config == c  # the hook guides with the mode's settings
 
 
 def test_the_floor_lift_acts_at_the_last_guided_step_only(cube):
@@ -230,7 +240,7 @@ def test_the_floor_lift_acts_at_the_last_guided_step_only(cube):
     m = Motion(sunk, m.object_rotation, m.object_translation)
     x0 = norm.normalize(m.to_features())
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
-                        _only(), body=BODY, floor=1)
+                        _settings(_only(), floor=1), body=BODY)
     assert not hook(x0, sampling.StepInfo(3, 150, 1000)).applied  # not the last step
     out = hook(x0, sampling.StepInfo(0, 0, 1000))
     assert out.applied and torch.equal(out.x0[:, :PAST], x0[:, :PAST])
@@ -250,9 +260,9 @@ def test_guidance_of_several_requests_at_once_equals_each_alone(cube):
 
     def hooks():
         a = GuidanceHook(norm, m1.frame_slice(0, PAST), _cube_points(), cube,
-                         frozenset({0, 3}), body=BODY, floor=1)
+                         frozenset({0, 3}), _settings(floor=1), body=BODY)
         b = GuidanceHook(norm, m2.frame_slice(0, PAST).repeat(2), pts2, ball,
-                         frozenset({0, 3}), body=BODY, floor=1)
+                         frozenset({0, 3}), _settings(floor=1), body=BODY)
         return a, b
 
     info_a, info_b = sampling.StepInfo(3, 150, 1000), sampling.StepInfo(0, 0, 1000)
@@ -419,7 +429,7 @@ def test_push_out_carries_the_object_out_of_the_chest_to_the_margin_and_moves_no
 def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     m, norm, x0 = _window(penetrating=True)
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
-                        _only(), body=BODY, push=3, margin=0.01)
+                        _settings(_only(), push=3, margin=0.01), body=BODY)
     assert hook.due(sampling.StepInfo(0, 0, 1000)) and not hook.due(
         sampling.StepInfo(3, 150, 1000))
     out = hook(x0, sampling.StepInfo(0, 0, 1000))

@@ -77,8 +77,8 @@ def test_object_in_hand_at_the_end_of_the_past_is_free():
     assert torch.allclose(out.object_translation[0, :, 0], torch.tensor(FORECAST_X))
 
 
-def test_reach_decides_what_counts_as_a_touch():
-    # A reach that puts the hand 1 m from the object in every frame: never touched, held.
+def test_the_distance_decides_what_counts_as_a_touch():
+    # A distance that puts the hand 1 m from the object in every frame: never touched, held.
     far = hold_until_touched(PAST, REACHING, POINTS, 0.2,
-                             reach=lambda m, p: torch.ones(m.joints.shape[0], m.frames, 2))
+                             distance=lambda m, p: torch.ones(m.joints.shape[0], m.frames, 2))
     assert torch.allclose(far.object_translation[0, :, 0], torch.ones(5))
