@@ -254,3 +254,12 @@ def test_traced_corrector_predicts_as_the_eager_one():
             for x, y in zip(a, b, strict=True):
                 torch.testing.assert_close(y, x, atol=1e-5, rtol=1e-5)
     assert a[1].shape == (3, 35, 3)  # one node per row
+
+
+def test_rows_name_the_correctors_schedule_when_it_is_not_the_papers():
+    from model.tasks.evaluate import guidance_labels
+
+    paper, low = guidance_labels(None), guidance_labels(None, corrector_max_t=100)
+    assert paper["full"] == "InterDiff (full)"
+    assert low["full"] == "InterDiff (full) (corrector t <= 100)" and "t <= 100" in low["both"]
+    assert low["guidance"] == paper["guidance"] and low["diffusion"] == paper["diffusion"]
