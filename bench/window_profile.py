@@ -1,6 +1,7 @@
 """Where a served forecast's time goes, per window: the breakdown of the served path.
 
-    python -m bench.window_profile [--requests 6] [--correction both] [--out docs/profile.md]
+    python -m bench.window_profile [--requests 6] [--correction both] [--clients K]
+                                   [--out docs/profile.md]
 
 The service's own threads, in this process: the engine with its batcher on the main thread
 (as ``python -m service`` runs it) and a client thread that sends what users send through
@@ -13,7 +14,11 @@ markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy``, ``grad
 ``floor``; ``sampler update``; ``window: prepare`` / ``finish``; ``frames to lists``;
 ``plausibility``, the window's diagnostics) are timed on the torch thread; "hand-offs and
 waits" is the request's wall time less all of those and the JSON: the batcher's queue and
-bookkeeping and the threads' hand-offs. (The torch profiler adds more to each of this
+bookkeeping and the threads' hand-offs. ``--clients K``: instead of 1 and 5 samples, one
+sample from one client thread against K client threads at once (each sending
+``--requests``), every section per window served (its total over all requests / their
+windows), so the two columns' wall rows are the inverse throughputs, without HTTP. (The
+torch profiler adds more to each of this
 code's small operations than they cost: a window took 3-4x as long under it.)
 """
 
@@ -49,6 +54,8 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=default_data_root())
     ap.add_argument("--correction", default="both",
                     choices=("none", "corrector", "guidance", "both"))
+    ap.add_argument("--clients", type=int, default=0,
+                    help="compare one client with this many at once (1 sample each)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     engine = Engine(Settings(object_dir=Path(tempfile.mkdtemp(prefix="bench-profile-"))))
@@ -65,7 +72,9 @@ def main() -> int:
             # Even reading the take is torch work: on the torch thread (service/batcher.py).
             held = engine.batcher.call(
                 lambda: examples.past_json(examples.pasts(args.data)["held"]))
-            for samples in (1, 5):
+            # (columns: samples per request, clients at once)
+            cases = ((1, 1), (5, 1)) if not args.clients else ((1, 1), (1, args.clients))
+            for samples, clients in cases:
                 params = PredictParams(oid, held["joints"], held["object_rotation"],
                                        held["object_translation"], horizon=100,
                                        samples=samples, steps=50,
@@ -83,17 +92,27 @@ def main() -> int:
                     return spent
 
                 one()  # warm
+                spent: list[float] = []
+
+                def each(spent: list[float] = spent, one=one) -> None:
+                    spent.append(sum(one() for _ in range(args.requests)))
+
                 with timing.collect() as got:
                     t0 = time.perf_counter()
-                    json_s = sum(one() for _ in range(args.requests))
+                    senders = [threading.Thread(target=each) for _ in range(clients)]
+                    for t in senders:
+                        t.start()
+                    for t in senders:
+                        t.join()
                     wall = time.perf_counter() - t0
-                windows = 4 * args.requests
+                json_s = sum(spent)
+                windows = 4 * args.requests * clients
                 row = {k: got.get(k, 0.0) / windows * 1000 for k in LABELS}
                 row["JSON"] = json_s / windows * 1000
                 row["wall"] = wall / windows * 1000
                 row["hand-offs and waits"] = row["wall"] - sum(row[k] for k in TOP) \
                     - row["JSON"]
-                results[samples] = row
+                results[len(results)] = row
         except BaseException as e:  # noqa: BLE001 - reported by the main thread
             failure.append(e)
         finally:
@@ -104,20 +123,24 @@ def main() -> int:
     if failure:
         raise failure[0]
     names = (*TOP[:2], *LABELS[2:9], *TOP[2:], "JSON", "hand-offs and waits")
+    second = f"{args.clients} clients at once" if args.clients else "5 samples"
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
              f"mesh-registered box, 100 frames, 50 steps, correction {args.correction}; "
              f"`python -m bench.window_profile --requests {args.requests} "
-             f"--correction {args.correction}`", "",
-             "| per window (ms) | 1 sample | share | 5 samples | share |", "|---|---|---|---|---|"]
+             f"--correction {args.correction}"
+             + (f" --clients {args.clients}" if args.clients else "") + "`", "",
+             f"| per window (ms) | 1 sample | share | {second} | share |",
+             "|---|---|---|---|---|"]
+    one_, two = results[0], results[1]
     for k in names:
-        a, b = results[1][k], results[5][k]
+        a, b = one_[k], two[k]
         label = f"  within hooks: {k.split(': ')[1]}" \
             if k.startswith(("correction", "guidance")) else k
-        lines.append(f"| {label} | {a:.1f} | {a / results[1]['wall']:.0%} | {b:.1f} | "
-                     f"{b / results[5]['wall']:.0%} |")
-    lines.append(f"| whole window (wall) | {results[1]['wall']:.1f} | 100% | "
-                 f"{results[5]['wall']:.1f} | 100% |")
+        lines.append(f"| {label} | {a:.1f} | {a / one_['wall']:.0%} | {b:.1f} | "
+                     f"{b / two['wall']:.0%} |")
+    lines.append(f"| whole window (wall) | {one_['wall']:.1f} | 100% | "
+                 f"{two['wall']:.1f} | 100% |")
     emit("\n".join(lines) + "\n", args.out)
     return 0
 

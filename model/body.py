@@ -376,6 +376,13 @@ def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return d.gather(-1, k).squeeze(-1), normal
 
 
+def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Union-of-capsules signed distance (..., N) at points (..., N, 3) and its outward normal
+    (..., N, 3), the deciding capsule's (no autograd needed)."""
+    return _deepest(c, points)
+
+
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
     _, length = _segments(c, points)

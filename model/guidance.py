@@ -25,7 +25,7 @@ from model.body import (
     HAND_MARKERS,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
-    capsule_sdf,
+    capsule_sdf_and_normal,
 )
 from model.correction import (
     CONTACT,
@@ -170,12 +170,9 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
     moved = False
     ridge = 1e-4 * torch.eye(3, dtype=t.dtype)  # keeps a step along no point's normal at 0
     for _ in range(iterations):
-        with torch.enable_grad():
-            wp = object_points_world(Motion(m.joints, m.object_rotation, t),
-                                     points).detach().requires_grad_(True)
-            d = capsule_sdf(c, wp)  # (B, F, P)
-            (normal,) = torch.autograd.grad(d.sum(), wp)  # each point's own gradient
-        short = (margin - d.detach()).clamp(min=0)  # how far each point must move out
+        d, normal = capsule_sdf_and_normal(
+            c, object_points_world(Motion(m.joints, m.object_rotation, t), points))  # (B, F, P)
+        short = (margin - d).clamp(min=0)  # how far each point must move out
         if not bool((short > 0).any()):
             break
         active = (short > 0).to(t.dtype)
