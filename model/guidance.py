@@ -168,7 +168,7 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
     c = body.capsules(m.joints, scale)
     t = m.object_translation
     moved = False
-    ridge = 1e-4 * torch.eye(3, dtype=t.dtype)  # keeps a step along no point's normal at 0
+    eye = torch.eye(3, dtype=t.dtype)
     for _ in range(iterations):
         d, normal = capsule_sdf_and_normal(
             c, object_points_world(Motion(m.joints, m.object_rotation, t), points))  # (B, F, P)
@@ -176,8 +176,16 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
         if not bool((short > 0).any()):
             break
         active = (short > 0).to(t.dtype)
-        jtj = torch.einsum("bfp,bfpi,bfpj->bfij", active, normal, normal) + ridge
-        step = torch.linalg.solve(jtj, torch.einsum("bfp,bfpi->bfi", short, normal))
+        jtj = torch.einsum("bfp,bfpi,bfpj->bfij", active, normal, normal)
+        # Damped (Levenberg-Marquardt, 1 % of the mean curvature): points pushed from
+        # nearly opposite sides (an object between two capsules) leave a direction that no
+        # normal constrains, which the plain solve would step along without bound.
+        damp = 1e-2 * jtj.diagonal(dim1=-2, dim2=-1).sum(-1) / 3 + 1e-6  # (B, F)
+        step = torch.linalg.solve(jtj + damp[..., None, None] * eye,
+                                  torch.einsum("bfp,bfpi->bfi", short, normal))
+        # No step longer than the deepest point's shortfall: that carries every point out.
+        most = short.amax(-1, keepdim=True)  # (B, F, 1)
+        step = step * (most / step.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
         t = t + step
         moved = True
     return Motion(m.joints, m.object_rotation, t) if moved else m

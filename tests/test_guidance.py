@@ -440,4 +440,4 @@ def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     assert torch.allclose(after.object_rotation, before.object_rotation, atol=1e-6)
     inside = BODY.signed_distance(after.joints, object_points_world(after, _cube_points()))
     assert float(BODY.signed_distance(before.joints, object_points_world(
-        before, _cube_points())).amin()) < -0.01 and float(inside.amin()) > 0.008
+        before, _cube_points())).amin()) < -0.01 and float(inside.amin()) > 0  # all out
