@@ -77,9 +77,10 @@ class Settings(BaseSettings):
         "touches does not move; model.geometry.hold_until_touched; 0.2: the cross-validated "
         "choice, docs/generalisation.md); 0: off")
     corrector_max_t: int = Field(
-        500, ge=0, le=999, description="the interaction corrector runs at its schedule's noise "
-        "levels up to this original timestep (of 1000; 500: the paper's, 11 noise levels; "
-        "model.correction.scheduled_steps)")
+        100, ge=0, le=999, description="the interaction corrector runs at its schedule's noise "
+        "levels up to this original timestep (of 1000; 100: 0, 50 and 100, the "
+        "cross-validated choice, docs/physics.md: the same figures as the paper's 500, its 11 "
+        "noise levels, for a third of the work; model.correction.scheduled_steps)")
     guidance: str = Field("", description="guidance's settings as KEY=VALUE words over the "
                           "cross-validated default (model.guidance.GuidanceConfig.parse: a "
                           "term's weight such as contact=2, max_t, iterations, floor); empty: "

@@ -117,8 +117,8 @@ def test_the_correctors_schedule_can_stop_at_a_lower_noise_level():
     low = levels(CorrectionMode(Corrector(net), max_t=100))
     assert len(paper) == 11 and max(paper) >= 480  # up to T/2
     assert len(low) == 3 and max(low) <= 120 and set(low) <= set(paper)  # 0, 50, 100's
-    assert Settings().corrector_max_t == 500 and Settings(corrector_max_t=100).corrector_max_t \
-        == 100
+    assert Settings().corrector_max_t == 100 and Settings(corrector_max_t=500).corrector_max_t \
+        == 500
 
 
 def _hook(gate: bool, steps, relative=True):
