@@ -253,13 +253,13 @@ class CapsuleBody:
         # pass leaves alone (or moves by less than a micrometre: it sat on its own capsule's
         # surface, within rounding) lies outside every capsule, so the second pass looks only
         # at the markers the first one moved.
-        depth, normal = _deepest(c, m)
+        depth, normal = capsule_sdf_and_normal(c, m)
         m = m - depth.clamp(max=0.0)[..., None] * normal
         moved = (depth < -MOVED).nonzero(as_tuple=True)  # index tensors over (B, T, M)
         if moved[0].numel():
             bt = moved[:-1]
             sub = Capsules(c.a[bt], c.b[bt], c.r[bt])  # (n, K, ...): each moved marker's body
-            depth, normal = _deepest(sub, m[moved][:, None])
+            depth, normal = capsule_sdf_and_normal(sub, m[moved][:, None])
             m = m.index_put(moved, m[moved] - depth[:, 0].clamp(max=0.0)[:, None] * normal[:, 0])
         return m
 
@@ -353,8 +353,10 @@ def _segments(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return t.reshape(*lead, n, k), sq.clamp_min(1e-12).sqrt().reshape(*lead, n, k)
 
 
-def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Union SDF at points (..., N, 3) and the outward normal of the capsule that decides it.
+def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Union SDF (..., N) at points (..., N, 3) and the outward normal (..., N, 3) of the
+    capsule that decides it (no autograd needed).
 
     ``_segments`` ranks the capsules; the two best are measured again exactly (by their
     offsets), so that a near tie is decided as precisely as the direct formula would.
@@ -374,13 +376,6 @@ def _deepest(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     off = offset.gather(-2, k[..., None].expand(*k.shape, 3)).squeeze(-2)
     normal = off / off.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     return d.gather(-1, k).squeeze(-1), normal
-
-
-def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Union-of-capsules signed distance (..., N) at points (..., N, 3) and its outward normal
-    (..., N, 3), the deciding capsule's (no autograd needed)."""
-    return _deepest(c, points)
 
 
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:

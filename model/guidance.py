@@ -310,13 +310,17 @@ class GuidanceHook:
         return info.index in self.steps and (self.config.weights.any() or self.lifts(info)
                                              or self.pushes(info))
 
+    def last(self, info: StepInfo) -> bool:
+        """Whether this is the last guided step (the sampler counts its steps down)."""
+        return info.index == min(self.steps, default=-1)
+
     def lifts(self, info: StepInfo) -> bool:
         """Whether this step lifts the body onto the floor: the last guided one."""
-        return bool(self.config.floor) and info.index == min(self.steps, default=-1)
+        return bool(self.config.floor) and self.last(info)
 
     def pushes(self, info: StepInfo) -> bool:
         """Whether this step pushes the object out of the body: the last guided one."""
-        return bool(self.config.push) and info.index == min(self.steps, default=-1)
+        return bool(self.config.push) and self.last(info)
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return guide_many([(self, x0, info)])[0]

@@ -21,6 +21,7 @@ from model import metrics
 from model.guidance import GuidanceConfig
 from model.predictor import DEFAULT_STEPS
 from model.tasks.evaluate import (
+    SCHEDULED_CORRECTOR,
     VARIANTS,
     Sampler,
     add_corrector_max_t_argument,
@@ -153,8 +154,7 @@ def fold_result(args, fold: int) -> dict:
     if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
         spec = GuidanceConfig.parse(args.guidance).spec(full=True)
         asked += "-" + re.sub(r"[^a-z0-9.]+", "_", spec)
-    if args.corrector_max_t is not None and {"full", "no-relative", "both"} & set(
-            variants_of(args)):
+    if args.corrector_max_t is not None and set(SCHEDULED_CORRECTOR) & set(variants_of(args)):
         asked += f"-cmax{args.corrector_max_t}"
     asked += sampler_of(args).tag()
     if args.horizon != [25, 100] or args.samples != [1, 5]:

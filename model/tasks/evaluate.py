@@ -111,6 +111,8 @@ class Sampler:
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
+# The variants whose corrector runs on its schedule (``--corrector-max-t`` applies to them).
+SCHEDULED_CORRECTOR = ("full", "no-relative", "both")
 VARIANT_NAMES = {"diffusion": "diffusion without correction", "full": "InterDiff (full)",
                  "no-relative": "w/o relative reference (ground only)",
                  "no-schedule": "w/o schedule (every second-half step, no gate)",
@@ -285,7 +287,7 @@ def guidance_labels(guidance: GuidanceConfig | None, sampler: Sampler | None = N
               for k, v in VARIANT_NAMES.items()}
     if corrector_max_t is not None:
         labels = {k: f"{v} (corrector t <= {corrector_max_t})"
-                  if k in ("full", "no-relative", "both") else v for k, v in labels.items()}
+                  if k in SCHEDULED_CORRECTOR else v for k, v in labels.items()}
     return {k: f"{v} [{how}]" if how else v for k, v in labels.items()}
 
 
