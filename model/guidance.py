@@ -326,9 +326,10 @@ class GuidanceHook:
         return guide_many([(self, x0, info)])[0]
 
     def batch_key(self) -> tuple:
-        """Hooks that guide together: the same body and settings
-        (``sampling.BatchedX0Hook``); their objects' grids may differ."""
-        return (id(self.body), self.config, self.points.shape[1:])
+        """Hooks that guide together: the same body surface and settings
+        (``sampling.BatchedX0Hook``); their objects' grids may differ. (The body by its
+        config: each window's hook builds a body of its own.)"""
+        return (self.body.config, self.config, self.points.shape[1:])
 
     @classmethod
     def apply_many(cls, calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]

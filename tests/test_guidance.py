@@ -276,6 +276,22 @@ def test_guidance_of_several_requests_at_once_equals_each_alone(cube):
     assert a.applied == [150] and b.applied == [0]
 
 
+def test_the_hooks_of_two_windows_guide_together(cube):
+    """Each window's hook builds a body of its own; hooks of the same settings still share a
+    batch key, so that concurrent windows (other pasts, other objects) guide as one
+    ``guide_many`` (``sampling.apply_hooks`` groups by it), and other settings do not."""
+    ball = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.icosphere(radius=0.15)), 40)
+    m1, norm, _ = _window(penetrating=True)
+    m2, _, _ = _window(penetrating=False)
+    schedule = respace(cosine(1000), 50)
+    a = GuidanceMode(cube).hook(norm, m1.frame_slice(0, PAST), _cube_points(), schedule)
+    b = GuidanceMode(ball).hook(norm, m2.frame_slice(0, PAST), _cube_points() * 0.7, schedule)
+    other = GuidanceMode(cube, _settings()).hook(norm, m1.frame_slice(0, PAST),
+                                                 _cube_points(), schedule)
+    assert a.body is not b.body
+    assert a.batch_key() == b.batch_key() != other.batch_key()
+
+
 def test_floor_clamp_raises_only_the_sunken_joints_and_moves_each_towards_the_truth():
     truth = _still(3)
     truth[..., 2] += float(ground_penetration(BODY, Motion(
