@@ -110,9 +110,10 @@ def main() -> int:
         service.stop()
     threads, parts = shares(raw)
     expected = args.rate * args.seconds
-    lines = [f"The service under {args.clients} clients, {stamp()}; py-spy, {args.rate} "
-             f"samples/s for {args.seconds} s; `python -m bench.load_profile --clients "
-             f"{args.clients} --seconds {args.seconds} --rate {args.rate}`", "",
+    clients = f"{args.clients} client" + ("s" if args.clients > 1 else "")
+    lines = [f"The service under {clients}, {stamp()}; py-spy, {args.rate} samples/s for "
+             f"{args.seconds} s; `python -m bench.load_profile --clients {args.clients} "
+             f"--seconds {args.seconds} --rate {args.rate}`", "",
              "| thread (threads of one name summed) | busy |", "|---|---|"]
     lines += [f"| {name} | {n / expected:.0%} |" for name, n in threads.most_common(6)]
     main_n = max(1, threads["MainThread"])
