@@ -39,7 +39,7 @@ from model.correction import (
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
 from model.geometry import ground_penetration, marker_object_distance, object_points_world
-from model.hoi import JOINT, PAST, Motion
+from model.hoi import JOINT, PAST, TRANSLATION_FEATURES, Motion
 from model.objects import SDFGrid
 from model.timing import section
 
@@ -412,8 +412,8 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                 moved |= changed
                 # Only the translation's features: the rotation's stay as they were.
                 fut = fut.clone()
-                fut[..., -3:] = torch.where(changed[:, None, None],
-                                            pushed.object_translation, m.object_translation)
+                fut[..., TRANSLATION_FEATURES] = torch.where(
+                    changed[:, None, None], pushed.object_translation, m.object_translation)
     out = []
     start = 0
     for (h, x0, info), n in zip(calls, sizes, strict=True):

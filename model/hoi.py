@@ -39,6 +39,8 @@ SMPL_MIRROR: tuple[int, ...] = tuple(
 HUMAN_DIMS = NUM_JOINTS * 3
 OBJECT_DIMS = 9
 FEATURE_DIMS = HUMAN_DIMS + OBJECT_DIMS
+ROTATION_FEATURES = slice(HUMAN_DIMS, HUMAN_DIMS + 6)  # the object's 6D rotation
+TRANSLATION_FEATURES = slice(HUMAN_DIMS + 6, FEATURE_DIMS)  # the object's translation
 
 
 @dataclass(frozen=True)
@@ -158,8 +160,8 @@ class Motion:
         assert d == FEATURE_DIMS, x.shape
         return Motion(
             joints=x[..., :HUMAN_DIMS].reshape(b, t, NUM_JOINTS, 3),
-            object_rotation=rotations.sixd_to_matrix(x[..., HUMAN_DIMS:HUMAN_DIMS + 6]),
-            object_translation=x[..., HUMAN_DIMS + 6:],
+            object_rotation=rotations.sixd_to_matrix(x[..., ROTATION_FEATURES]),
+            object_translation=x[..., TRANSLATION_FEATURES],
         )
 
 
