@@ -30,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.serving import register_mesh  # noqa: E402
 from model.data import default_data_root, examples  # noqa: E402
 from tests.servers import SHIPPED_ENV, Service  # noqa: E402
 
@@ -103,10 +104,7 @@ def main() -> None:
                         "INTERDIFF_QUEUE_SIZE": "64"})
             svc = Service(Path(tmp), **env).wait_ready(180)
             try:
-                r = httpx.post(f"{svc.url}/v1/objects", timeout=120,
-                               files={"file": (mesh.name, mesh.read_bytes())})
-                r.raise_for_status()
-                body = {"object_id": r.json()["object_id"], "past": past,
+                body = {"object_id": register_mesh(svc.url, mesh), "past": past,
                         "horizon": args.horizon, "seed": 0, "samples": args.samples,
                         "correction": args.correction == "true"}
                 if args.steps:

@@ -30,7 +30,7 @@ from pathlib import Path
 import httpx
 
 from bench.output import emit, stamp
-from bench.serving import throughput
+from bench.serving import register_mesh, throughput
 from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
 
@@ -90,10 +90,7 @@ def main() -> int:
                       **{**SHIPPED_ENV, "INTERDIFF_TORCH_THREADS": "0"}).wait_ready(180)
     raw = Path(tempfile.mkdtemp(prefix="load-profile-")) / "stacks.txt"
     try:
-        r = httpx.post(f"{service.url}/v1/objects", timeout=120,
-                       files={"file": (mesh.name, mesh.read_bytes())})
-        r.raise_for_status()
-        body = {"object_id": r.json()["object_id"], "past": past, "horizon": 100,
+        body = {"object_id": register_mesh(service.url, mesh), "past": past, "horizon": 100,
                 "steps": 50, "samples": 1}
 
         def one(c: httpx.Client) -> None:

@@ -74,6 +74,13 @@ def alternate(a, b, repeats: int) -> tuple[float, float]:
     return statistics.median(ta), statistics.median(tb)
 
 
+def register_mesh(url: str, mesh: Path) -> str:
+    """Register ``mesh`` (an object's mesh file) with the service at ``url``; its object id."""
+    r = httpx.post(f"{url}/v1/objects", timeout=120, files={"file": (mesh.name, mesh.read_bytes())})
+    r.raise_for_status()
+    return r.json()["object_id"]
+
+
 def throughput(url: str, clients: int, each: int, request: Callable[[httpx.Client], object]
                ) -> float:
     """Requests per second of ``clients`` threads, each sending ``request`` ``each`` times."""
@@ -103,8 +110,7 @@ def main() -> int:
     try:
         c = httpx.Client(base_url=s.url, timeout=600)
         mesh = examples.mesh_path(data)
-        oid = c.post("/v1/objects", files={"file": (mesh.name, mesh.read_bytes())}).json()[
-            "object_id"]
+        oid = register_mesh(s.url, mesh)
         ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
         default = Settings().default_correction  # what a request without the option gets
 

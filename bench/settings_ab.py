@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 
 from bench.output import stamp
-from bench.serving import alternate, throughput
+from bench.serving import alternate, register_mesh, throughput
 from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
 
@@ -44,10 +44,7 @@ def main() -> int:
             env = {**SHIPPED_ENV, "INTERDIFF_TORCH_THREADS": "0", args.variable: value}
             services[value] = Service(Path(tempfile.mkdtemp(prefix="settings-ab-")),
                                       **env).wait_ready(180)
-            r = httpx.post(f"{services[value].url}/v1/objects", timeout=120,
-                           files={"file": (mesh.name, mesh.read_bytes())})
-            r.raise_for_status()
-            objects[value] = r.json()["object_id"]
+            objects[value] = register_mesh(services[value].url, mesh)
 
         def body(value: str, samples: int) -> dict:
             sent = {"object_id": objects[value], "past": past, "horizon": 100, "steps": 50,
