@@ -95,3 +95,30 @@ def test_crossval_writes_the_table_and_annotate_stores_it(data_root, tmp_path, m
     figures = Predictor.load(ship).meta["crossval"]["figures"]
     assert figures[row]["mpjpe_h"] == mean
     assert figures[point_row]["mpjpe_h"] == point_mean["mpjpe_h"][0]
+
+
+def test_crossval_reuses_a_committed_report_of_the_same_command_only(data_root, tmp_path,
+                                                                     monkeypatch):
+    """runs/ is per machine: ``--reuse`` reads the folds of a committed report instead of
+    training them again, and refuses the report of any other command."""
+    import json
+
+    import pytest
+
+    cmd = ["--data", str(data_root), "crossval", "--name", "t", "--folds", "2", "--config",
+           "tiny", "--horizon", "25", "--samples", "1", "--steps", "3", "--stride", "120"]
+    recipe = ["steps=2", "eval_every=2", "batch=4", "eval_windows=4", "eval_steps=2"]
+    (tmp_path / "a").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    main([*cmd, "--only", "0", "1", "--out", str(tmp_path / "first.md"), *recipe])
+    first = json.loads((tmp_path / "first.json").read_text())
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path / "b")  # another machine: no runs/
+    main([*cmd, "--reuse", str(tmp_path / "first.json"), "--out", str(tmp_path / "again.md"),
+          *recipe])
+    assert not (tmp_path / "b" / "runs").exists()  # nothing was trained or evaluated
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["folds"] == first["folds"] and again["mean_std"] == first["mean_std"]
+    with pytest.raises(SystemExit, match="another command"):
+        main([*cmd, "--reuse", str(tmp_path / "first.json"), "--out", str(tmp_path / "x.md"),
+              "steps=3", *recipe[1:]])

@@ -101,22 +101,50 @@ def aggregate(per_fold: list[dict]) -> dict[str, dict[str, tuple[float, float]]]
     return out
 
 
+def command_of(args, only: bool = True) -> str:
+    """The command line that makes this report (with ``only``, its ``--only`` folds too)."""
+    return ("python -m model crossval --name " + args.name + f" --folds {args.folds} --config "
+            f"{args.config} --corrector-steps {args.corrector_steps} --horizon "
+            f"{' '.join(map(str, args.horizon))} --samples {' '.join(map(str, args.samples))} "
+            f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
+            + (f"--variants {' '.join(args.variants)} " if args.variants else "")
+            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
+            + (f"--corrector-max-t {args.corrector_max_t} "
+               if args.corrector_max_t is not None else "")
+            + (sampler_of(args).argv() + " " if sampler_of(args) != Sampler() else "")
+            + (f"--only {' '.join(map(str, args.only))} " if only and args.only else "")
+            + " ".join(args.overrides)).strip()
+
+
+def reused_folds(args) -> dict[int, dict]:
+    """Fold -> result, from committed reports (``--reuse``) of this very command: runs/ is
+    per machine, so a report's folds need not be trained again elsewhere. A report of any
+    other command is refused."""
+    out: dict[int, dict] = {}
+    for path in args.reuse or []:
+        report = json.loads(Path(path).read_text())
+        words = report["command"].split()
+        numbers: list[int] = list(range(args.folds))
+        if "--only" in words:
+            at = words.index("--only") + 1
+            end = next((i for i in range(at, len(words)) if not words[i].isdigit()), len(words))
+            numbers, words = [int(w) for w in words[at:end]], words[:at - 1] + words[end:]
+        if " ".join(words) != command_of(args, only=False):
+            raise SystemExit(f"{path} is the report of another command:\n  {' '.join(words)}"
+                             f"\nthis one is\n  {command_of(args, only=False)}")
+        for fold, result in zip(numbers, report["folds"], strict=True):
+            if result["held_out"] != data_split(args.data, args.folds, fold)["val"]:
+                raise SystemExit(f"{path}: fold {fold} held out other takes than this data's")
+            out[fold] = result
+    return out
+
+
 def format_report(args, per_fold: list[dict], agg: dict) -> str:
     numbers = args.only if args.only is not None else list(range(len(per_fold)))
     first = next(iter(agg.values()), {})
     cols = tuple(c for c in (*metrics.NAMES, *metrics.SDF_NAMES, *RATIOS) if c in first)
     unit = {**metrics.UNITS, **{r: "x" for r in RATIOS}}
-    cmd = ("python -m model crossval --name " + args.name + f" --folds {args.folds} --config "
-           f"{args.config} --corrector-steps {args.corrector_steps} --horizon "
-           f"{' '.join(map(str, args.horizon))} --samples {' '.join(map(str, args.samples))} "
-           f"--steps {args.steps} --stride {args.stride} --long-stride {args.long_stride} "
-           + (f"--variants {' '.join(args.variants)} " if args.variants else "")
-           + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
-           + (f"--corrector-max-t {args.corrector_max_t} "
-              if args.corrector_max_t is not None else "")
-           + (sampler_of(args).argv() + " " if sampler_of(args) != Sampler() else "")
-           + (f"--only {' '.join(map(str, args.only))} " if args.only else "")
-           + " ".join(args.overrides)).strip()
+    cmd = command_of(args)
     lines = [f"# Cross-validation: {args.name}", "", f"`{cmd}`", "",
              f"{args.folds} blocked folds by whole sequence"
              + (f" (of them: {', '.join(map(str, numbers))})" if args.only else "")
@@ -145,11 +173,12 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
     return "\n".join(lines)
 
 
-def fold_result(args, fold: int) -> dict:
+def fold_result(args, fold: int, reused: dict[int, dict] | None = None) -> dict:
     """Fold ``fold``'s evaluation (trained and evaluated if not yet, then cached): the
     held-out sequences and the table's rows."""
+    if reused and fold in reused:
+        return reused[fold]
     run = Path("runs") / "crossval" / args.name / f"fold{fold}"
-    ship, corr = train_fold(args, fold, run)
     asked = "-" + "-".join(args.variants) if args.variants else ""
     if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
         spec = GuidanceConfig.parse(args.guidance).spec(full=True)
@@ -160,8 +189,9 @@ def fold_result(args, fold: int) -> dict:
     if args.horizon != [25, 100] or args.samples != [1, 5]:
         asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
     cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
-    if cached.exists():
+    if cached.exists():  # read back without the fold's model (e.g. restored from docs/)
         return json.loads(cached.read_text())
+    ship, corr = train_fold(args, fold, run)
     result = evaluate_fold(args, fold, ship, corr)
     cached.write_text(json.dumps(result, indent=1))
     return result
@@ -169,7 +199,8 @@ def fold_result(args, fold: int) -> dict:
 
 def main(args) -> None:
     folds = args.only if args.only is not None else range(args.folds)
-    per_fold = [fold_result(args, fold) for fold in folds]
+    reused = reused_folds(args)
+    per_fold = [fold_result(args, fold, reused) for fold in folds]
     if args.only is not None and len(args.only) == 1:
         return
     agg = aggregate(per_fold)
@@ -198,6 +229,8 @@ def add_arguments(p) -> None:
     p.add_argument("--stride", type=int, default=10)
     p.add_argument("--long-stride", type=int, default=30)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--reuse", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="committed reports of this same command whose folds are read, not run")
     p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
                    help="the evaluated variants (default: diffusion, and full with a corrector)")
     add_corrector_max_t_argument(p)
