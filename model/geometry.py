@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-from model.body import BONE, HAND_MARKERS, CapsuleBody, surface_capsule
+from model.body import BONE, HAND_MARKERS, CapsuleBody, Capsules, surface_capsule
 from model.hoi import JOINT, Motion
 from model.objects import SDFGrid
 
@@ -112,7 +112,7 @@ SKATE_SPEED = 0.3  # m/s
 
 
 def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
-                     scale: torch.Tensor | None = None
+                     scale: torch.Tensor | None = None, *, capsules: Capsules | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The body's surface inside the object, by the object's SDF grid (trilinear,
     differentiable in the motion).
@@ -122,7 +122,7 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
         share (B, T): the share of body surface points inside,
         hand_share (B, T): the share of the hands' surface points inside.
     """
-    pts = body.surface_grid(m.joints, scale)  # (B, T, N, 3), world
+    pts = body.surface_grid(m.joints, scale, capsules=capsules)  # (B, T, N, 3), world
     local = torch.einsum("btji,btnj->btni", m.object_rotation,
                          pts - m.object_translation[:, :, None])  # R^T (x - t)
     d = sdf.query(local)  # (B, T, N)
@@ -133,20 +133,23 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
 
 
 def object_into_body(body: CapsuleBody, m: Motion, points: torch.Tensor,
-                     scale: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                     scale: torch.Tensor | None = None, *, capsules: Capsules | None = None,
+                     world: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The object's surface points inside the body (the capsules' signed distance).
 
     Returns depth (B, T): the deepest object point inside (m; 0 when none is), and share
-    (B, T): the share of object points inside.
+    (B, T): the share of object points inside. ``capsules`` and ``world`` (the points placed
+    in the world, ``object_points_world``): when known.
     """
-    d = body.signed_distance(m.joints, object_points_world(m, points), scale)  # (B, T, P)
+    world = object_points_world(m, points) if world is None else world
+    d = body.signed_distance(m.joints, world, scale, capsules=capsules)  # (B, T, P)
     return (-d).clamp(min=0).amax(-1), (d < 0).float().mean(-1)
 
 
-def ground_penetration(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None
-                       ) -> torch.Tensor:
+def ground_penetration(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None, *,
+                       capsules: Capsules | None = None) -> torch.Tensor:
     """(B, T): how far the body's lowest point lies below the floor z = 0 (m; 0 above it)."""
-    c = body.capsules(m.joints, scale)
+    c = body.capsules(m.joints, scale) if capsules is None else capsules
     lowest = (torch.minimum(c.a[..., 2], c.b[..., 2]) - c.r).amin(-1)
     return (-lowest).clamp(min=0)
 
@@ -186,13 +189,15 @@ def plausibility(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGri
     """The measures above for the S samples of one window: m (S, F) in the frame whose floor
     is z = 0, the object's points (S, P, 3) and SDF grid; ``contact`` (m): how near a hand
     marker must come to the object's points to touch it."""
-    body_depth, _, hand_inside = body_into_object(body, m, sdf)
-    object_depth, object_inside = object_into_body(body, m, points)
+    c = body.capsules(m.joints)  # once, for every measure below
+    world = object_points_world(m, points)
+    body_depth, _, hand_inside = body_into_object(body, m, sdf, capsules=c)
+    object_depth, object_inside = object_into_body(body, m, points, capsules=c, world=world)
     hand = list(HAND_MARKERS)
-    d = marker_object_distance(body.markers(m.joints, only=hand),
-                               object_points_world(m, points))  # (S, F, H)
+    d = marker_object_distance(body.markers(m.joints, capsules=c, only=hand), world)  # (S, F, H)
     frames = (d < contact).sum(1)  # (S, H): frames in contact per hand marker
     best = frames.argmax(-1)
     marker = torch.where(frames.amax(-1) > 0, torch.tensor(hand)[best], -1)
     return Plausibility(body_depth.amax(-1), hand_inside.mean(-1), object_depth.amax(-1),
-                        object_inside.mean(-1), ground_penetration(body, m).amax(-1), marker)
+                        object_inside.mean(-1), ground_penetration(body, m, capsules=c).amax(-1),
+                        marker)

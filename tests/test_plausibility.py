@@ -108,3 +108,31 @@ def test_foot_skating():
     assert foot_skating(Motion(moving, eye, zero), 30.0).item() == 1.0
     assert foot_skating(Motion(still, eye, zero), 30.0).item() == 0.0
     assert foot_skating(Motion(lifted, eye, zero), 30.0).item() == 0.0  # not on the ground
+
+
+def test_one_window_plausibility_builds_the_body_once_with_the_same_answers(cube):
+    """``plausibility`` shares one set of capsules and the object's world points between its
+    measures: each answer equals the measure computed on its own, and the cube held on the
+    fingertip reads HALF deep and in hand contact while the far one reads nothing."""
+    from model.geometry import plausibility
+
+    j = _pose().expand(2, -1, -1, -1).clone()
+    c = BODY.capsules(j)
+    hand = BONE["l_hand"]
+    pole = c.b[0, 0, hand] + c.r[0, 0, hand] * (c.b[0, 0, hand] - c.a[0, 0, hand]) / (
+        c.b[0, 0, hand] - c.a[0, 0, hand]).norm()
+    m = Motion(j, torch.eye(3).expand(2, 2, 3, 3).clone(),
+               torch.stack([pole, torch.tensor([9.0, 9, 9])])[:, None].expand(2, 2, 3).clone())
+    surface = torch.tensor(trimesh.creation.box((2 * HALF,) * 3).sample(200, seed=0),
+                           dtype=torch.float32)
+    pts = torch.cat([surface, torch.zeros(1, 3)]).expand(2, -1, -1)  # and one on the fingertip
+    p = plausibility(BODY, m, pts, cube, contact=0.1)
+    depth, _, hand_share = body_into_object(BODY, m, cube)
+    torch.testing.assert_close(p.body_depth, depth.amax(-1), atol=0, rtol=0)
+    torch.testing.assert_close(p.hand_inside, hand_share.mean(-1), atol=0, rtol=0)
+    odepth, oshare = object_into_body(BODY, m, pts)
+    torch.testing.assert_close(p.object_depth, odepth.amax(-1), atol=0, rtol=0)
+    torch.testing.assert_close(p.object_inside, oshare.mean(-1), atol=0, rtol=0)
+    torch.testing.assert_close(p.ground, ground_penetration(BODY, m).amax(-1), atol=0, rtol=0)
+    assert abs(float(p.body_depth[0]) - HALF) <= cube.cell and float(p.body_depth[1]) == 0
+    assert int(p.contact_marker[0]) >= 0 and int(p.contact_marker[1]) == -1
