@@ -48,7 +48,8 @@ def test_shipped_checkpoints_load():
     assert pred.meta["config_name"] == "default" and pred.target.kind == "residual"
     assert len(pred.meta["split"]["train"]) == 45 and pred.meta["split"]["val"] == []
     assert pred.meta["step"] == pred.meta["train_config"]["steps"]
-    cv = pred.meta["crossval"]["figures"]["diffusion without correction, 25 frames, 1 sample"]
+    served = "physics guidance [ddim, temperature 0, hold 20 cm], 25 frames, 1 sample"
+    cv = pred.meta["crossval"]["figures"][served]  # the served path's held-out figures
     assert cv["mpjpe_h/cv"] < 1.0  # beats constant velocity on held-out takes
     assert "raw_model" not in pred.meta and "ema" not in pred.meta
     corr = Corrector.load(root / "corrector.pt")
