@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> None:
     an.add_argument("--crossval", type=Path, nargs="+", required=True,
                     help="crossval .json tables of the recipe (several: their rows merged)")
     be = sub.add_parser("bench", help="time per window, encoder/decoder shares, memory")
-    be.add_argument("--configs", nargs="+", default=["default", "paper"])
+    be.add_argument("--configs", nargs="+", default=["shipped", "default", "paper"],
+                    help="named configs, or shipped: the shipped checkpoint's")
     be.add_argument("--repeats", type=int, default=3)
     be.add_argument("--real-only", action="store_true",
                     help="only the real requests (shipped checkpoints, OMOMO pasts)")

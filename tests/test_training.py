@@ -123,3 +123,16 @@ def test_crossval_reuses_a_committed_report_of_the_same_command_only(data_root, 
     with pytest.raises(SystemExit, match="another command"):
         main([*cmd, "--reuse", str(tmp_path / "first.json"), "--out", str(tmp_path / "x.md"),
               "steps=3", *recipe[1:]])
+
+
+def test_the_benchmark_times_the_shipped_network():
+    """``python -m model bench --configs shipped`` builds the network the shipped checkpoint
+    serves (its named config with the training command's overrides), not the named default."""
+    from pathlib import Path
+
+    from model.nets.denoiser import CONFIGS
+    from model.tasks.bench import network_config
+
+    shipped = Predictor.load(Path(__file__).resolve().parents[1] / "checkpoints" / "diffusion.pt")
+    assert network_config("shipped") == shipped.net.config
+    assert network_config("default") is CONFIGS["default"]

@@ -1,9 +1,10 @@
 """``python -m model bench``: the cost of one 25-frame window, and of real requests.
 
-For each network config (untrained weights: the cost does not depend on their values) and
-each step count: seconds per window at batch 1 and 8, the share of time in the encoder, the
-decoder and the rest of the sampler, the same window with the encoder recomputed at every
-step (as a ratio), and the peak resident memory of a fresh process running that config.
+For each network config (``shipped``: the config of ``checkpoints/diffusion.pt``; untrained
+weights: the cost does not depend on their values) and each step count: seconds per window
+at batch 1 and 8, the share of time in the encoder, the decoder and the rest of the sampler,
+the same window with the encoder recomputed at every step (as a ratio), and the peak
+resident memory of a fresh process running that config.
 
 Then what users send, in this process (``--real-only``: only this): the shipped checkpoints
 as the service runs them (TorchScript), the OMOMO pasts of ``model.data.examples`` (the box
@@ -26,10 +27,20 @@ import torch
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
 from model.hoi import FEATURE_DIMS, FUTURE, PAST
-from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
+from model.nets.denoiser import CONFIGS, Condition, DenoiserConfig, InteractionDenoiser
 
 STEPS = (1000, 100, 50, 20)
 BATCHES = (1, 8)
+SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "diffusion.pt"
+
+
+def network_config(name: str) -> DenoiserConfig:
+    """A named config, or ``shipped``: the one the shipped checkpoint was trained with (its
+    named config with the training command's overrides)."""
+    if name == "shipped":
+        return DenoiserConfig(**torch.load(SHIPPED, map_location="cpu",
+                                           weights_only=False)["config"])
+    return CONFIGS[name]
 
 
 class _Timed:
@@ -74,8 +85,9 @@ def _peak_rss_mb(config: str) -> float:
     code = (
         "import resource, torch\n"
         "from model.tasks.bench import time_window\n"
-        "from model.nets.denoiser import CONFIGS, InteractionDenoiser\n"
-        f"net = InteractionDenoiser(CONFIGS[{config!r}]).eval()\n"
+        "from model.tasks.bench import network_config\n"
+        "from model.nets.denoiser import InteractionDenoiser\n"
+        f"net = InteractionDenoiser(network_config({config!r})).eval()\n"
         "time_window(net, 50, 8, 1)\n"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -85,7 +97,7 @@ def _peak_rss_mb(config: str) -> float:
 def run(configs: list[str], repeats: int) -> list[dict]:
     rows = []
     for name in configs:
-        net = InteractionDenoiser(CONFIGS[name]).eval()
+        net = InteractionDenoiser(network_config(name)).eval()
         params = sum(p.numel() for p in net.parameters()) / 1e6
         peak = _peak_rss_mb(name)
         for steps in STEPS:
