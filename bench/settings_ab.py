@@ -1,10 +1,12 @@
 """One setting, two values: two service processes, the same real requests alternating.
 
     python -m bench.settings_ab INTERDIFF_TORCH_THREADS 0 1 [--repeats 5] [--correction WORD]
+        [--steps N|default]
 
 Both processes serve the shipped checkpoints and register the OMOMO large box from its mesh;
-the request is 100 frames from the held past of ``sub8_largebox_000`` (50 steps, the
-default correction, or ``--correction``'s). For 1 and 5 samples the two alternate call by
+the request is 100 frames from the held past of ``sub8_largebox_000`` (50 steps, or
+``--steps``; ``default`` leaves them to the service, to compare ``INTERDIFF_DEFAULT_STEPS``;
+the default correction, or ``--correction``'s). For 1 and 5 samples the two alternate call by
 call (A B, B A, ...) after a warm-up call each; then 16 clients' throughput alternates,
 process by process, twice. The idle process costs nothing while the other is measured, so
 the machine's drift falls on both. Prints the medians per value, with the time and machine.
@@ -33,6 +35,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--correction", default=None,
                     help="the requests' correction (default: the service's default)")
+    ap.add_argument("--steps", default="50",
+                    help="the requests' steps, or default: none sent (the service's default)")
     args = ap.parse_args()
     data = default_data_root()
     mesh = examples.mesh_path(data)
@@ -47,8 +51,10 @@ def main() -> int:
             objects[value] = register_mesh(services[value].url, mesh)
 
         def body(value: str, samples: int) -> dict:
-            sent = {"object_id": objects[value], "past": past, "horizon": 100, "steps": 50,
+            sent = {"object_id": objects[value], "past": past, "horizon": 100,
                     "samples": samples}
+            if args.steps != "default":
+                sent["steps"] = int(args.steps)
             return sent if args.correction is None else {**sent, "correction": args.correction}
 
         def call(value: str, samples: int):
@@ -74,7 +80,8 @@ def main() -> int:
             s.stop()
     print(f"{args.variable} = {args.a} against {args.b}, {stamp()}; "
           f"`python -m bench.settings_ab {args.variable} {args.a} {args.b}"
-          + (f" --correction {args.correction}" if args.correction else "") + "`\n")
+          + (f" --correction {args.correction}" if args.correction else "")
+          + (f" --steps {args.steps}" if args.steps != "50" else "") + "`\n")
     print(f"| figure | {args.a} | {args.b} | {args.b} / {args.a} |\n|---|---|---|---|")
     for name, a, b in rows:
         print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
