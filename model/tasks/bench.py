@@ -84,8 +84,7 @@ def _peak_rss_mb(config: str) -> float:
     """Peak RSS of a fresh process that builds the config and samples one 50-step window."""
     code = (
         "import resource, torch\n"
-        "from model.tasks.bench import time_window\n"
-        "from model.tasks.bench import network_config\n"
+        "from model.tasks.bench import network_config, time_window\n"
         "from model.nets.denoiser import InteractionDenoiser\n"
         f"net = InteractionDenoiser(network_config({config!r})).eval()\n"
         "time_window(net, 50, 8, 1)\n"

@@ -173,11 +173,9 @@ def format_report(args, per_fold: list[dict], agg: dict) -> str:
     return "\n".join(lines)
 
 
-def fold_result(args, fold: int, reused: dict[int, dict] | None = None) -> dict:
+def fold_result(args, fold: int) -> dict:
     """Fold ``fold``'s evaluation (trained and evaluated if not yet, then cached): the
     held-out sequences and the table's rows."""
-    if reused and fold in reused:
-        return reused[fold]
     run = Path("runs") / "crossval" / args.name / f"fold{fold}"
     asked = "-" + "-".join(args.variants) if args.variants else ""
     if {"guidance", "both"} & set(variants_of(args)):  # every setting in the name
@@ -189,7 +187,7 @@ def fold_result(args, fold: int, reused: dict[int, dict] | None = None) -> dict:
     if args.horizon != [25, 100] or args.samples != [1, 5]:
         asked += f"-h{'_'.join(map(str, args.horizon))}-s{'_'.join(map(str, args.samples))}"
     cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
-    if cached.exists():  # read back without the fold's model (e.g. restored from docs/)
+    if cached.exists():  # read back: the fold's model is not needed
         return json.loads(cached.read_text())
     ship, corr = train_fold(args, fold, run)
     result = evaluate_fold(args, fold, ship, corr)
@@ -200,7 +198,7 @@ def fold_result(args, fold: int, reused: dict[int, dict] | None = None) -> dict:
 def main(args) -> None:
     folds = args.only if args.only is not None else range(args.folds)
     reused = reused_folds(args)
-    per_fold = [fold_result(args, fold, reused) for fold in folds]
+    per_fold = [reused[fold] if fold in reused else fold_result(args, fold) for fold in folds]
     if args.only is not None and len(args.only) == 1:
         return
     agg = aggregate(per_fold)
