@@ -1,7 +1,8 @@
 """Physics guidance at sampling time (issue 11): through the sampler's x0 hook, a few gradient
 steps on the x0 estimate's future frames that lower the body's penetration into the object
 (by the object's SDF grid), the object's into the body (the capsules' signed distance), the
-body's below the floor, and the gap between hand and object while the hand holds it.
+body's below the floor, the gap between hand and object while the hand holds it, and (off
+by default) a foot on the ground that slides across it.
 
 The schedule is the corrector's (``correction.scheduled_steps``: late steps only) and each
 term's weight fades with the noise level as the corrector's blend does (x (1 - t/T)). The
@@ -38,8 +39,15 @@ from model.correction import (
 )
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
-from model.geometry import ground_penetration, marker_object_distance, object_points_world
-from model.hoi import JOINT, PAST, TRANSLATION_FEATURES, Motion
+from model.geometry import (
+    FOOT_CONTACT_HEIGHT,
+    FOOT_JOINTS,
+    SKATE_SPEED,
+    ground_penetration,
+    marker_object_distance,
+    object_points_world,
+)
+from model.hoi import FPS, JOINT, PAST, TRANSLATION_FEATURES, Motion
 from model.objects import SDFGrid
 from model.timing import section
 
@@ -58,10 +66,10 @@ class Weights:
     object_into_body: float = 1.0
     ground: float = 1.0
     contact: float = 1.0
+    skating: float = 0.0  # a foot on the ground sliding faster than SKATE_SPEED (m^2 a frame)
 
     def any(self) -> bool:
-        return any(w != 0 for w in (self.body_into_object, self.object_into_body, self.ground,
-                                    self.contact))
+        return any(w != 0 for w in dataclasses.astuple(self))
 
 
 Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each with its rows
@@ -82,7 +90,8 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     point as inside until it is this far out of the body (0: the surface), so that its steps
     carry points out, not just onto the surface (the body-into-object term has none: it would
     fight the contact term's pull onto the object). ``whole_body``: the body's points kept
-    out of the object are every capsule's, not only the hands' and forearms'."""
+    out of the object are every capsule's, not only the hands' and forearms'. The skating
+    term: ``skating_energy``."""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
     c = body.capsules(m.joints, scale)  # one capsule set for every term
@@ -111,7 +120,23 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
         # The frames that hold (0 or 1): the whole row's, or where the hand reaches.
         frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
         total = total + weights.contact * (beyond ** 2 * frames).mean(1)
+    if weights.skating:
+        total = total + weights.skating * skating_energy(m)
     return total
+
+
+FEET = [JOINT[j] for j in FOOT_JOINTS]
+
+
+def skating_energy(m: Motion) -> torch.Tensor:
+    """(B,): the mean over frames and feet of the squared slide (m) beyond SKATE_SPEED's in a
+    frame, of each foot on the ground (below FOOT_CONTACT_HEIGHT in the frame it slides into,
+    as ``geometry.foot_skating`` counts it): its gradient holds a planted foot in place."""
+    feet = m.joints[:, :, FEET]  # (B, F, 2, 3)
+    step = feet[:, 1:, :, :2] - feet[:, :-1, :, :2]
+    slide = (step.pow(2).sum(-1) + 1e-12).sqrt()  # (B, F-1, 2); smooth at no slide
+    down = (feet[:, 1:, :, 2] < FOOT_CONTACT_HEIGHT).detach().to(slide.dtype)
+    return ((slide - SKATE_SPEED / FPS).clamp(min=0) ** 2 * down).mean((1, 2))
 
 
 def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,

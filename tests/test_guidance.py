@@ -14,7 +14,12 @@ from model.correction import CONTACT, scheduled_steps
 from model.data import procedural
 from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
-from model.geometry import ground_penetration, marker_object_distance, object_points_world
+from model.geometry import (
+    SKATE_SPEED,
+    ground_penetration,
+    marker_object_distance,
+    object_points_world,
+)
 from model.guidance import (
     GUIDED_CAPSULES,
     GuidanceConfig,
@@ -26,8 +31,9 @@ from model.guidance import (
     floor_lift,
     guide_many,
     push_out,
+    skating_energy,
 )
-from model.hoi import FEATURE_DIMS, FUTURE, JOINT, PAST, Motion
+from model.hoi import FEATURE_DIMS, FPS, FUTURE, JOINT, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.objects import ObjectAsset, sdf_grid
 from model.predictor import Normalizer
@@ -57,8 +63,7 @@ def _at(joints: torch.Tensor, centre: torch.Tensor) -> tuple[torch.Tensor, Motio
 
 
 def _only(**w) -> Weights:
-    return Weights(**{k: w.get(k, 0.0) for k in ("body_into_object", "object_into_body",
-                                                 "ground", "contact")})
+    return Weights(**{k: w.get(k, 0.0) for k in Weights.__dataclass_fields__})
 
 
 def _settings(weights: Weights | None = None, **changes) -> GuidanceConfig:
@@ -116,6 +121,41 @@ def test_contact_gradient_pulls_the_held_object_to_the_hand(cube):
     assert held > 0 and torch.dot(-g[0, 0], hand - centre) > 0
     free = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(contact=1.0))
     assert (free == 0).all()  # no pull on an object the hand does not hold
+
+
+def _walk(step: float, height: float) -> tuple[torch.Tensor, Motion]:
+    """A still body, 3 frames, its left foot at ``height`` sliding ``step`` (m) along x each
+    frame; the joints a leaf to differentiate."""
+    j = _still(3)
+    foot = JOINT["l_foot"]
+    j[0, :, foot, 2] = height
+    j[0, :, foot, 0] += step * torch.arange(3.0)
+    j.requires_grad_(True)
+    return j, Motion(j, torch.eye(3).expand(1, 3, 3, 3), torch.full((1, 3, 3), 5.0))
+
+
+def test_skating_energy_counts_a_planted_foot_sliding_past_the_threshold_only():
+    fast = SKATE_SPEED / FPS + 0.02  # 2 cm a frame over the threshold
+    j, m = _walk(fast, height=0.03)
+    e = skating_energy(m)
+    # Two frame steps of the left foot, each 2 cm beyond; the right foot still: the mean
+    # over 2 steps x 2 feet of 0.02^2.
+    assert torch.allclose(e, torch.tensor([0.02 ** 2 / 2]), rtol=1e-4)
+    (g,) = torch.autograd.grad(e.sum(), j)
+    foot = JOINT["l_foot"]
+    # Descent pulls the last frame back and the first forwards: the slide shrinks.
+    assert -g[0, 2, foot, 0] < 0 and -g[0, 0, foot, 0] > 0
+    assert (g[..., 2] == 0).all()  # only across the ground
+    assert g[0, :, [k for k in range(j.shape[2]) if k != foot]].abs().max() == 0
+    assert skating_energy(_walk(fast, height=0.2)[1]).item() == 0  # in the air: free
+    assert skating_energy(_walk(0.5 * SKATE_SPEED / FPS, 0.03)[1]).item() == 0  # slow: free
+
+
+def test_the_skating_term_enters_the_energy_by_its_weight(cube):
+    _, m = _walk(SKATE_SPEED / FPS + 0.02, height=0.03)
+    alone = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(skating=3.0))
+    assert torch.allclose(alone, 3.0 * skating_energy(m))
+    assert energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only()).item() == 0
 
 
 def _window(penetrating: bool):
@@ -213,7 +253,7 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 14
+    assert len(GuidanceConfig().spec(full=True).split()) == 15
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
