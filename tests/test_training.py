@@ -136,3 +136,26 @@ def test_the_benchmark_times_the_shipped_network():
     shipped = Predictor.load(Path(__file__).resolve().parents[1] / "checkpoints" / "diffusion.pt")
     assert network_config("shipped") == shipped.net.config
     assert network_config("default") is CONFIGS["default"]
+
+
+def test_condition_noise_reaches_the_encoder_only(data_root, tmp_path):
+    from model.hoi import HUMAN_DIMS, ROTATION_FEATURES, TRANSLATION_FEATURES
+    from model.tasks.train import data_split
+    from model.training.diffusion import DiffusionTrainer, TrainConfig
+
+    split = data_split(data_root, 4, 0)
+    split = {"train": split["train"][:2], "val": split["val"][:1]}
+
+    def batch(noise: float):
+        cfg = TrainConfig(batch=256, condition_noise=noise)
+        t = DiffusionTrainer(data_root, split, "tiny", {}, cfg, tmp_path / "r", tmp_path / "s")
+        y0, cond = t.batch()
+        return y0, t.normalizer.denormalize(cond.past)
+
+    y_clean, past_clean = batch(0.0)
+    y_noisy, past_noisy = batch(0.02)
+    assert torch.equal(y_clean, y_noisy)  # the diffused target (and its reference): clean
+    diff = past_noisy - past_clean
+    assert diff[..., ROTATION_FEATURES].abs().max() < 1e-5  # the object's rotation untouched
+    for dims in (slice(0, HUMAN_DIMS), TRANSLATION_FEATURES):
+        assert abs(diff[..., dims].std().item() - 0.02) < 0.002  # the asked std, in metres

@@ -20,7 +20,7 @@ from model.diffusion.preconditioning import denoiser
 from model.diffusion.schedule import cosine
 from model.diffusion.target import Target
 from model.geometry import hand_object_distance
-from model.hoi import HUMAN_DIMS, PAST, Motion, canonical_window
+from model.hoi import HUMAN_DIMS, PAST, ROTATION_FEATURES, Motion, canonical_window
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import SHAPE_POINTS, Normalizer, Predictor, subsample_points
 from model.training.data import TrainingData
@@ -49,7 +49,13 @@ class TrainConfig:
     ema_decay: float = 0.999
     speed_low: float = 0.8  # speed augmentation: windows played 0.8x to 1.25x
     speed_high: float = 1.25
-    past_noise: float = 0.0  # metres of Gaussian noise on the past frames
+    # Metres of Gaussian noise on the past frames, in the world, before the window is framed:
+    # the target's past and the reference extrapolated from it get it too (session 13: at
+    # 0.01 it would not train, docs/generalisation.md).
+    past_noise: float = 0.0
+    # Metres of Gaussian noise on the joints and object translation of the past the encoder
+    # sees (canonical frame); the diffused target and its reference stay clean.
+    condition_noise: float = 0.0
     eval_every: int = 500
     eval_windows: int = 128
     eval_steps: int = 20
@@ -110,11 +116,20 @@ class DiffusionTrainer(ResumableTrainer):
         m, pts = self.data.world_batch(self.cfg.batch)
         x = canonical_features(m)
         y0 = self.target.encode(x, x[:, :PAST])
-        past = self.normalizer.normalize(x[:, :PAST])
+        past = self.normalizer.normalize(self.noisy_condition(x[:, :PAST]))
         pts = subsample_points(pts, SHAPE_POINTS, self.data.gen)
         contact = hand_object_distance(m.frame_slice(0, PAST), pts) \
             if self.net_config.contact_inputs else None
         return y0, Condition(past, pts, contact)
+
+    def noisy_condition(self, past: torch.Tensor) -> torch.Tensor:
+        """The past features (B, H, D) the encoder sees: with ``condition_noise``, Gaussian
+        noise of that std (m) on the joints' and the object translation's features."""
+        if self.cfg.condition_noise <= 0:
+            return past
+        noise = self.cfg.condition_noise * torch.randn(past.shape, generator=self.data.gen)
+        noise[..., ROTATION_FEATURES] = 0
+        return past + noise
 
     def lr_at(self, step: int) -> float:
         if step < self.cfg.warmup:
