@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from model.body import BONE, HAND_MARKERS, CapsuleBody, Capsules, surface_capsule
-from model.hoi import JOINT, Motion
+from model.hoi import FPS, JOINT, Motion
 from model.objects import SDFGrid
 
 CONTACT_THRESHOLD = 0.02  # m: a marker this close to the object's points touches it
@@ -173,7 +173,9 @@ class Plausibility:
     inside the body (m); hand_inside / object_inside: the share of the hands' surface points
     inside the object / of the object's points inside the body, averaged over the frames;
     ground: the deepest the body goes below z = 0 (m); contact_marker: per sample, the index
-    of the hand marker most often within ``contact`` of the object, -1 if none ever is.
+    of the hand marker most often within ``contact`` of the object, -1 if none ever is;
+    foot_skating: the share of the window's foot-on-the-ground frames in which the foot slides
+    (``foot_skating``, at the model's frame rate).
     """
 
     body_depth: torch.Tensor
@@ -182,6 +184,7 @@ class Plausibility:
     object_inside: torch.Tensor
     ground: torch.Tensor
     contact_marker: torch.Tensor
+    foot_skating: torch.Tensor
 
 
 def plausibility(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGrid,
@@ -200,4 +203,4 @@ def plausibility(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGri
     marker = torch.where(frames.amax(-1) > 0, torch.tensor(hand)[best], -1)
     return Plausibility(body_depth.amax(-1), hand_inside.mean(-1), object_depth.amax(-1),
                         object_inside.mean(-1), ground_penetration(body, m, capsules=c).amax(-1),
-                        marker)
+                        marker, foot_skating(m, FPS))

@@ -467,16 +467,18 @@ def _window_out(m: Motion, points: torch.Tensor, sdf: SDFGrid, body: CapsuleBody
 def plausibility_of(m: Motion, points: torch.Tensor, sdf: SDFGrid, body: CapsuleBody
                     ) -> list[dict]:
     """(S, F) samples in the caller's world (floor z = 0) -> per sample: penetration both
-    ways, the ground, and the hand's contact (``model.geometry.plausibility``)."""
+    ways, the ground, the hand's contact and foot skating (``model.geometry.plausibility``)."""
     p = plausibility(body, m, points.expand(m.joints.shape[0], -1, -1), sdf, CONTACT)
     mm = lambda x: [round(float(v) * 1000, 2) for v in x]  # noqa: E731
     pct = lambda x: [round(float(v) * 100, 2) for v in x]  # noqa: E731
     return [{"body_into_object_mm": a, "hand_inside_object_pct": b,
              "object_into_body_mm": c, "object_inside_body_pct": d, "ground_penetration_mm": e,
-             "hand_contact": k >= 0, "contact_marker": MARKER_NAMES[k] if k >= 0 else None}
-            for a, b, c, d, e, k in zip(mm(p.body_depth), pct(p.hand_inside),
-                                        mm(p.object_depth), pct(p.object_inside),
-                                        mm(p.ground), p.contact_marker.tolist(), strict=True)]
+             "hand_contact": k >= 0, "contact_marker": MARKER_NAMES[k] if k >= 0 else None,
+             "foot_skating_pct": f}
+            for a, b, c, d, e, k, f in zip(mm(p.body_depth), pct(p.hand_inside),
+                                           mm(p.object_depth), pct(p.object_inside),
+                                           mm(p.ground), p.contact_marker.tolist(),
+                                           pct(p.foot_skating), strict=True)]
 
 
 def _finite(m: Motion) -> bool:

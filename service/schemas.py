@@ -109,6 +109,9 @@ class SamplePlausibility(BaseModel):
     ground_penetration_mm: float = Field(description="deepest body point below z = 0")
     hand_contact: bool = Field(description="a hand marker touches the object in some frame")
     contact_marker: str | None = Field(description="the hand marker most often in contact")
+    foot_skating_pct: float = Field(description="share of the frames with a foot on the "
+                                    "ground (below 7 cm) in which it slides faster than "
+                                    "0.3 m/s")
 
 
 class WindowDiagnostics(BaseModel):

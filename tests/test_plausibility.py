@@ -14,7 +14,7 @@ from model.geometry import (
     ground_penetration,
     object_into_body,
 )
-from model.hoi import JOINT, Motion
+from model.hoi import FPS, JOINT, Motion
 from model.objects import ObjectAsset, sdf_grid
 
 BODY = CapsuleBody(BodyConfig(scale_with_size=False))  # the reference radii, exactly
@@ -136,3 +136,4 @@ def test_one_window_plausibility_builds_the_body_once_with_the_same_answers(cube
     torch.testing.assert_close(p.ground, ground_penetration(BODY, m).amax(-1), atol=0, rtol=0)
     assert abs(float(p.body_depth[0]) - HALF) <= cube.cell and float(p.body_depth[1]) == 0
     assert int(p.contact_marker[0]) >= 0 and int(p.contact_marker[1]) == -1
+    torch.testing.assert_close(p.foot_skating, foot_skating(m, FPS), atol=0, rtol=0)

@@ -20,7 +20,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from model.body import CapsuleBody
 from model.data import procedural
 from model.geometry import ground_penetration
-from model.hoi import Motion
+from model.hoi import JOINT, Motion
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
 from tests.servers import RedisServer, Service
@@ -236,7 +236,8 @@ def _check_plausibility(out: dict) -> None:
         for s, check in enumerate(checks):
             assert check.keys() == {"body_into_object_mm", "hand_inside_object_pct",
                                     "object_into_body_mm", "object_inside_body_pct",
-                                    "ground_penetration_mm", "hand_contact", "contact_marker"}
+                                    "ground_penetration_mm", "hand_contact", "contact_marker",
+                                    "foot_skating_pct"}
             assert 0 <= check["hand_inside_object_pct"] <= 100
             assert check["hand_contact"] == (check["contact_marker"] is not None)
             frames = out["frames"][s][w["first_frame"]:w["first_frame"] + w["frames"]]
@@ -244,6 +245,13 @@ def _check_plausibility(out: dict) -> None:
             ground = ground_penetration(body, Motion(joints, torch.eye(3).expand(
                 1, len(frames), 3, 3), torch.zeros(1, len(frames), 3))).amax() * 1000
             assert abs(check["ground_penetration_mm"] - float(ground)) < 0.05
+            # Foot skating recomputed from the returned frames by hand: a foot joint below
+            # 7 cm that moves faster than 0.3 m/s across the floor, at 30 frames a second.
+            feet = joints[0][:, [JOINT["l_foot"], JOINT["r_foot"]]]  # (F, 2, 3)
+            speed = (feet[1:, :, :2] - feet[:-1, :, :2]).norm(dim=-1) * 30
+            down = feet[1:, :, 2] < 0.07
+            skating = 100 * float((down & (speed > 0.3)).sum()) / max(int(down.sum()), 1)
+            assert abs(check["foot_skating_pct"] - skating) < 0.01
 
 
 def test_stream_ndjson_first_window_before_the_last(service):
@@ -378,6 +386,7 @@ def test_grpc_end_to_end(service):
     assert stream[1].window.diagnostics.first_frame == 25
     checks = stream[1].window.diagnostics.plausibility
     assert len(checks) == 3 and all(c.hand_contact == (c.contact_marker != "") for c in checks)
+    assert all(0 <= c.foot_skating_pct <= 100 for c in checks)
     assert len(resp.windows[0].plausibility) == 3
     assert stream[-1].summary.consensus_sample == resp.summary.consensus_sample
     point = stub.Predict(pb.PredictRequest(object_id=pts.object_id, past=_grpc_frames(_past()),

@@ -49,7 +49,7 @@ class Sample(_message.Message):
     def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ...) -> None: ...
 
 class SamplePlausibility(_message.Message):
-    __slots__ = ("body_into_object_mm", "hand_inside_object_pct", "object_into_body_mm", "object_inside_body_pct", "ground_penetration_mm", "hand_contact", "contact_marker")
+    __slots__ = ("body_into_object_mm", "hand_inside_object_pct", "object_into_body_mm", "object_inside_body_pct", "ground_penetration_mm", "hand_contact", "contact_marker", "foot_skating_pct")
     BODY_INTO_OBJECT_MM_FIELD_NUMBER: _ClassVar[int]
     HAND_INSIDE_OBJECT_PCT_FIELD_NUMBER: _ClassVar[int]
     OBJECT_INTO_BODY_MM_FIELD_NUMBER: _ClassVar[int]
@@ -57,6 +57,7 @@ class SamplePlausibility(_message.Message):
     GROUND_PENETRATION_MM_FIELD_NUMBER: _ClassVar[int]
     HAND_CONTACT_FIELD_NUMBER: _ClassVar[int]
     CONTACT_MARKER_FIELD_NUMBER: _ClassVar[int]
+    FOOT_SKATING_PCT_FIELD_NUMBER: _ClassVar[int]
     body_into_object_mm: float
     hand_inside_object_pct: float
     object_into_body_mm: float
@@ -64,7 +65,8 @@ class SamplePlausibility(_message.Message):
     ground_penetration_mm: float
     hand_contact: bool
     contact_marker: str
-    def __init__(self, body_into_object_mm: _Optional[float] = ..., hand_inside_object_pct: _Optional[float] = ..., object_into_body_mm: _Optional[float] = ..., object_inside_body_pct: _Optional[float] = ..., ground_penetration_mm: _Optional[float] = ..., hand_contact: _Optional[bool] = ..., contact_marker: _Optional[str] = ...) -> None: ...
+    foot_skating_pct: float
+    def __init__(self, body_into_object_mm: _Optional[float] = ..., hand_inside_object_pct: _Optional[float] = ..., object_into_body_mm: _Optional[float] = ..., object_inside_body_pct: _Optional[float] = ..., ground_penetration_mm: _Optional[float] = ..., hand_contact: _Optional[bool] = ..., contact_marker: _Optional[str] = ..., foot_skating_pct: _Optional[float] = ...) -> None: ...
 
 class WindowDiagnostics(_message.Message):
     __slots__ = ("index", "first_frame", "frames", "corrected_steps", "reference", "compute_seconds", "plausibility")
