@@ -1,13 +1,14 @@
 """Serving speed on real requests: issue 10's ratios, measured in one run, calls interleaved.
 
-    python -m bench.serving [--repeats 5] [--out docs/bench-serving.md]
+    python -m bench.serving [--repeats 5] [--steps N] [--out docs/bench-serving.md]
 
 What users send: the shipped service (``python -m service``, its checkpoints, default
 settings) on free ports of 127.0.0.1; the OMOMO large box registered from its mesh; pasts
 from ``sub8_largebox_000`` while the box is held and while nobody touches it; 100 future
-frames, 50 steps, over HTTP. Each ratio alternates its two calls ``--repeats`` times after a
-warm-up round, so the shared machine's drift falls on both; the table gives the medians
-beside the ratio, with the time and machine.
+frames, the service's default steps (``--steps`` to ask for others), over HTTP. Each ratio
+alternates its two calls ``--repeats`` times after a warm-up round, so the shared machine's
+drift falls on both; the table gives the medians beside the ratio, with the time and
+machine.
 
 1. correction on / off (1 sample), held and not held; guidance and both (issue 11) / none,
    held;
@@ -101,6 +102,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--data", type=Path, default=default_data_root())
+    ap.add_argument("--steps", type=int, default=None,
+                    help="diffusion steps each request asks for (default: the service's)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     data = args.data
@@ -113,11 +116,12 @@ def main() -> int:
         oid = register_mesh(s.url, mesh)
         ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
         default = Settings().default_correction  # what a request without the option gets
+        steps = args.steps or Settings().default_steps
 
         def predict(past: dict, **kw):
             def call() -> None:
                 r = c.post("/v1/predict", json={"object_id": oid, "past": past, "horizon": 100,
-                                                "steps": 50, "seed": 1, **kw})
+                                                "steps": steps, "seed": 1, **kw})
                 r.raise_for_status()
             return call
 
@@ -144,7 +148,7 @@ def main() -> int:
             t0 = time.perf_counter()
             first = None
             with cc.stream("POST", "/v1/predict/stream", json={
-                    "object_id": oid, "past": held, "horizon": 100, "steps": 50}) as r:
+                    "object_id": oid, "past": held, "horizon": 100, "steps": steps}) as r:
                 for line in r.iter_lines():
                     if first is None:
                         first = time.perf_counter() - t0
@@ -187,8 +191,9 @@ def main() -> int:
     finally:
         s.stop()
     header = (f"Serving benchmark, {stamp()}, torch "
-              f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, 50 steps; "
-              f"`python -m bench.serving --repeats {args.repeats}`")
+              f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, {steps} steps; "
+              f"`python -m bench.serving --repeats {args.repeats}"
+              f"{f' --steps {args.steps}' if args.steps else ''}`")
     lines = [header, "", "| figure | ratio | medians | goal |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {m} | {g} |" for a, b, m, g in rows]
     emit("\n".join(lines) + "\n", args.out)

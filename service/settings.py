@@ -54,7 +54,8 @@ class Settings(BaseSettings):
     local_cache_objects: int = Field(64, description="objects kept in the in-process cache")
     surface_points: int = Field(2048, description="surface points derived per object")
     sdf_resolution: int = Field(64, description="SDF grid resolution per axis")
-    default_steps: int = Field(50, description="reverse diffusion steps when not given")
+    default_steps: int = Field(25, description="reverse diffusion steps when not given "
+                               "(25: chosen by the folds, docs/generalisation.md)")
     max_steps: int = Field(1000, description="most steps a request may ask for")
     default_horizon: int = Field(25, description="future frames when not given")
     max_horizon: int = Field(300, description="most future frames a request may ask for")
