@@ -1,7 +1,7 @@
 """One setting, two values: two service processes, the same real requests alternating.
 
     python -m bench.settings_ab INTERDIFF_TORCH_THREADS 0 1 [--repeats 5] [--correction WORD]
-        [--steps N|default]
+        [--steps N|default] [--env-a KEY=VALUE ...] [--env-b KEY=VALUE ...]
 
 Both processes serve the shipped checkpoints and register the OMOMO large box from its mesh;
 the request is 100 frames from the held past of ``sub8_largebox_000`` (50 steps, or
@@ -10,6 +10,8 @@ the default correction, or ``--correction``'s). For 1 and 5 samples the two alte
 call (A B, B A, ...) after a warm-up call each; then 16 clients' throughput alternates,
 process by process, twice. The idle process costs nothing while the other is measured, so
 the machine's drift falls on both. Prints the medians per value, with the time and machine.
+``--env-a`` / ``--env-b``: more settings for one side's process only (e.g. the previous
+checkpoint at the step count it was served with, against today's default).
 """
 
 from __future__ import annotations
@@ -37,7 +39,13 @@ def main() -> int:
                     help="the requests' correction (default: the service's default)")
     ap.add_argument("--steps", default="50",
                     help="the requests' steps, or default: none sent (the service's default)")
+    ap.add_argument("--env-a", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="more settings for the first value's process only")
+    ap.add_argument("--env-b", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="more settings for the second value's process only")
     args = ap.parse_args()
+    extra = {args.a: dict(w.split("=", 1) for w in args.env_a),
+             args.b: dict(w.split("=", 1) for w in args.env_b)}
     data = default_data_root()
     mesh = examples.mesh_path(data)
     past = examples.past_json(examples.pasts(data)["held"])
@@ -45,7 +53,8 @@ def main() -> int:
     objects: dict[str, str] = {}
     try:
         for value in (args.a, args.b):
-            env = {**SHIPPED_ENV, "INTERDIFF_TORCH_THREADS": "0", args.variable: value}
+            env = {**SHIPPED_ENV, "INTERDIFF_TORCH_THREADS": "0", args.variable: value,
+                   **extra[value]}
             services[value] = Service(Path(tempfile.mkdtemp(prefix="settings-ab-")),
                                       **env).wait_ready(180)
             objects[value] = register_mesh(services[value].url, mesh)
@@ -81,7 +90,9 @@ def main() -> int:
     print(f"{args.variable} = {args.a} against {args.b}, {stamp()}; "
           f"`python -m bench.settings_ab {args.variable} {args.a} {args.b}"
           + (f" --correction {args.correction}" if args.correction else "")
-          + (f" --steps {args.steps}" if args.steps != "50" else "") + "`\n")
+          + (f" --steps {args.steps}" if args.steps != "50" else "")
+          + (f" --env-a {' '.join(args.env_a)}" if args.env_a else "")
+          + (f" --env-b {' '.join(args.env_b)}" if args.env_b else "") + "`\n")
     print(f"| figure | {args.a} | {args.b} | {args.b} / {args.a} |\n|---|---|---|---|")
     for name, a, b in rows:
         print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
