@@ -90,6 +90,7 @@ def main() -> int:
     print(f"{args.variable} = {args.a} against {args.b}, {stamp()}; "
           f"`python -m bench.settings_ab {args.variable} {args.a} {args.b}"
           + (f" --correction {args.correction}" if args.correction else "")
+          + (f" --repeats {args.repeats}" if args.repeats != 5 else "")
           + (f" --steps {args.steps}" if args.steps != "50" else "")
           + (f" --env-a {' '.join(args.env_a)}" if args.env_a else "")
           + (f" --env-b {' '.join(args.env_b)}" if args.env_b else "") + "`\n")
