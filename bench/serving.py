@@ -115,8 +115,9 @@ def main() -> int:
         mesh = examples.mesh_path(data)
         oid = register_mesh(s.url, mesh)
         ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
-        default = Settings().default_correction  # what a request without the option gets
-        steps = args.steps or Settings().default_steps
+        settings = Settings()
+        default = settings.default_correction  # what a request without the option gets
+        steps = args.steps or settings.default_steps
 
         def predict(past: dict, **kw):
             def call() -> None:

@@ -154,13 +154,21 @@ def ground_penetration(body: CapsuleBody, m: Motion, scale: torch.Tensor | None 
     return (-lowest).clamp(min=0)
 
 
+def foot_steps(m: Motion) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each foot joint's move across the ground from frame to frame (B, T-1, 2, 2: m, x and
+    y) and whether it is on the ground (below FOOT_CONTACT_HEIGHT) in the frame it moves into
+    (B, T-1, 2): what foot skating is measured (``foot_skating``) and guided
+    (``guidance.skating_energy``) on."""
+    feet = m.joints[:, :, [JOINT[j] for j in FOOT_JOINTS]]  # (B, T, 2, 3)
+    return feet[:, 1:, :, :2] - feet[:, :-1, :, :2], feet[:, 1:, :, 2] < FOOT_CONTACT_HEIGHT
+
+
 def foot_skating(m: Motion, fps: float) -> torch.Tensor:
     """(B,): the share of foot-on-the-ground frames (a foot joint below FOOT_CONTACT_HEIGHT)
     in which that foot slides faster than SKATE_SPEED across the ground; 0 without contact.
     Needs at least two frames (speeds are frame-to-frame)."""
-    feet = m.joints[:, :, [JOINT[j] for j in FOOT_JOINTS]]  # (B, T, 2, 3)
-    speed = (feet[:, 1:, :, :2] - feet[:, :-1, :, :2]).norm(dim=-1) * fps  # (B, T-1, 2)
-    down = feet[:, 1:, :, 2] < FOOT_CONTACT_HEIGHT
+    step, down = foot_steps(m)
+    speed = step.norm(dim=-1) * fps  # (B, T-1, 2)
     skating = (down & (speed > SKATE_SPEED)).float().sum((1, 2))
     return skating / down.float().sum((1, 2)).clamp_min(1)
 

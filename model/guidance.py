@@ -40,9 +40,8 @@ from model.correction import (
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
 from model.geometry import (
-    FOOT_CONTACT_HEIGHT,
-    FOOT_JOINTS,
     SKATE_SPEED,
+    foot_steps,
     ground_penetration,
     marker_object_distance,
     object_points_world,
@@ -125,18 +124,13 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     return total
 
 
-FEET = [JOINT[j] for j in FOOT_JOINTS]
-
-
 def skating_energy(m: Motion) -> torch.Tensor:
     """(B,): the mean over frames and feet of the squared slide (m) beyond SKATE_SPEED's in a
-    frame, of each foot on the ground (below FOOT_CONTACT_HEIGHT in the frame it slides into,
-    as ``geometry.foot_skating`` counts it): its gradient holds a planted foot in place."""
-    feet = m.joints[:, :, FEET]  # (B, F, 2, 3)
-    step = feet[:, 1:, :, :2] - feet[:, :-1, :, :2]
+    frame, of each foot on the ground (``geometry.foot_steps``, as ``geometry.foot_skating``
+    counts it): its gradient holds a planted foot in place."""
+    step, down = foot_steps(m)
     slide = (step.pow(2).sum(-1) + 1e-12).sqrt()  # (B, F-1, 2); smooth at no slide
-    down = (feet[:, 1:, :, 2] < FOOT_CONTACT_HEIGHT).detach().to(slide.dtype)
-    return ((slide - SKATE_SPEED / FPS).clamp(min=0) ** 2 * down).mean((1, 2))
+    return ((slide - SKATE_SPEED / FPS).clamp(min=0) ** 2 * down.to(slide.dtype)).mean((1, 2))
 
 
 def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
