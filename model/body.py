@@ -384,6 +384,38 @@ def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     return (length - c.r[..., None, :]).min(dim=-1).values
 
 
+def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -> torch.Tensor:
+    """``capsule_sdf`` clipped from above at ``ceiling`` (m): min(SDF, ceiling) (..., N), for
+    measures that only look below it (what lies inside the body, or nearer than ``ceiling``).
+
+    Each set of points (one frame's object) is bounded by a sphere, and only the capsules
+    that come within ``ceiling`` of that sphere are measured (those of the hands that hold
+    it, not the 24 of the body), padded to the most any set needs; a skipped capsule is
+    farther than ``ceiling`` from every point, so it cannot decide a value below it. No
+    gradient is meant to flow (the measures are diagnostics).
+    """
+    lead, n, k = points.shape[:-2], points.shape[-2], c.a.shape[-2]
+    rows = int(torch.tensor(lead).prod()) if lead else 1
+    p = points.reshape(rows, n, 3)
+    a = c.a.expand(*lead, k, 3).reshape(rows, k, 3)
+    b = c.b.expand(*lead, k, 3).reshape(rows, k, 3)
+    r = c.r.expand(*lead, k).reshape(rows, k)
+    centre = p.mean(1, keepdim=True)  # (L, 1, 3)
+    reach = (p - centre).pow(2).sum(-1).amax(-1).sqrt()  # (L,): the sphere's radius
+    _, to_centre = _segments(Capsules(a, b, r), centre)  # (L, 1, K)
+    near = to_centre[:, 0] - r < (reach + ceiling)[:, None]  # (L, K)
+    width = int(near.sum(-1).max()) if rows else 0
+    if width == 0:
+        return points.new_full((*lead, n), ceiling)
+    pick = near.to(torch.int8).argsort(dim=-1, descending=True, stable=True)[:, :width]  # (L, K')
+    valid = near.gather(-1, pick)
+    sub = Capsules(a.gather(1, pick[..., None].expand(-1, -1, 3)),
+                   b.gather(1, pick[..., None].expand(-1, -1, 3)), r.gather(-1, pick))
+    _, length = _segments(sub, p)  # (L, N, K')
+    d = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling)
+    return d.amin(-1).clamp(max=ceiling).reshape(*lead, n)
+
+
 def surface_capsule() -> torch.Tensor:
     """(K * SURFACE_PER_CAPSULE,) the capsule index of each ``surface_grid`` point."""
     return torch.arange(len(_BONES)).repeat_interleave(SURFACE_PER_CAPSULE)

@@ -10,7 +10,14 @@ from dataclasses import dataclass
 
 import torch
 
-from model.body import BONE, HAND_MARKERS, CapsuleBody, Capsules, surface_capsule
+from model.body import (
+    BONE,
+    HAND_MARKERS,
+    CapsuleBody,
+    Capsules,
+    capsule_sdf_below,
+    surface_capsule,
+)
 from model.hoi import FPS, JOINT, Motion
 from model.objects import SDFGrid
 
@@ -142,7 +149,8 @@ def object_into_body(body: CapsuleBody, m: Motion, points: torch.Tensor,
     in the world, ``object_points_world``): when known.
     """
     world = object_points_world(m, points) if world is None else world
-    d = body.signed_distance(m.joints, world, scale, capsules=capsules)  # (B, T, P)
+    c = body.capsules(m.joints, scale) if capsules is None else capsules
+    d = capsule_sdf_below(c, world)  # (B, T, P): only the capsules near the object measured
     return (-d).clamp(min=0).amax(-1), (d < 0).float().mean(-1)
 
 

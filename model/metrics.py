@@ -70,13 +70,13 @@ def window_metrics(pred: Forecast, truth: Motion, object_points: torch.Tensor,
     rot = rotations.quat_l1(p.object_quat(), t.object_quat()).mean(-1) * 1000
     wp, wt = object_points_world(p, pts), object_points_world(t, pts)
     mpjpe_o = (wp - wt).norm(dim=-1).mean((-1, -2)) * 1000
-    pene = (body.signed_distance(p.joints, wp) < 0).float().mean((-1, -2)) * 100
     d_true = marker_object_distance(body.markers(t.joints), wt).min(-1).values  # (BS, F)
     d_pred = marker_object_distance(body.markers(p.joints), wp).min(-1).values
     touching = d_true < CONTACT_THRESHOLD
     floating = touching & (d_pred > FLOAT_THRESHOLD)
     floating_share = floating.float().sum(-1) / touching.float().sum(-1).clamp_min(1) * 100
-    depth, _ = object_into_body(body, p, pts)
+    depth, inside = object_into_body(body, p, pts, world=wp)
+    pene = inside.mean(-1) * 100  # the share of object points inside the body, over frames
     out = {"mpjpe_h": mpjpe, "trans_err": trans, "rot_err": rot, "mpjpe_o": mpjpe_o,
            "pene": pene, "contact_floating": floating_share,
            "pene_depth": depth.amax(-1) * 1000,

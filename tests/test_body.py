@@ -6,7 +6,14 @@ import torch
 from scipy.spatial import cKDTree
 
 from model import rotations
-from model.body import MARKER_NAMES, NUM_MARKERS, CapsuleBody, skeleton_size
+from model.body import (
+    MARKER_NAMES,
+    NUM_MARKERS,
+    CapsuleBody,
+    capsule_sdf,
+    capsule_sdf_below,
+    skeleton_size,
+)
 from model.data import procedural
 from model.hoi import Motion
 
@@ -46,6 +53,26 @@ def test_capsule_sdf_matches_brute_force(joints):
                          [0, 0].numpy() > -1e-6]
     brute = cKDTree(union_surface).query(q[outside])[0]
     assert np.abs(brute - sdf[outside]).max() < 0.006
+
+
+@pytest.mark.parametrize("ceiling", [0.0, 0.01, 0.2])
+def test_capsule_sdf_below_is_the_sdf_clipped_at_its_ceiling(joints, ceiling):
+    """Measuring only the capsules near each frame's object gives the plain union SDF
+    wherever it is below the ceiling, and the ceiling elsewhere."""
+    c = CapsuleBody().capsules(joints)  # (1, 20, K)
+    g = torch.Generator().manual_seed(0)
+    box = (torch.rand(300, 3, generator=g) - 0.5) * torch.tensor([0.5, 0.4, 0.3])
+    # Each frame's box somewhere else: through the chest, at a hand, beside the body, far off.
+    centres = torch.stack([torch.tensor([0.0, 0.0, 1.2]), c.b[0, 0, 10], torch.tensor(
+        [0.45, 0.0, 1.0]), torch.tensor([4.0, 4.0, 1.0])])[torch.arange(20) % 4]
+    pts = (box[None] + centres[:, None])[None]  # (1, 20, 300, 3)
+    plain = capsule_sdf(c, pts)
+    got = capsule_sdf_below(c, pts, ceiling)
+    torch.testing.assert_close(got, plain.clamp(max=ceiling), atol=1e-5, rtol=0)
+    assert (plain < 0).any() and (plain[0, 3::4] > ceiling).all()  # inside and far both met
+    # Nothing near any capsule: the ceiling everywhere.
+    far = capsule_sdf_below(c, pts + 100.0, ceiling)
+    assert (far == ceiling).all()
 
 
 def test_sdf_gradient_flows_to_joints(joints):
