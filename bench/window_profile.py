@@ -1,12 +1,13 @@
 """Where a served forecast's time goes, per window: the breakdown of the served path.
 
     python -m bench.window_profile [--requests 6] [--correction both] [--clients K]
-                                   [--out docs/profile.md]
+                                   [--steps N] [--out docs/profile.md]
 
 The service's own threads, in this process: the engine with its batcher on the main thread
 (as ``python -m service`` runs it) and a client thread that sends what users send through
 ``Engine.rollout`` (the OMOMO large box registered from its mesh, the past of
-``sub8_largebox_000`` while the box is held, 100 frames, 50 steps, the correction that
+``sub8_largebox_000`` while the box is held, 100 frames, the service's default steps
+(``--steps`` for others), the correction that
 ``--correction`` names (default ``both``, the served default), 1 and 5 samples) and
 encodes each window as the HTTP stream does (``json.dumps``). The code's named sections
 (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
@@ -56,9 +57,13 @@ def main() -> int:
                     choices=("none", "corrector", "guidance", "both"))
     ap.add_argument("--clients", type=int, default=0,
                     help="compare one client with this many at once (1 sample each)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="diffusion steps each request asks for (default: the service's)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    engine = Engine(Settings(object_dir=Path(tempfile.mkdtemp(prefix="bench-profile-"))))
+    settings = Settings(object_dir=Path(tempfile.mkdtemp(prefix="bench-profile-")))
+    steps = args.steps or settings.default_steps
+    engine = Engine(settings)
     assert engine.load(batcher_thread=False) and engine.batcher is not None
     results: dict[int, dict[str, float]] = {}
     failure: list[BaseException] = []
@@ -77,7 +82,7 @@ def main() -> int:
             for samples, clients in cases:
                 params = PredictParams(oid, held["joints"], held["object_rotation"],
                                        held["object_translation"], horizon=100,
-                                       samples=samples, steps=50,
+                                       samples=samples, steps=steps,
                                        correction=args.correction, seed=1)
 
                 def one(params: PredictParams = params) -> float:
@@ -126,10 +131,11 @@ def main() -> int:
     second = f"{args.clients} clients at once" if args.clients else "5 samples"
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
-             f"mesh-registered box, 100 frames, 50 steps, correction {args.correction}; "
+             f"mesh-registered box, 100 frames, {steps} steps, correction {args.correction}; "
              f"`python -m bench.window_profile --requests {args.requests} "
              f"--correction {args.correction}"
-             + (f" --clients {args.clients}" if args.clients else "") + "`", "",
+             + (f" --clients {args.clients}" if args.clients else "")
+             + (f" --steps {args.steps}" if args.steps else "") + "`", "",
              f"| per window (ms) | 1 sample | share | {second} | share |",
              "|---|---|---|---|---|"]
     one_, two = results[0], results[1]
