@@ -330,7 +330,7 @@ class CapsuleBody:
         return mesh
 
 
-def _segments(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def segment_distances(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Each point's nearest position along each capsule's segment, t in [0, 1], and its
     distance to the segment: capsules (..., K, *), points (..., N, 3) -> (..., N, K) twice.
 
@@ -358,10 +358,10 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
     """Union SDF (..., N) at points (..., N, 3) and the outward normal (..., N, 3) of the
     capsule that decides it (no autograd needed).
 
-    ``_segments`` ranks the capsules; the two best are measured again exactly (by their
+    ``segment_distances`` ranks the capsules; the two best are measured again exactly (by their
     offsets), so that a near tie is decided as precisely as the direct formula would.
     """
-    _, length = _segments(c, points)
+    _, length = segment_distances(c, points)
     best = (length - c.r[..., None, :]).topk(2, dim=-1, largest=False).indices  # (..., N, 2)
     shape = (*points.shape[:-1], c.a.shape[-2], 3)
     idx = best[..., None].expand(*best.shape, 3)
@@ -380,7 +380,7 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
 
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
-    _, length = _segments(c, points)
+    _, length = segment_distances(c, points)
     return (length - c.r[..., None, :]).min(dim=-1).values
 
 
@@ -402,7 +402,7 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     r = c.r.expand(*lead, k).reshape(rows, k)
     centre = p.mean(1, keepdim=True)  # (L, 1, 3)
     reach = (p - centre).pow(2).sum(-1).amax(-1).sqrt()  # (L,): the sphere's radius
-    _, to_centre = _segments(Capsules(a, b, r), centre)  # (L, 1, K)
+    _, to_centre = segment_distances(Capsules(a, b, r), centre)  # (L, 1, K)
     near = to_centre[:, 0] - r < (reach + ceiling)[:, None]  # (L, K)
     width = int(near.sum(-1).max()) if rows else 0
     if width == 0:
@@ -411,7 +411,7 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     valid = near.gather(-1, pick)
     sub = Capsules(a.gather(1, pick[..., None].expand(-1, -1, 3)),
                    b.gather(1, pick[..., None].expand(-1, -1, 3)), r.gather(-1, pick))
-    _, length = _segments(sub, p)  # (L, N, K')
+    _, length = segment_distances(sub, p)  # (L, N, K')
     d = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling)
     return d.amin(-1).clamp(max=ceiling).reshape(*lead, n)
 

@@ -13,10 +13,11 @@ import torch
 from model.body import (
     BONE,
     HAND_MARKERS,
+    SURFACE_PER_CAPSULE,
     CapsuleBody,
     Capsules,
     capsule_sdf_below,
-    surface_capsule,
+    segment_distances,
 )
 from model.hoi import FPS, JOINT, Motion
 from model.objects import SDFGrid
@@ -124,19 +125,36 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
     """The body's surface inside the object, by the object's SDF grid (trilinear,
     differentiable in the motion).
 
-    Returns:
+    Only the capsules near the object are sampled (the same figures: the others' points all
+    lie outside its grid). Returns:
         depth (B, T): the deepest body point inside the object (m; 0 when none is),
         share (B, T): the share of body surface points inside,
         hand_share (B, T): the share of the hands' surface points inside.
     """
-    pts = body.surface_grid(m.joints, scale, capsules=capsules)  # (B, T, N, 3), world
+    c = body.capsules(m.joints, scale) if capsules is None else capsules
+    every = c.r.shape[-1] * SURFACE_PER_CAPSULE  # the body's surface points, N
+    hand_capsules = [BONE[n] for n in HAND_CAPSULES]
+    # Only the capsules that reach the sphere around the object's grid in some frame: the
+    # grid's border lies outside the object (sdf_grid pads it), so a point beyond the grid
+    # reads positive, and the others' points cannot be inside.
+    lo, hi = (torch.as_tensor(x, dtype=m.joints.dtype) for x in (sdf.lo, sdf.hi))
+    centre = torch.einsum("btij,j->bti", m.object_rotation, (lo + hi) / 2) + \
+        m.object_translation  # (B, T, 3)
+    _, to_centre = segment_distances(c, centre[:, :, None])  # (B, T, 1, K)
+    near = ((to_centre[:, :, 0] - c.r) < (hi - lo).norm() / 2).flatten(0, 1).any(0)  # (K,)
+    only = near.nonzero()[:, 0].tolist()
+    if not only:
+        zero = m.joints.new_zeros(m.joints.shape[:2])
+        return zero, zero, zero
+    pts = body.surface_grid(m.joints, scale, only=only, capsules=c)  # (B, T, n, 3), world
     local = torch.einsum("btji,btnj->btni", m.object_rotation,
                          pts - m.object_translation[:, :, None])  # R^T (x - t)
-    d = sdf.query(local)  # (B, T, N)
+    d = sdf.query(local)  # (B, T, n)
     inside = d < 0
-    hands = torch.isin(surface_capsule(), torch.tensor([BONE[n] for n in HAND_CAPSULES]))
-    return ((-d).clamp(min=0).amax(-1), inside.float().mean(-1),
-            inside[..., hands].float().mean(-1))
+    hands = torch.isin(torch.tensor(only).repeat_interleave(SURFACE_PER_CAPSULE),
+                       torch.tensor(hand_capsules))
+    return ((-d).clamp(min=0).amax(-1), inside.float().sum(-1) / every,
+            inside[..., hands].float().sum(-1) / (len(hand_capsules) * SURFACE_PER_CAPSULE))
 
 
 def object_into_body(body: CapsuleBody, m: Motion, points: torch.Tensor,

@@ -66,6 +66,24 @@ def test_body_into_object_known_depths(cube):
     assert (depth == 0).all() and (share == 0).all() and (hand_share == 0).all()
 
 
+def test_body_into_object_sampling_only_near_capsules_gives_the_whole_surface_figures(cube):
+    """Sampling only the capsules that reach the object's grid gives what every capsule's
+    surface points give: the cube through the chest, at a hand, beside the body, far off."""
+    j = _pose(frames=4)
+    c = BODY.capsules(j)
+    at = torch.stack([c.a[0, 0, BONE["chest"]], c.b[0, 0, BONE["l_hand"]],
+                      torch.tensor([0.5, 0.0, 1.0]), torch.tensor([6.0, 0.0, 1.0])])
+    m = Motion(j, torch.eye(3).expand(1, 4, 3, 3).clone(), at[None].clone())
+    pts = BODY.surface_grid(j)  # every capsule's points: the plain formula
+    d = cube.query(pts - at[None, :, None])
+    hands = torch.isin(surface_capsule(), torch.tensor([BONE["l_hand"], BONE["r_hand"]]))
+    depth, share, hand_share = body_into_object(BODY, m, cube)
+    torch.testing.assert_close(depth, (-d).clamp(min=0).amax(-1), atol=0, rtol=0)
+    torch.testing.assert_close(share, (d < 0).float().mean(-1), atol=0, rtol=0)
+    torch.testing.assert_close(hand_share, (d[..., hands] < 0).float().mean(-1), atol=0, rtol=0)
+    assert (share[0, :2] > 0).all() and (hand_share[0, 1] > 0) and share[0, 3] == 0
+
+
 def test_object_into_body_known_depth():
     j = _pose()
     c = BODY.capsules(j)
