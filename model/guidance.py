@@ -5,7 +5,9 @@ body's below the floor, the gap between hand and object while the hand holds it,
 by default) a foot on the ground that slides across it.
 
 The schedule is the corrector's (``correction.scheduled_steps``: late steps only) and each
-term's weight fades with the noise level as the corrector's blend does (x (1 - t/T)). The
+term's weight fades with the noise level as the corrector's blend does (x (1 - t/T); at the
+sampler's last step, whose estimate is the forecast, whole even if a one-step schedule ends
+there at t = T - 1). The
 past frames are never changed. With every weight zero the hook is the identity (and says it
 did not apply). It composes with the interaction corrector: ``Both`` runs the corrector's
 hook first, then this one. Shape letters: B rows (windows x samples), T = H + F frames.
@@ -378,8 +380,11 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     first = calls[0][0]
     c = first.config  # every hook's (their batch key)
     sizes = [x0.shape[0] for _, x0, _ in calls]
-    # The share of each row's Gauss-Newton step: the rate times the fade with noise.
-    share = per_row(sizes, [c.rate * (1 - info.t / info.num_train_timesteps)
+    # The share of each row's Gauss-Newton step: the rate times the fade with noise, but
+    # the whole rate at the sampler's last step, whose x0 estimate is the forecast (the same
+    # for every schedule that ends at t = 0; a one-step one ends at t = T - 1).
+    share = per_row(sizes, [c.rate * (1.0 if info.index == 0 else
+                                      1 - info.t / info.num_train_timesteps)
                             for h, _, info in calls])
     lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
     push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()

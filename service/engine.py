@@ -80,6 +80,17 @@ def resolve_sampler(sampler: str | None, temperature: float | None, samples: int
     return sampler, float(temperature)
 
 
+def default_steps_of(sampler: str, temperature: float, default: int, point: int) -> int:
+    """The steps of a request that gives none: ``point`` (``INTERDIFF_POINT_STEPS``) for a
+    deterministic forecast (DDIM at temperature 0: the one-sample point forecast of the
+    ``auto`` policy), whose x0 estimate from the first, noisiest step is already the mean
+    forecast and whose later steps only sharpen it (by cross-validation 2 steps are as close
+    as 25 or closer, docs/generalisation.md); ``default`` (``INTERDIFF_DEFAULT_STEPS``) for
+    sampling, whose samples need the steps to differ from each other. ``point`` 0: always
+    ``default``."""
+    return point if point and sampler == "ddim" and temperature == 0.0 else default
+
+
 @dataclass(frozen=True)
 class ValidRequest:
     """A checked request: the last H past frames, every default filled in."""
@@ -231,9 +242,12 @@ class Engine:
             Motion.from_sequences([procedural.carry(frames=PAST)]),
             torch.from_numpy(derived.points.points)[None]))
         mode = self._mode(self._correction(None), derived.sdf)
-        list(self.predictor.rollout(past, pts, s.default_horizon, samples=s.default_samples,
-                                    steps=s.default_steps, run=self.batcher.runner(),
-                                    correction=mode))
+        sampler, temperature = resolve_sampler(None, None, s.default_samples,
+                                               s.default_sampler)
+        list(self.predictor.rollout(
+            past, pts, s.default_horizon, samples=s.default_samples, run=self.batcher.runner(),
+            steps=default_steps_of(sampler, temperature, s.default_steps, s.point_steps),
+            correction=mode, ddim=sampler == "ddim", temperature=temperature))
 
     def close(self) -> None:
         if self.batcher is not None:
@@ -270,7 +284,8 @@ class Engine:
                        "window_frames": FUTURE},
             "defaults": {"horizon": self.settings.default_horizon,
                          "samples": self.settings.default_samples,
-                         "steps": self.settings.default_steps},
+                         "steps": self.settings.default_steps,
+                         "point_steps": self.settings.point_steps},
         }
 
     # Objects.
@@ -323,7 +338,6 @@ class Engine:
 
         horizon = bounded("horizon", p.horizon, s.default_horizon, s.max_horizon)
         samples = bounded("samples", p.samples, s.default_samples, s.max_samples)
-        steps = bounded("steps", p.steps, s.default_steps, min(s.max_steps, 1000))
         correction = self._correction(p.correction)
         if not isinstance(p.object_id, str) or not p.object_id:
             raise InvalidArgument("object_id", "required")
@@ -336,6 +350,9 @@ class Engine:
                                                s.default_sampler)
         if not 0.0 <= temperature <= 1.0:  # NaN fails too
             raise InvalidArgument("temperature", f"must be between 0 and 1, got {temperature}")
+        steps = bounded("steps", p.steps, default_steps_of(sampler, temperature,
+                                                           s.default_steps, s.point_steps),
+                        min(s.max_steps, 1000))
         hold = s.default_hold if p.hold is None else float(p.hold)
         if not 0.0 <= hold <= HAND_REACH:  # NaN fails too
             raise InvalidArgument("hold", f"must be between 0 and {HAND_REACH:g} m, got {hold}")

@@ -191,6 +191,24 @@ def test_guidance_lowers_its_energy_and_keeps_the_past(cube):
     assert not skipped.applied and skipped.x0 is x0
 
 
+def test_the_last_step_is_guided_whole_even_where_a_one_step_schedule_ends_noisy(cube):
+    """The fade with noise spares the early steps; the last step's estimate is the forecast,
+    so it takes the whole step, as at t = 0, even at a one-step schedule's t = T - 1; an
+    earlier step at that noise level takes almost none of it."""
+    m, norm, x0 = _window(penetrating=True)
+    config = _settings(_only(object_into_body=1.0))
+
+    def guided(info: sampling.StepInfo) -> torch.Tensor:
+        hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube,
+                            frozenset({info.index}), config, body=BODY)
+        return hook(x0, info).x0
+
+    at_zero = guided(sampling.StepInfo(0, 0, 1000))
+    assert torch.equal(guided(sampling.StepInfo(0, 999, 1000)), at_zero)
+    early = guided(sampling.StepInfo(1, 999, 1000))
+    assert (early - x0).abs().max() < 0.01 * (at_zero - x0).abs().max()
+
+
 def test_zero_weights_are_no_guidance_bit_for_bit(cube):
     m, norm, x0 = _window(penetrating=True)
     zero = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0}),
