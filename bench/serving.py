@@ -117,12 +117,17 @@ def main() -> int:
         ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
         settings = Settings()
         default = settings.default_correction  # what a request without the option gets
-        steps = args.steps or settings.default_steps
+        # Without --steps, requests give none: the service's defaults (its point forecast's
+        # steps for one sample, its sampling steps for several).
+        asked = {"steps": args.steps} if args.steps else {}
+        steps = (f"{args.steps} steps" if args.steps else
+                 f"the service's default steps ({settings.default_steps} sampled, "
+                 f"{settings.point_steps or settings.default_steps} for the point forecast)")
 
         def predict(past: dict, **kw):
             def call() -> None:
                 r = c.post("/v1/predict", json={"object_id": oid, "past": past, "horizon": 100,
-                                                "steps": steps, "seed": 1, **kw})
+                                                "seed": 1, **asked, **kw})
                 r.raise_for_status()
             return call
 
@@ -149,7 +154,7 @@ def main() -> int:
             t0 = time.perf_counter()
             first = None
             with cc.stream("POST", "/v1/predict/stream", json={
-                    "object_id": oid, "past": held, "horizon": 100, "steps": steps}) as r:
+                    "object_id": oid, "past": held, "horizon": 100, **asked}) as r:
                 for line in r.iter_lines():
                     if first is None:
                         first = time.perf_counter() - t0
@@ -192,7 +197,7 @@ def main() -> int:
     finally:
         s.stop()
     header = (f"Serving benchmark, {stamp()}, torch "
-              f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, {steps} steps; "
+              f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, {steps}; "
               f"`python -m bench.serving --repeats {args.repeats}"
               f"{f' --steps {args.steps}' if args.steps else ''}`")
     lines = [header, "", "| figure | ratio | medians | goal |", "|---|---|---|---|"]

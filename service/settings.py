@@ -56,9 +56,11 @@ class Settings(BaseSettings):
     sdf_resolution: int = Field(64, description="SDF grid resolution per axis")
     default_steps: int = Field(25, description="reverse diffusion steps when not given "
                                "(25: chosen by the folds, docs/generalisation.md)")
-    point_steps: int = Field(0, ge=0, description="reverse diffusion steps of a deterministic "
+    point_steps: int = Field(1, ge=0, description="reverse diffusion steps of a deterministic "
                              "forecast (DDIM at temperature 0: by default the one-sample point "
-                             "forecast) when not given; 0: default_steps")
+                             "forecast) when not given; 0: default_steps (1: the network's x0 "
+                             "estimate from the noisiest step, then guided; chosen by the "
+                             "folds, docs/generalisation.md)")
     max_steps: int = Field(1000, description="most steps a request may ask for")
     default_horizon: int = Field(25, description="future frames when not given")
     max_horizon: int = Field(300, description="most future frames a request may ask for")
