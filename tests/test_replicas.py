@@ -68,10 +68,16 @@ def test_a_replica_killed_mid_stream_is_resumed_on_the_next(tmp_path, redis_url,
             assert any("resuming the stream" in r.message for r in caplog.records)
             assert [w.index for w in got] == list(range(6))  # each window once, in order
             assert sum(w.frames for w in got) == 150 and stream.summary["seed"] == 5
-            # The resumed windows are the ones the surviving replica computes for that seed.
+            # The resumed windows are the ones the surviving replica computes for that seed:
+            # to rounding, for they ran batched with the bystander's rows and these alone, and
+            # a CPU's matrix kernels round a row by the batch's size (six windows of 40 steps
+            # carry that to 0.1-0.3 mm on an AMD EPYC, under 0.1 mm on the Intel Xeon before).
+            # A wrong hand-off (another seed, or the past misplaced) is centimetres off.
             again = Forecast.from_windows(list(c.stream(past, obj, **kw)), {})
             whole = Forecast.from_windows(got, stream.summary)
-            np.testing.assert_allclose(whole.joints[:, 25:], again.joints[:, 25:], atol=1e-4)
+            np.testing.assert_allclose(whole.joints[:, 25:], again.joints[:, 25:], atol=1e-3)
+            wrong = Forecast.from_windows(list(c.stream(past, obj, **{**kw, "seed": 6})), {})
+            assert np.abs(wrong.joints[:, 25:] - again.joints[:, 25:]).max() > 1e-2
             assert sum(w.frames for w in theirs) == 150  # the other replica's stream: whole
     finally:
         doomed.stop()
