@@ -179,7 +179,7 @@ def test_cancelling_one_of_several_jobs_leaves_the_others_running(net):
         b.close()
 
 
-def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast():
+def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast(tmp_path):
     """A request without steps gets INTERDIFF_POINT_STEPS when its forecast is deterministic
     (DDIM at temperature 0, the one-sample default) and INTERDIFF_DEFAULT_STEPS when it
     samples; given steps are kept; point steps 0 turn the split off."""
@@ -191,19 +191,22 @@ def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast():
     assert default_steps_of("ddim", 0.5, 25, 2) == 25
     assert default_steps_of("ddpm", 0.0, 25, 2) == 25
     assert default_steps_of("ddim", 0.0, 25, 0) == 25
-    engine = Engine(Settings(default_steps=25, point_steps=3))
     past = np.zeros((10, 22, 3)), np.tile([0.0, 0, 0, 1], (10, 1)), np.zeros((10, 3))
 
-    def steps(**kw) -> int:
-        return engine.validate(PredictParams("box", *past, **kw)).steps
+    def steps(point_steps: int = 3, **kw) -> int:
+        engine = Engine(Settings(default_steps=25, point_steps=point_steps, redis_url=None,
+                                 object_dir=tmp_path / "objects"))
+        try:
+            return engine.validate(PredictParams("box", *past, **kw)).steps
+        finally:
+            engine.close()
 
     assert steps() == 3  # one sample: the point forecast
     assert steps(samples=5) == 25  # several: sampled at temperature 1
     assert steps(samples=5, temperature=0.0) == 3  # deterministic, though several
     assert steps(sampler="ddpm") == 25
     assert steps(steps=7) == 7 and steps(samples=5, steps=7) == 7
-    assert Engine(Settings(point_steps=0, default_steps=25)).validate(
-        PredictParams("box", *past)).steps == 25
+    assert steps(point_steps=0) == 25
 
 
 def test_unset_sampler_follows_the_servers_policy():
