@@ -62,7 +62,11 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     settings = Settings(object_dir=Path(tempfile.mkdtemp(prefix="bench-profile-")))
-    steps = args.steps or settings.default_steps
+    # Without --steps, requests give none: the service's defaults (its point forecast's
+    # steps for one sample, its sampling steps for several).
+    steps = (f"{args.steps} steps" if args.steps else
+             f"the service's default steps ({settings.default_steps} sampled, "
+             f"{settings.point_steps or settings.default_steps} for the point forecast)")
     engine = Engine(settings)
     assert engine.load(batcher_thread=False) and engine.batcher is not None
     results: dict[int, dict[str, float]] = {}
@@ -82,7 +86,7 @@ def main() -> int:
             for samples, clients in cases:
                 params = PredictParams(oid, held["joints"], held["object_rotation"],
                                        held["object_translation"], horizon=100,
-                                       samples=samples, steps=steps,
+                                       samples=samples, steps=args.steps,
                                        correction=args.correction, seed=1)
 
                 def one(params: PredictParams = params) -> float:
@@ -131,7 +135,7 @@ def main() -> int:
     second = f"{args.clients} clients at once" if args.clients else "5 samples"
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
-             f"mesh-registered box, 100 frames, {steps} steps, correction {args.correction}; "
+             f"mesh-registered box, 100 frames, {steps}, correction {args.correction}; "
              f"`python -m bench.window_profile --requests {args.requests} "
              f"--correction {args.correction}"
              + (f" --clients {args.clients}" if args.clients else "")
