@@ -12,6 +12,7 @@ Shape letters: B batch, J joints (22), K capsules, N query points, M markers (67
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -330,7 +331,7 @@ class CapsuleBody:
         return mesh
 
 
-def segment_distances(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _segments(c: Capsules, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Each point's nearest position along each capsule's segment, t in [0, 1], and its
     distance to the segment: capsules (..., K, *), points (..., N, 3) -> (..., N, K) twice.
 
@@ -358,10 +359,10 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
     """Union SDF (..., N) at points (..., N, 3) and the outward normal (..., N, 3) of the
     capsule that decides it (no autograd needed).
 
-    ``segment_distances`` ranks the capsules; the two best are measured again exactly (by their
+    ``_segments`` ranks the capsules; the two best are measured again exactly (by their
     offsets), so that a near tie is decided as precisely as the direct formula would.
     """
-    _, length = segment_distances(c, points)
+    _, length = _segments(c, points)
     best = (length - c.r[..., None, :]).topk(2, dim=-1, largest=False).indices  # (..., N, 2)
     shape = (*points.shape[:-1], c.a.shape[-2], 3)
     idx = best[..., None].expand(*best.shape, 3)
@@ -380,8 +381,17 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
 
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
-    _, length = segment_distances(c, points)
+    _, length = _segments(c, points)
     return (length - c.r[..., None, :]).min(dim=-1).values
+
+
+def capsules_near(c: Capsules, centre: torch.Tensor, radius: torch.Tensor | float
+                  ) -> torch.Tensor:
+    """(..., K) bool: which capsules come within ``radius`` (m; a number, or (...,)) of the
+    sphere's ``centre`` (..., 3), i.e. may hold a point of that sphere."""
+    _, to_centre = _segments(c, centre[..., None, :])  # (..., 1, K)
+    radius = torch.as_tensor(radius, dtype=centre.dtype)
+    return to_centre[..., 0, :] - c.r < radius[..., None]
 
 
 def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -> torch.Tensor:
@@ -395,15 +405,14 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     gradient is meant to flow (the measures are diagnostics).
     """
     lead, n, k = points.shape[:-2], points.shape[-2], c.a.shape[-2]
-    rows = int(torch.tensor(lead).prod()) if lead else 1
+    rows = math.prod(lead)
     p = points.reshape(rows, n, 3)
     a = c.a.expand(*lead, k, 3).reshape(rows, k, 3)
     b = c.b.expand(*lead, k, 3).reshape(rows, k, 3)
     r = c.r.expand(*lead, k).reshape(rows, k)
     centre = p.mean(1, keepdim=True)  # (L, 1, 3)
     reach = (p - centre).pow(2).sum(-1).amax(-1).sqrt()  # (L,): the sphere's radius
-    _, to_centre = segment_distances(Capsules(a, b, r), centre)  # (L, 1, K)
-    near = to_centre[:, 0] - r < (reach + ceiling)[:, None]  # (L, K)
+    near = capsules_near(Capsules(a, b, r), centre[:, 0], reach + ceiling)  # (L, K)
     width = int(near.sum(-1).max()) if rows else 0
     if width == 0:
         return points.new_full((*lead, n), ceiling)
@@ -411,7 +420,7 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     valid = near.gather(-1, pick)
     sub = Capsules(a.gather(1, pick[..., None].expand(-1, -1, 3)),
                    b.gather(1, pick[..., None].expand(-1, -1, 3)), r.gather(-1, pick))
-    _, length = segment_distances(sub, p)  # (L, N, K')
+    _, length = _segments(sub, p)  # (L, N, K')
     d = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling)
     return d.amin(-1).clamp(max=ceiling).reshape(*lead, n)
 

@@ -17,7 +17,7 @@ from model.body import (
     CapsuleBody,
     Capsules,
     capsule_sdf_below,
-    segment_distances,
+    capsules_near,
 )
 from model.hoi import FPS, JOINT, Motion
 from model.objects import SDFGrid
@@ -140,8 +140,7 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
     lo, hi = (torch.as_tensor(x, dtype=m.joints.dtype) for x in (sdf.lo, sdf.hi))
     centre = torch.einsum("btij,j->bti", m.object_rotation, (lo + hi) / 2) + \
         m.object_translation  # (B, T, 3)
-    _, to_centre = segment_distances(c, centre[:, :, None])  # (B, T, 1, K)
-    near = ((to_centre[:, :, 0] - c.r) < (hi - lo).norm() / 2).flatten(0, 1).any(0)  # (K,)
+    near = capsules_near(c, centre, (hi - lo).norm() / 2).flatten(0, 1).any(0)  # (K,)
     only = near.nonzero()[:, 0].tolist()
     if not only:
         zero = m.joints.new_zeros(m.joints.shape[:2])
