@@ -28,7 +28,10 @@ from model.body import (
     HAND_MARKERS,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
+    Capsules,
+    capsule_sdf,
     capsule_sdf_and_normal,
+    capsule_sdf_below,
 )
 from model.correction import (
     CONTACT,
@@ -98,25 +101,30 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     c = body.capsules(m.joints, scale)  # one capsule set for every term
     arms = body.surface_grid(m.joints, only=WHOLE_BODY if whole_body else GUIDED_CAPSULES,
                              capsules=c)  # (B, F, N, 3)
+    # Each penetration term is a mean over all frames and points of a square that is zero
+    # for most of them (outside the object, out of the body): the points that count are
+    # found without autograd, and only they are measured again with it, as is the contact
+    # term's nearest pair of hand and object points (the same energy and gradient, to
+    # rounding, for a fraction of the backward pass: ``_inside``, ``_out_of_body``,
+    # ``_nearest_pair_distance``).
     if weights.body_into_object:
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
                              arms - m.object_translation[:, :, None])
-        if isinstance(sdf, SDFGrid):
-            total = total + weights.body_into_object * (
-                (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
-        else:
-            for grid, rows in sdf:
-                inside = ((-grid.query(local[rows])).clamp(min=0) ** 2).mean((1, 2))
-                total = total.index_add(0, rows, weights.body_into_object * inside)
+        count = local.shape[1] * local.shape[2]
+        for grid, rows in ([(sdf, None)] if isinstance(sdf, SDFGrid) else sdf):
+            hit, depth = _inside(grid, local if rows is None else local[rows])
+            total = total.index_add(0, hit if rows is None else rows[hit],
+                                    weights.body_into_object * depth ** 2 / count)
     if weights.object_into_body:
-        d = body.signed_distance(m.joints, wp, capsules=c)
-        total = total + weights.object_into_body * ((margin - d).clamp(min=0) ** 2).mean((1, 2))
+        hit, short = _out_of_body(c, wp, margin)
+        total = total.index_add(0, hit, weights.object_into_body * short ** 2
+                                / (wp.shape[1] * wp.shape[2]))
     if weights.ground:
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
     if weights.contact and (reach > 0 or bool(holding.any())):
         hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
-        near = marker_object_distance(hands, wp).amin(-1)  # (B, F)
+        near = _nearest_pair_distance(hands, wp)  # (B, F)
         beyond = (near - gap).clamp(min=0)
         # The frames that hold (0 or 1): the whole row's, or where the hand reaches.
         frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
@@ -124,6 +132,42 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     if weights.skating:
         total = total + weights.skating * skating_energy(m)
     return total
+
+
+def _inside(grid: SDFGrid, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points (b, F, N, 3) of the object's frame that lie inside it: their rows (k,) and
+    depths (k,), differentiable (the points outside read depth 0, and add nothing; with
+    none inside, k = 0 and the energy stays differentiable, its gradient zero)."""
+    with torch.no_grad():
+        hit = (grid.query(points) < 0).nonzero(as_tuple=True)
+    return hit[0], (-grid.query(points[hit])).clamp(min=0)
+
+
+def _out_of_body(c: Capsules, points: torch.Tensor, margin: float
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points (B, F, P, 3) inside the body, or nearer than ``margin`` to its surface:
+    their rows (k,) and how far short of ``margin`` out they lie (k,), differentiable,
+    measured against every capsule of their frame (found by ``capsule_sdf_below``, which
+    looks only at the capsules near each frame's object)."""
+    with torch.no_grad():
+        hit = (capsule_sdf_below(c, points, margin) < margin).nonzero(as_tuple=True)
+    bt = hit[:2]
+    d = capsule_sdf(Capsules(c.a[bt], c.b[bt], c.r[bt]), points[hit][:, None])[:, 0]
+    return hit[0], (margin - d).clamp(min=0)
+
+
+def _nearest_pair_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, F, N, 3), (B, F, P, 3) -> (B, F): the distance between each frame's nearest pair
+    of an a point and a b point (the nearest pair found without autograd, then measured
+    with it: the gradient of the minimum is that pair's)."""
+    with torch.no_grad():
+        pair = torch.cdist(a, b).flatten(-2).argmin(-1)  # (B, F)
+    p = b.shape[-2]
+
+    def take(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+        return x.gather(-2, i[..., None, None].expand(*i.shape, 1, 3))[..., 0, :]
+
+    return (take(a, pair // p) - take(b, pair % p)).norm(dim=-1)
 
 
 def skating_energy(m: Motion) -> torch.Tensor:
