@@ -15,6 +15,9 @@ progresses) take one step together (``model.diffusion.sampling.step``: one netwo
 hooks batched); a job whose process ends is sent back into its window, which returns the
 result to the waiting request. When idle, the worker waits up to ``max_wait_s`` for company
 before the first step. A cancelled window, or one past its deadline, leaves at the next step.
+Functions given to ``call_many`` (each finished window's frames and diagnostics) that are
+waiting at the same moment run as one call over all their items: the windows of concurrent
+requests, which finish at the same step, are measured together.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from service.errors import Cancelled, DeadlineExceeded, NotReady
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+A = TypeVar("A")
 
 
 @dataclass(eq=False)  # compared by identity (its job holds tensors)
@@ -44,6 +48,7 @@ class _Task:
 
     window: Window | None = None
     fn: Callable[[], Any] | None = None
+    many: tuple[Callable[[list[Any]], list[Any]], Any] | None = None  # ``call_many``'s
     cancel: threading.Event | None = None
     deadline: float | None = None
     enqueued: float = field(default_factory=time.monotonic)
@@ -70,6 +75,7 @@ class Batcher:
         self._stop = threading.Event()
         self._stopped = threading.Event()
         self._owner: threading.Thread | None = None
+        self._waiting: list[_Task] = []  # ``call_many`` tasks admitted, not yet run
         if thread:
             threading.Thread(target=self.serve, name="torch", daemon=True).start()
 
@@ -107,6 +113,16 @@ class Batcher:
             return fn()
         return self._submit(_Task(fn=fn))
 
+    def call_many(self, fn: Callable[[list[A]], list[T]], item: A) -> T:
+        """``fn([item])[0]``, run on the torch thread together with every other item for
+        the same ``fn`` (the same function object) waiting by then: ``fn`` takes the items
+        and returns one result per item, in their order, each caller getting its own. Should
+        the batched call fail, each item is run again alone, so that only the callers whose
+        item fails get the error."""
+        if threading.current_thread() is self._owner:
+            return fn([item])[0]
+        return self._submit(_Task(many=(fn, item)))
+
     def _submit(self, task: _Task) -> Any:
         if self._stop.is_set():
             raise NotReady("the service is stopping")
@@ -119,6 +135,9 @@ class Batcher:
     # The worker thread.
 
     def _start(self, task: _Task, active: list[_Task]) -> None:
+        if task.many is not None:
+            self._waiting.append(task)  # run with the others for its function (_run_many)
+            return
         try:
             with torch.no_grad():
                 if task.fn is not None:
@@ -131,6 +150,38 @@ class Batcher:
             active.append(task)
         except BaseException as e:  # noqa: BLE001 - handed to the waiting request
             task.finish(error=e)
+
+    def _run_many(self) -> None:
+        """Run the waiting ``call_many`` tasks, one call per function."""
+        groups: dict[int, list[_Task]] = {}
+        for task in self._waiting:
+            assert task.many is not None
+            groups.setdefault(id(task.many[0]), []).append(task)
+        self._waiting = []
+        for tasks in groups.values():
+            if not self._run_together(tasks):
+                log.warning("a batched call over %d items failed; running each alone",
+                            len(tasks))
+                for task in tasks:
+                    self._run_together([task])
+
+    def _run_together(self, tasks: list[_Task]) -> bool:
+        """Run the tasks' function once over their items and hand out the results; False,
+        finishing none, if that fails for several tasks (one task gets the error)."""
+        fn = tasks[0].many[0]  # type: ignore[index]
+        try:
+            with torch.no_grad():
+                results = fn([t.many[1] for t in tasks])  # type: ignore[index]
+            if len(results) != len(tasks):
+                raise RuntimeError(f"{fn!r} gave {len(results)} results for {len(tasks)} items")
+        except BaseException as e:  # noqa: BLE001 - handed to the waiting request
+            if len(tasks) > 1:
+                return False
+            tasks[0].finish(error=e)
+            return True
+        for task, result in zip(tasks, results, strict=True):
+            task.finish(result=result)
+        return True
 
     def _expired(self, task: _Task, now: float) -> BaseException | None:
         if task.cancel is not None and task.cancel.is_set():
@@ -146,10 +197,11 @@ class Batcher:
                 self._round(active)
             except BaseException as e:  # noqa: BLE001 - never let the worker die silently
                 log.exception("batcher round failed; failing its windows")
-                for task in active:
+                for task in active + self._waiting:
                     task.finish(error=e)
                 active.clear()
-        for task in active:
+                self._waiting.clear()
+        for task in active + self._waiting:
             task.finish(error=NotReady("the service is stopping"))
 
     def _round(self, active: list[_Task]) -> None:
@@ -171,6 +223,7 @@ class Batcher:
                 self._start(self._incoming.get_nowait(), active)
             except queue.Empty:
                 break
+        self._run_many()
         now = time.monotonic()
         for task in list(active):
             err = self._expired(task, now)

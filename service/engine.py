@@ -7,7 +7,6 @@ Transport-neutral: the HTTP app and the gRPC servicer turn their requests into
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import secrets
 import threading
@@ -437,8 +436,8 @@ class Engine:
                                        seed=p.seed, run=run,
                                        correction=mode, ddim=p.sampler == "ddim",
                                        temperature=p.temperature, hold=p.hold):
-                out = batcher.call(functools.partial(_window_out, w.future, diag_points,
-                                                     geo.sdf, self.body))
+                out = batcher.call_many(windows_out, (w.future, diag_points, geo.sdf,
+                                                      self.body))
                 if out is None:
                     raise OutOfRange("past", "the forecast is not finite: the past lies "
                                      "outside the range the model was trained on")
@@ -468,17 +467,32 @@ def _past_of(p: ValidRequest, points: np.ndarray) -> tuple[Motion, torch.Tensor]
                    as_t(p.object_translation)), torch.from_numpy(points)[None])
 
 
-def _window_out(m: Motion, points: torch.Tensor, sdf: SDFGrid, body: CapsuleBody
-                ) -> tuple[list[list[dict]], list[dict]] | None:
-    """A finished window's frames as lists and its plausibility per sample; None if the
-    forecast is not finite."""
-    if not _finite(m):
-        return None
-    with section("frames to lists"):
-        frames = frames_of(m)
-    with section("plausibility"):
-        checks = plausibility_of(m, points, sdf, body)
-    return frames, checks
+WindowItem = tuple[Motion, torch.Tensor, SDFGrid, CapsuleBody]  # (S, F), (1, P, 3), grid, body
+
+
+def windows_out(items: list[WindowItem]) -> list[tuple[list[list[dict]], list[dict]] | None]:
+    """Finished windows' frames as lists and their plausibility per sample, each None if
+    its forecast is not finite. The windows of one object and length (the same grid, points'
+    count, body and frames) are measured as one batch (``Batcher.call_many`` brings the
+    windows of concurrent requests together): each window's figures are the ones it alone
+    gives, to rounding."""
+    out: list[tuple[list[list[dict]], list[dict]] | None] = [None] * len(items)
+    groups: dict[tuple, list[int]] = {}
+    for k, (m, points, sdf, body) in enumerate(items):
+        if _finite(m):
+            groups.setdefault((id(sdf), points.shape, id(body), m.frames), []).append(k)
+    for ks in groups.values():
+        _, points, sdf, body = items[ks[0]]
+        with section("frames to lists"):
+            frames = [frames_of(items[k][0]) for k in ks]
+        with section("plausibility"):
+            checks = plausibility_of(Motion.concat([items[k][0] for k in ks], 0), points,
+                                     sdf, body)
+        start = 0
+        for k, f in zip(ks, frames, strict=True):
+            out[k] = f, checks[start:start + len(f)]
+            start += len(f)
+    return out
 
 
 def plausibility_of(m: Motion, points: torch.Tensor, sdf: SDFGrid, body: CapsuleBody

@@ -107,6 +107,94 @@ def test_batcher_cancel_and_deadline(net):
         b.close()
 
 
+
+def test_calls_waiting_together_run_as_one_call_each_caller_its_own_result(net):
+    """``call_many``: items queued for the same function while the worker is busy run as
+    one call (fewer calls than items), each caller gets the result for its own item, and
+    when the batched call fails only the caller whose item fails gets the error."""
+    b = Batcher(net, max_rows=64, max_wait_s=0.0)
+    batches: list[list[int]] = []
+
+    def square_all(items: list[int]) -> list[int]:
+        batches.append(list(items))
+        if 13 in items:
+            raise ValueError("13")
+        return [i * i for i in items]
+
+    results: dict[int, object] = {}
+
+    def ask(i: int) -> None:
+        try:
+            results[i] = b.call_many(square_all, i)
+        except ValueError as e:
+            results[i] = e
+
+    try:
+        for wave in (range(6), range(10, 16)):
+            busy = threading.Thread(target=lambda: b.runner()(_window(net, 400, 0)))
+            busy.start()
+            threading.Event().wait(0.05)  # the worker is now stepping the long window
+            threads = [threading.Thread(target=ask, args=(i,)) for i in wave]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(60)
+            busy.join(60)
+    finally:
+        b.close()
+    assert {i: results[i] for i in (*range(6), 10, 11, 12, 14, 15)} == \
+        {i: i * i for i in (*range(6), 10, 11, 12, 14, 15)}
+    assert isinstance(results[13], ValueError)
+    first = [batch for batch in batches if min(batch) < 10]
+    assert sorted(x for batch in first for x in batch) == list(range(6))
+    assert len(first) < 6  # some were run together
+    # The failing batch was run again item by item: 13 alone failed, the rest succeeded.
+    assert [13] in batches and any(len(x) > 1 and 13 in x for x in batches)
+
+
+
+def test_windows_measured_together_give_each_the_figures_it_alone_gives():
+    """``engine.windows_out`` over the windows of several requests (two objects, one and
+    two samples, a shorter last window, one forecast that is not finite) gives each window
+    the frames and plausibility it gets alone."""
+    import trimesh
+
+    from model.body import CapsuleBody
+    from model.data import procedural
+    from model.hoi import Motion
+    from model.objects import sdf_grid
+    from service.engine import windows_out
+
+    body = CapsuleBody()
+    box = ObjectAsset.from_mesh(trimesh.creation.box((0.4, 0.3, 0.3)))
+    ball = ObjectAsset.from_mesh(trimesh.creation.icosphere(radius=0.15))
+    grids = {k: sdf_grid(a, 24) for k, a in (("box", box), ("ball", ball))}
+    points = {"box": torch.from_numpy(procedural.box_points((0.4, 0.3, 0.3), 256)).float()[None],
+              "ball": torch.from_numpy(ball.vertices[:256]).float()[None]}
+    carried = Motion.from_sequences([procedural.carry(frames=FUTURE),
+                                     procedural.carry(frames=FUTURE, speed=0.5, heading=1.0)])
+    still = Motion.from_sequences([procedural.untouched(frames=FUTURE)])
+    broken = Motion(still.joints * float("nan"), still.object_rotation, still.object_translation)
+    items = [(carried, points["box"], grids["box"], body),
+             (still, points["box"], grids["box"], body),
+             (carried.frame_slice(0, 5), points["box"], grids["box"], body),
+             (carried, points["ball"], grids["ball"], body),
+             (broken, points["box"], grids["box"], body)]
+    together = windows_out(items)
+    alone = [windows_out([item])[0] for item in items]
+    assert together[4] is None and alone[4] is None
+    for t, a in zip(together[:4], alone[:4], strict=True):
+        assert t is not None and a is not None
+        assert t[0] == a[0]  # the frames
+        assert len(t[1]) == len(a[1])
+        for ts, as_ in zip(t[1], a[1], strict=True):
+            assert ts.keys() == as_.keys()
+            for key, value in as_.items():
+                assert ts[key] == (value if not isinstance(value, float)
+                                   else pytest.approx(value, abs=0.011)), key
+    assert together[0][1][0]["hand_contact"]  # the carried box is in hand: a real case
+
+
 def test_registry_single_flight_and_lru(tmp_path, monkeypatch):
     store = DirectoryStore(tmp_path)
     r = Registry(store, points=64, sdf_resolution=12, ttl_s=60, local_capacity=1)
