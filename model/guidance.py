@@ -361,14 +361,10 @@ class GuidanceHook:
 
     def past_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The body's size (B,) and whether a hand holds the object at the past's last frame
-        (B,): computed once per window."""
+        (B,): computed once per window (``past_states``)."""
         if self._past_state is None:
-            scale = self.body.scale(self.past.joints)
-            last = self.past.frame_slice(PAST - 1)
-            near = marker_object_distance(
-                self.body.markers(last.joints, scale, only=list(HAND_MARKERS)),
-                object_points_world(last, self.points)).amin((-1, -2))  # (B,)
-            self._past_state = scale, (near < CONTACT).float()
+            past_states([self])
+        assert self._past_state is not None
         return self._past_state
 
     def due(self, info: StepInfo) -> bool:
@@ -405,6 +401,27 @@ class GuidanceHook:
         return None
 
 
+def past_states(hooks: Sequence[GuidanceHook]) -> None:
+    """Fill in each hook's ``past_state``, those of all the hooks (of one batch key: the same
+    body) that lack it measured as one batch (a row's state depends on that row only)."""
+    fresh = [h for h in hooks if h._past_state is None]
+    if not fresh:
+        return
+    body = fresh[0].body
+    joints = torch.cat([h.past.joints for h in fresh])  # (B, H, J, 3)
+    scale = body.scale(joints)
+    last = Motion.concat([h.past.frame_slice(PAST - 1) for h in fresh], 0)
+    near = marker_object_distance(
+        body.markers(last.joints, scale, only=list(HAND_MARKERS)),
+        object_points_world(last, torch.cat([h.points for h in fresh]))).amin((-1, -2))
+    holding = (near < CONTACT).float()  # (B,)
+    start = 0
+    for h in fresh:
+        rows = slice(start, start + h.past.joints.shape[0])
+        start = rows.stop
+        h._past_state = scale[rows], holding[rows]
+
+
 def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
     """Guide several hooks' x0 (e.g. of concurrent requests, each its own object and step)
     as one computation per ``batch_key``: each row's result is the one its hook alone gives
@@ -432,6 +449,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                             for h, _, info in calls])
     lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
     push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()
+    past_states([h for h, _, _ in calls])
     states = [h.past_state() for h, _, _ in calls]
     scale = torch.cat([st[0] for st in states])
     holding = torch.cat([st[1] for st in states])
