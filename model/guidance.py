@@ -134,6 +134,34 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     return total
 
 
+def energy_by_definition(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
+                         holding: torch.Tensor, weights: Weights,
+                         scale: torch.Tensor | None = None, gap: float = CONTACT,
+                         margin: float = 0.0, reach: float = 0.0,
+                         whole_body: bool = False) -> torch.Tensor:
+    """``energy`` (without its skating term) as its docstring defines it, every term over
+    every frame and point against every capsule: the reference that ``energy``, which
+    measures only the points that count, must equal (tests, ``bench.guidance_energy``)."""
+    wp = object_points_world(m, points)
+    c = body.capsules(m.joints, scale)
+    arms = body.surface_grid(m.joints, only=WHOLE_BODY if whole_body else GUIDED_CAPSULES,
+                             capsules=c)
+    local = torch.einsum("btji,btnj->btni", m.object_rotation,
+                         arms - m.object_translation[:, :, None])
+    grids = [(sdf, torch.arange(m.joints.shape[0]))] if isinstance(sdf, SDFGrid) else sdf
+    inside = torch.cat([(-grid.query(local[rows])).clamp(min=0) for grid, rows in grids])
+    inside = inside[torch.cat([rows for _, rows in grids]).argsort()]  # back in row order
+    below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)
+    near = marker_object_distance(arms[:, :, :2 * SURFACE_PER_CAPSULE], wp).amin(-1)
+    frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
+    contact = (weights.contact * ((near - gap).clamp(min=0) ** 2 * frames).mean(1)
+               if reach > 0 or bool(holding.any()) else 0.0)
+    return (weights.body_into_object * (inside ** 2).mean((1, 2))
+            + weights.object_into_body * ((margin - capsule_sdf(c, wp)).clamp(min=0) ** 2
+                                          ).mean((1, 2))
+            + weights.ground * (below ** 2).mean((1, 2)) + contact)
+
+
 def _inside(grid: SDFGrid, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The points (b, F, N, 3) of the object's frame that lie inside it: their rows (k,) and
     depths (k,), differentiable (the points outside read depth 0, and add nothing; with

@@ -27,6 +27,7 @@ from model.guidance import (
     GuidanceMode,
     Weights,
     energy,
+    energy_by_definition,
     floor_clamp,
     floor_lift,
     guide_many,
@@ -517,27 +518,6 @@ def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
         before, _cube_points())).amin()) < -0.01 and float(inside.amin()) > 0  # all out
 
 
-def _plain_energy(m: Motion, points: torch.Tensor, grids, holding: torch.Tensor,
-                  w: Weights, margin: float, reach: float) -> torch.Tensor:
-    """The energy's definition (``energy``'s docstring) term by term over every frame and
-    point, each object's rows against its own grid: what the active-set form must equal."""
-    wp = object_points_world(m, points)
-    arms = BODY.surface_grid(m.joints, only=GUIDED_CAPSULES)
-    local = torch.einsum("btji,btnj->btni", m.object_rotation,
-                         arms - m.object_translation[:, :, None])
-    inside = torch.cat([(-grid.query(local[rows])).clamp(min=0) for grid, rows in grids])
-    order = torch.cat([rows for _, rows in grids]).argsort()
-    c = BODY.capsules(m.joints)
-    below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)
-    near = marker_object_distance(arms[:, :, :84], wp).amin(-1)
-    frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
-    return (w.body_into_object * (inside[order] ** 2).mean((1, 2))
-            + w.object_into_body * ((margin - BODY.signed_distance(m.joints, wp)).clamp(min=0)
-                                    ** 2).mean((1, 2))
-            + w.ground * (below ** 2).mean((1, 2))
-            + w.contact * (near.clamp(min=0) ** 2 * frames).mean(1))
-
-
 def test_the_energy_measures_only_the_points_that_count_and_equals_its_definition(cube):
     """Four rows (two objects, held and not), the object swept through the chest and past
     the hands: ``energy`` (the penetrating points found without autograd, then measured)
@@ -561,11 +541,13 @@ def test_the_energy_measures_only_the_points_that_count_and_equals_its_definitio
     holding = torch.tensor([1.0, 0.0, 1.0, 0.0])
     w = Weights(body_into_object=1.0, object_into_body=16.0, ground=1.0, contact=4.0)
     ours = energy(BODY, m, points, grids, holding, w, gap=0.0, margin=0.01, reach=0.05)
-    plain = _plain_energy(m, points, grids, holding, w, margin=0.01, reach=0.05)
+    plain = energy_by_definition(BODY, m, points, grids, holding, w, gap=0.0, margin=0.01,
+                                 reach=0.05)
     # The case exercises every term: some object points in the body, some hand points in
     # the object, the hand near the object in rows that hold it and in rows that do not.
     for term in ("body_into_object", "object_into_body", "contact"):
-        alone = _plain_energy(m, points, grids, holding, _only(**{term: 1.0}), 0.01, 0.05)
+        alone = energy_by_definition(BODY, m, points, grids, holding,
+                                     _only(**{term: 1.0}), gap=0.0, margin=0.01, reach=0.05)
         assert bool((alone[:2] > 0).any() and (alone[2:] > 0).any()), term
     torch.testing.assert_close(ours, plain, rtol=1e-5, atol=1e-9)
     (g_ours,) = torch.autograd.grad(ours.sum(), feats, retain_graph=True)
