@@ -24,10 +24,9 @@ import torch
 from bench.cpu_trials import ROWS, Variant, compare, table
 from bench.output import stamp
 from model.body import CapsuleBody
-from model.data import default_data_root, examples, omomo
+from model.data import default_data_root, examples
 from model.guidance import GuidanceConfig, energy, energy_by_definition
 from model.hoi import FEATURE_DIMS, FUTURE, Motion
-from model.objects import ObjectAsset, sdf_grid, surface_points
 
 
 def variants(frames: Motion, points: torch.Tensor, sdf) -> dict[str, Variant]:
@@ -56,14 +55,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=30)
     args = ap.parse_args()
     data = default_data_root()
-    asset = ObjectAsset.from_file(examples.mesh_path(data))
-    points = torch.from_numpy(surface_points(asset, 2048).points).float()[None, :64]
-    sdf = sdf_grid(asset, 64)
-    seq = omomo.load_sequence(data / "omomo" / "sequences" / f"{examples.TAKE}.pt")
-    past = examples.pasts(data)["held"]
-    start = next(i for i in range(len(seq.joints))
-                 if torch.equal(seq.joints[i], past.joints[-1])) + 1
-    frames = Motion.from_sequences([seq.slice(start, start + FUTURE)])
+    points, sdf = examples.box_geometry(data)
+    points = points[:, :64]
+    frames = examples.futures(data)["held"]
     print(f"Guidance's energy and gradient, {stamp()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; `python -m bench.guidance_energy --repeats "
           f"{args.repeats}`\n")

@@ -20,7 +20,7 @@ import torch
 from bench.cpu_trials import ROWS, Variant, compare, table
 from bench.output import stamp
 from model.body import BONE, HAND_MARKERS, CapsuleBody, capsule_sdf, surface_capsule
-from model.data import default_data_root, examples, omomo
+from model.data import default_data_root, examples
 from model.geometry import (
     HAND_CAPSULES,
     foot_skating,
@@ -29,8 +29,8 @@ from model.geometry import (
     object_points_world,
     plausibility,
 )
-from model.hoi import FPS, FUTURE, Motion
-from model.objects import ObjectAsset, SDFGrid, sdf_grid, surface_points
+from model.hoi import FPS, Motion
+from model.objects import SDFGrid
 
 CONTACT = 0.05
 
@@ -83,18 +83,11 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=100)
     args = ap.parse_args()
     data = default_data_root()
-    asset = ObjectAsset.from_file(examples.mesh_path(data))
-    points = torch.from_numpy(surface_points(asset, 2048).points)[None]
-    sdf = sdf_grid(asset, 64)
-    seq = omomo.load_sequence(data / "omomo" / "sequences" / f"{examples.TAKE}.pt")
-    pasts = examples.pasts(data)
+    points, sdf = examples.box_geometry(data)
     print(f"Plausibility diagnostics, {stamp()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; `python -m bench.plausibility --repeats "
           f"{args.repeats}`")
-    for name, past in pasts.items():
-        start = next(i for i in range(len(seq.joints))
-                     if torch.equal(seq.joints[i], past.joints[-1])) + 1
-        frames = Motion.from_sequences([seq.slice(start, start + FUTURE)])
+    for name, frames in examples.futures(data).items():
         rows = compare(variants(frames, points, sdf), args.repeats)
         print(f"\n25 frames after the {name} past (box from its mesh: 2,048 points):\n")
         print(table(rows).replace("/ eager", "/ every capsule"))
