@@ -51,7 +51,7 @@ from model.geometry import (
     marker_object_distance,
     object_points_world,
 )
-from model.hoi import FPS, JOINT, PAST, TRANSLATION_FEATURES, Motion
+from model.hoi import FPS, HUMAN_DIMS, JOINT, PAST, TRANSLATION_FEATURES, Motion
 from model.objects import SDFGrid
 from model.timing import section
 
@@ -284,6 +284,25 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
     return Motion(m.joints, m.object_rotation, t) if moved else m
 
 
+def carry_hands(body: CapsuleBody, before: Motion, after: Motion, points: torch.Tensor,
+                scale: torch.Tensor | None = None) -> Motion:
+    """``after`` (B, F): ``before`` with its object moved (``push_out``), and now also the
+    wrist of each hand that touches the object in ``before`` (the hand's surface within
+    CONTACT of the object's points (B, P, 3)) moved as the object moved in that frame, so a
+    pushed object takes the hands that hold it along (the hand past the wrist follows its
+    wrist). ``after`` itself where no touching hand's object moved."""
+    hands = body.surface_grid(before.joints, scale, only=GUIDED_CAPSULES[:2])  # (B, F, 2S, 3)
+    near = marker_object_distance(hands, object_points_world(before, points))  # (B, F, 2S)
+    touching = near.unflatten(-1, (2, -1)).amin(-1) < CONTACT  # (B, F, 2): left, right
+    move = after.object_translation - before.object_translation  # (B, F, 3)
+    if not bool((touching & (move != 0).any(-1, keepdim=True)).any()):
+        return after
+    wrists = [JOINT["l_wrist"], JOINT["r_wrist"]]
+    joints = after.joints.clone()
+    joints[:, :, wrists] += touching[..., None].to(move.dtype) * move[:, :, None]
+    return Motion(joints, after.object_rotation, after.object_translation)
+
+
 @dataclass(frozen=True)
 class GuidanceConfig:
     """How guidance runs: the terms' weights, the steps it runs at (the corrector's schedule
@@ -310,12 +329,14 @@ class GuidanceConfig:
     points: int = HOOK_POINTS  # how many of the request's object points the energy sees
     whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
     push: int = 0  # at the last guided step, this many ``push_out`` iterations (0: none)
+    carry: int = 0  # 1: the push moves the wrists of the hands that touch the object with it
 
     def __post_init__(self) -> None:
         bad = [f"{k}={getattr(self, k)}" for k, ok in (
             ("max_t", self.max_t >= 0), ("iterations", self.iterations >= 0),
             ("floor", self.floor in (0, 1, 2, 3)), ("points", self.points >= 1),
             ("whole_body", self.whole_body in (0, 1)), ("push", self.push >= 0),
+            ("carry", self.carry in (0, 1)),
             ("gap", self.gap >= 0),
             ("margin", self.margin >= 0), ("reach", self.reach >= 0), ("rate", self.rate > 0))
             if not ok]
@@ -326,7 +347,8 @@ class GuidanceConfig:
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
         (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``points``,
-        ``whole_body`` (0 or 1), ``push``, ``gap``, ``margin`` and ``reach`` (m), ``rate``;
+        ``whole_body`` (0 or 1), ``push``, ``carry`` (0 or 1), ``gap``, ``margin`` and
+        ``reach`` (m), ``rate``;
         values out of range are refused."""
         words = spec.split() if isinstance(spec, str) else list(spec)
         base = GuidanceConfig()
@@ -520,14 +542,19 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
         with section("guidance: push out"):
             m = Motion.from_features(fut)
             pushed = push_out(first.body, m, points, c.margin, c.push)
+            if pushed is not m and c.carry:
+                pushed = carry_hands(first.body, m, pushed, points, scale)
             if pushed is not m:
                 changed = push & (pushed.object_translation != m.object_translation
                                   ).flatten(1).any(1)
                 moved |= changed
-                # Only the translation's features: the rotation's stay as they were.
+                # Only the translation's and the joints' features: the rotation's stay as
+                # they were.
                 fut = fut.clone()
                 fut[..., TRANSLATION_FEATURES] = torch.where(
                     changed[:, None, None], pushed.object_translation, m.object_translation)
+                fut[..., :HUMAN_DIMS] = torch.where(
+                    changed[:, None, None], pushed.joints.flatten(2), m.joints.flatten(2))
     out = []
     start = 0
     for (h, x0, info), n in zip(calls, sizes, strict=True):

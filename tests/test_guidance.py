@@ -26,6 +26,7 @@ from model.guidance import (
     GuidanceHook,
     GuidanceMode,
     Weights,
+    carry_hands,
     energy,
     energy_by_definition,
     floor_clamp,
@@ -272,13 +273,14 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 15
+    assert len(GuidanceConfig().spec(full=True).split()) == 16
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
-    for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4", "push=-1"):
+    for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4", "push=-1",
+                  "carry=2"):
         with pytest.raises(ValueError, match=wrong.split("=")[0]):
             GuidanceConfig.parse(wrong)
     m, norm, _ = _window(penetrating=True)
@@ -501,6 +503,36 @@ def test_push_out_carries_the_object_out_of_the_chest_to_the_margin_and_moves_no
     assert push_out(BODY, clear, points, margin=0.01) is clear  # nothing inside: itself
 
 
+
+def test_carried_hands_move_with_the_pushed_object_and_keep_their_hold():
+    """A 10 cm cube on the left hand's fingertips, pushed 6 cm along the hand in frame 0 (as
+    ``push_out`` would move it) and not in frame 1: ``carry_hands`` moves the left wrist by
+    the push where the object moved, so the hand stays on the object; the right wrist, away
+    from it, and every other joint stay."""
+    j = _still(2)
+    c = BODY.capsules(j)
+    hand = BONE["l_hand"]
+    half = 0.05
+    points = torch.from_numpy(procedural.box_points((2 * half,) * 3, count=200))[None]
+    tip = c.b[0, :, hand]  # the left hand's tip in each frame
+    axis = (c.b[0, 0, hand] - c.a[0, 0, hand]) / (c.b[0, 0, hand] - c.a[0, 0, hand]).norm()
+    centre = tip + (half + float(c.r[0, 0, hand])) * axis  # the cube just past the fingertips
+    before = Motion(j, torch.eye(3).expand(1, 2, 3, 3), centre[None].clone())
+    push = torch.stack([0.06 * axis, torch.zeros(3)])[None]  # push_out's, in frame 0
+    after = Motion(j, before.object_rotation, before.object_translation + push)
+    out = carry_hands(BODY, before, after, points)
+    moved = out.joints - j
+    wrist = JOINT["l_wrist"]
+    torch.testing.assert_close(moved[0, 0, wrist], push[0, 0])
+    assert float(moved.abs().sum()) == pytest.approx(float(push[0, 0].abs().sum()), rel=1e-6)
+    held = marker_object_distance(BODY.surface_grid(out.joints, only=GUIDED_CAPSULES[:1]),
+                                  object_points_world(out, points)).amin(-1)
+    left = marker_object_distance(BODY.surface_grid(j, only=GUIDED_CAPSULES[:1]),
+                                  object_points_world(after, points)).amin(-1)
+    assert float(held[0, 0]) < 0.01 and float(left[0, 0]) > 0.04  # kept hold; without, lost
+    assert carry_hands(BODY, before, before, points) is before  # no move: itself
+
+
 def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     m, norm, x0 = _window(penetrating=True)
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
@@ -516,7 +548,27 @@ def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     inside = BODY.signed_distance(after.joints, object_points_world(after, _cube_points()))
     assert float(BODY.signed_distance(before.joints, object_points_world(
         before, _cube_points())).amin()) < -0.01 and float(inside.amin()) > 0  # all out
-
+    # With ``carry``, and the left hand laid along the cube's side: the same push, and only
+    # the left wrist moves, by the object's push.
+    j = m.joints.clone()
+    centre = m.object_translation[0, 0]
+    j[:, :, JOINT["l_wrist"]] = centre + torch.tensor([0.0, HALF + 0.02, 0.0])
+    j[:, :, JOINT["l_elbow"]] = centre + torch.tensor([-0.25, HALF + 0.02, 0.0])
+    x1 = norm.normalize(Motion(j, m.object_rotation, m.object_translation).to_features())
+    hooks = [GuidanceHook(norm, Motion(j, m.object_rotation, m.object_translation
+                                       ).frame_slice(0, PAST), _cube_points(), cube,
+                          frozenset({0}), _settings(_only(), push=3, margin=0.01, carry=carry),
+                          body=BODY) for carry in (0, 1)]
+    plain, carried = (Motion.from_features(norm.denormalize(h(x1, sampling.StepInfo(
+        0, 0, 1000)).x0)[:, PAST:]) for h in hooks)
+    start = Motion.from_features(norm.denormalize(x1)[:, PAST:])
+    torch.testing.assert_close(carried.object_translation, plain.object_translation)
+    step = plain.object_translation - start.object_translation  # (1, F, 3)
+    assert float(step.norm(dim=-1).min()) > 0.01  # pushed in every frame
+    shift = carried.joints - start.joints
+    torch.testing.assert_close(shift[:, :, JOINT["l_wrist"]], step, atol=1e-5, rtol=0)
+    rest = [k for k in range(len(JOINT)) if k != JOINT["l_wrist"]]
+    assert float(shift[:, :, rest].abs().max()) < 1e-6
 
 def test_the_energy_measures_only_the_points_that_count_and_equals_its_definition(cube):
     """Four rows (two objects, held and not), the object swept through the chest and past
