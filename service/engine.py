@@ -472,15 +472,16 @@ WindowItem = tuple[Motion, torch.Tensor, SDFGrid, CapsuleBody]  # (S, F), (1, P,
 
 def windows_out(items: list[WindowItem]) -> list[tuple[list[list[dict]], list[dict]] | None]:
     """Finished windows' frames as lists and their plausibility per sample, each None if
-    its forecast is not finite. The windows of one object and length (the same grid, points'
-    count, body and frames) are measured as one batch (``Batcher.call_many`` brings the
+    its forecast is not finite. The windows of one object and length (the same grid, points,
+    body and frames) are measured as one batch (``Batcher.call_many`` brings the
     windows of concurrent requests together): each window's figures are the ones it alone
     gives, to rounding."""
     out: list[tuple[list[list[dict]], list[dict]] | None] = [None] * len(items)
     groups: dict[tuple, list[int]] = {}
     for k, (m, points, sdf, body) in enumerate(items):
         if _finite(m):
-            groups.setdefault((id(sdf), points.shape, id(body), m.frames), []).append(k)
+            key = (id(sdf), points.data_ptr(), points.shape, id(body), m.frames)
+            groups.setdefault(key, []).append(k)
     for ks in groups.values():
         _, points, sdf, body = items[ks[0]]
         with section("frames to lists"):
