@@ -28,10 +28,7 @@ from model.body import (
     HAND_MARKERS,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
-    Capsules,
-    capsule_sdf,
     capsule_sdf_and_normal,
-    capsule_sdf_below,
 )
 from model.correction import (
     CONTACT,
@@ -101,30 +98,25 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     c = body.capsules(m.joints, scale)  # one capsule set for every term
     arms = body.surface_grid(m.joints, only=WHOLE_BODY if whole_body else GUIDED_CAPSULES,
                              capsules=c)  # (B, F, N, 3)
-    # Each penetration term is a mean over all frames and points of a square that is zero
-    # for most of them (outside the object, out of the body): the points that count are
-    # found without autograd, and only they are measured again with it, as is the contact
-    # term's nearest pair of hand and object points (the same energy and gradient, to
-    # rounding, for a fraction of the backward pass: ``_inside``, ``_out_of_body``,
-    # ``_nearest_pair_distance``).
     if weights.body_into_object:
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
                              arms - m.object_translation[:, :, None])
-        count = local.shape[1] * local.shape[2]
-        for grid, rows in ([(sdf, None)] if isinstance(sdf, SDFGrid) else sdf):
-            hit, depth = _inside(grid, local if rows is None else local[rows])
-            total = total.index_add(0, hit if rows is None else rows[hit],
-                                    weights.body_into_object * depth ** 2 / count)
+        if isinstance(sdf, SDFGrid):
+            total = total + weights.body_into_object * (
+                (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
+        else:
+            for grid, rows in sdf:
+                inside = ((-grid.query(local[rows])).clamp(min=0) ** 2).mean((1, 2))
+                total = total.index_add(0, rows, weights.body_into_object * inside)
     if weights.object_into_body:
-        hit, short = _out_of_body(c, wp, margin)
-        total = total.index_add(0, hit, weights.object_into_body * short ** 2
-                                / (wp.shape[1] * wp.shape[2]))
+        d = body.signed_distance(m.joints, wp, capsules=c)
+        total = total + weights.object_into_body * ((margin - d).clamp(min=0) ** 2).mean((1, 2))
     if weights.ground:
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
     if weights.contact and (reach > 0 or bool(holding.any())):
         hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
-        near = _nearest_pair_distance(hands, wp)  # (B, F)
+        near = marker_object_distance(hands, wp).amin(-1)  # (B, F)
         beyond = (near - gap).clamp(min=0)
         # The frames that hold (0 or 1): the whole row's, or where the hand reaches.
         frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
@@ -132,70 +124,6 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     if weights.skating:
         total = total + weights.skating * skating_energy(m)
     return total
-
-
-def energy_by_definition(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
-                         holding: torch.Tensor, weights: Weights,
-                         scale: torch.Tensor | None = None, gap: float = CONTACT,
-                         margin: float = 0.0, reach: float = 0.0,
-                         whole_body: bool = False) -> torch.Tensor:
-    """``energy`` (without its skating term) as its docstring defines it, every term over
-    every frame and point against every capsule: the reference that ``energy``, which
-    measures only the points that count, must equal (tests, ``bench.guidance_energy``)."""
-    wp = object_points_world(m, points)
-    c = body.capsules(m.joints, scale)
-    arms = body.surface_grid(m.joints, only=WHOLE_BODY if whole_body else GUIDED_CAPSULES,
-                             capsules=c)
-    local = torch.einsum("btji,btnj->btni", m.object_rotation,
-                         arms - m.object_translation[:, :, None])
-    grids = [(sdf, torch.arange(m.joints.shape[0]))] if isinstance(sdf, SDFGrid) else sdf
-    inside = torch.cat([(-grid.query(local[rows])).clamp(min=0) for grid, rows in grids])
-    inside = inside[torch.cat([rows for _, rows in grids]).argsort()]  # back in row order
-    below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)
-    near = marker_object_distance(arms[:, :, :2 * SURFACE_PER_CAPSULE], wp).amin(-1)
-    frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
-    contact = (weights.contact * ((near - gap).clamp(min=0) ** 2 * frames).mean(1)
-               if reach > 0 or bool(holding.any()) else 0.0)
-    return (weights.body_into_object * (inside ** 2).mean((1, 2))
-            + weights.object_into_body * ((margin - capsule_sdf(c, wp)).clamp(min=0) ** 2
-                                          ).mean((1, 2))
-            + weights.ground * (below ** 2).mean((1, 2)) + contact)
-
-
-def _inside(grid: SDFGrid, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The points (b, F, N, 3) of the object's frame that lie inside it: their rows (k,) and
-    depths (k,), differentiable (the points outside read depth 0, and add nothing; with
-    none inside, k = 0 and the energy stays differentiable, its gradient zero)."""
-    with torch.no_grad():
-        hit = (grid.query(points) < 0).nonzero(as_tuple=True)
-    return hit[0], (-grid.query(points[hit])).clamp(min=0)
-
-
-def _out_of_body(c: Capsules, points: torch.Tensor, margin: float
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The points (B, F, P, 3) inside the body, or nearer than ``margin`` to its surface:
-    their rows (k,) and how far short of ``margin`` out they lie (k,), differentiable,
-    measured against every capsule of their frame (found by ``capsule_sdf_below``, which
-    looks only at the capsules near each frame's object)."""
-    with torch.no_grad():
-        hit = (capsule_sdf_below(c, points, margin) < margin).nonzero(as_tuple=True)
-    bt = hit[:2]
-    d = capsule_sdf(Capsules(c.a[bt], c.b[bt], c.r[bt]), points[hit][:, None])[:, 0]
-    return hit[0], (margin - d).clamp(min=0)
-
-
-def _nearest_pair_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(B, F, N, 3), (B, F, P, 3) -> (B, F): the distance between each frame's nearest pair
-    of an a point and a b point (the nearest pair found without autograd, then measured
-    with it: the gradient of the minimum is that pair's)."""
-    with torch.no_grad():
-        pair = torch.cdist(a, b).flatten(-2).argmin(-1)  # (B, F)
-    p = b.shape[-2]
-
-    def take(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
-        return x.gather(-2, i[..., None, None].expand(*i.shape, 1, 3))[..., 0, :]
-
-    return (take(a, pair // p) - take(b, pair % p)).norm(dim=-1)
 
 
 def skating_energy(m: Motion) -> torch.Tensor:
@@ -411,10 +339,14 @@ class GuidanceHook:
 
     def past_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The body's size (B,) and whether a hand holds the object at the past's last frame
-        (B,): computed once per window (``past_states``)."""
+        (B,): computed once per window."""
         if self._past_state is None:
-            past_states([self])
-        assert self._past_state is not None
+            scale = self.body.scale(self.past.joints)
+            last = self.past.frame_slice(PAST - 1)
+            near = marker_object_distance(
+                self.body.markers(last.joints, scale, only=list(HAND_MARKERS)),
+                object_points_world(last, self.points)).amin((-1, -2))  # (B,)
+            self._past_state = scale, (near < CONTACT).float()
         return self._past_state
 
     def due(self, info: StepInfo) -> bool:
@@ -451,27 +383,6 @@ class GuidanceHook:
         return None
 
 
-def past_states(hooks: Sequence[GuidanceHook]) -> None:
-    """Fill in each hook's ``past_state``, those of all the hooks (of one batch key: the same
-    body) that lack it measured as one batch (a row's state depends on that row only)."""
-    fresh = [h for h in hooks if h._past_state is None]
-    if not fresh:
-        return
-    body = fresh[0].body
-    joints = torch.cat([h.past.joints for h in fresh])  # (B, H, J, 3)
-    scale = body.scale(joints)
-    last = Motion.concat([h.past.frame_slice(PAST - 1) for h in fresh], 0)
-    near = marker_object_distance(
-        body.markers(last.joints, scale, only=list(HAND_MARKERS)),
-        object_points_world(last, torch.cat([h.points for h in fresh]))).amin((-1, -2))
-    holding = (near < CONTACT).float()  # (B,)
-    start = 0
-    for h in fresh:
-        rows = slice(start, start + h.past.joints.shape[0])
-        start = rows.stop
-        h._past_state = scale[rows], holding[rows]
-
-
 def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
     """Guide several hooks' x0 (e.g. of concurrent requests, each its own object and step)
     as one computation per ``batch_key``: each row's result is the one its hook alone gives
@@ -499,7 +410,6 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                             for h, _, info in calls])
     lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
     push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()
-    past_states([h for h, _, _ in calls])
     states = [h.past_state() for h, _, _ in calls]
     scale = torch.cat([st[0] for st in states])
     holding = torch.cat([st[1] for st in states])

@@ -110,46 +110,6 @@ def test_encoder_computed_once_per_window():
 
 
 
-def test_jobs_that_start_together_are_encoded_together_each_as_alone():
-    """Three jobs (other conditions, one and two rows) stepped together from their first
-    step: one encoder call for the three (and none later), each job's sample the one it
-    gives alone; a job that does not cache is encoded again at every step."""
-    net = _tiny()
-    g = torch.Generator().manual_seed(3)
-    conds = [Condition(torch.randn(b, PAST, FEATURE_DIMS, generator=g),
-                       torch.randn(b, 64, 3, generator=g)) for b in (1, 2, 1)]
-    sched = respace(cosine(), 5)
-    calls: list[int] = []
-    original = net.encode
-
-    def counting(c):
-        calls.append(c.past.shape[0])
-        return original(c)
-
-    def job(k: int, cache: bool = True) -> sampling.Job:
-        return sampling.start(net, sched, conds[k], (conds[k].past.shape[0], PAST + FUTURE,
-                                                     FEATURE_DIMS),
-                              torch.Generator().manual_seed(k), cache_encoder=cache)
-
-    with torch.no_grad():
-        alone = [sampling.sample(net, sched, conds[k], (conds[k].past.shape[0], PAST + FUTURE,
-                                                        FEATURE_DIMS),
-                                 torch.Generator().manual_seed(k)).x0 for k in range(3)]
-        net.encode = counting
-        jobs = [job(k) for k in range(3)]
-        while jobs[0].result is None:
-            sampling.step(net, jobs)
-        assert calls == [4]  # one call, the four rows of the three jobs
-        calls.clear()
-        uncached = job(1, cache=False)
-        while uncached.result is None:
-            sampling.step(net, [uncached])
-        assert calls == [2] * 5
-    for j, x0 in zip(jobs, alone, strict=True):
-        assert j.result is not None
-        torch.testing.assert_close(j.result.x0, x0, rtol=0, atol=1e-5)
-
-
 def _procedural_windows(n=4):
     seqs = [procedural.carry(frames=PAST + FUTURE, heading=0.3 * k, start=(k, -k))
             for k in range(n)]

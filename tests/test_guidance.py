@@ -28,7 +28,6 @@ from model.guidance import (
     Weights,
     carry_hands,
     energy,
-    energy_by_definition,
     floor_clamp,
     floor_lift,
     guide_many,
@@ -569,40 +568,3 @@ def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     torch.testing.assert_close(shift[:, :, JOINT["l_wrist"]], step, atol=1e-5, rtol=0)
     rest = [k for k in range(len(JOINT)) if k != JOINT["l_wrist"]]
     assert float(shift[:, :, rest].abs().max()) < 1e-6
-
-def test_the_energy_measures_only_the_points_that_count_and_equals_its_definition(cube):
-    """Four rows (two objects, held and not), the object swept through the chest and past
-    the hands: ``energy`` (the penetrating points found without autograd, then measured)
-    gives the definition's value and gradient."""
-    ball = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.icosphere(radius=0.15)), 40)
-    j = _still(FUTURE).repeat(4, 1, 1, 1)
-    j = j + 0.01 * torch.randn(j.shape, generator=torch.Generator().manual_seed(0))
-    c = BODY.capsules(j)
-    chest = 0.5 * (c.a[:, :, BONE["chest"]] + c.b[:, :, BONE["chest"]])  # (4, F, 3)
-    sweep = torch.linspace(-0.1, 0.5, FUTURE)[None, :, None] * torch.tensor([1.0, 0.2, 0.0])
-    start = torch.tensor([[0.1, 0, 0], [0.15, 0, -0.1], [0.2, 0.05, 0], [0.0, 0, 0.1]])
-    angle = torch.linspace(0, 1, FUTURE)
-    rot = torch.zeros(4, FUTURE, 3, 3)
-    rot[..., 0, 0] = rot[..., 1, 1] = angle.cos()
-    rot[..., 0, 1], rot[..., 1, 0], rot[..., 2, 2] = -angle.sin(), angle.sin(), 1.0
-    feats = Motion(j, rot, chest + start[:, None] + sweep).to_features().requires_grad_(True)
-    m = Motion.from_features(feats)
-    points = _cube_points().float().expand(4, -1, -1) * torch.tensor([1, 0.6, 1, 0.6])[:, None,
-                                                                                   None]
-    grids = [(cube, torch.tensor([0, 2])), (ball, torch.tensor([1, 3]))]
-    holding = torch.tensor([1.0, 0.0, 1.0, 0.0])
-    w = Weights(body_into_object=1.0, object_into_body=16.0, ground=1.0, contact=4.0)
-    ours = energy(BODY, m, points, grids, holding, w, gap=0.0, margin=0.01, reach=0.05)
-    plain = energy_by_definition(BODY, m, points, grids, holding, w, gap=0.0, margin=0.01,
-                                 reach=0.05)
-    # The case exercises every term: some object points in the body, some hand points in
-    # the object, the hand near the object in rows that hold it and in rows that do not.
-    for term in ("body_into_object", "object_into_body", "contact"):
-        alone = energy_by_definition(BODY, m, points, grids, holding,
-                                     _only(**{term: 1.0}), gap=0.0, margin=0.01, reach=0.05)
-        assert bool((alone[:2] > 0).any() and (alone[2:] > 0).any()), term
-    torch.testing.assert_close(ours, plain, rtol=1e-5, atol=1e-9)
-    (g_ours,) = torch.autograd.grad(ours.sum(), feats, retain_graph=True)
-    (g_plain,) = torch.autograd.grad(plain.sum(), feats)
-    assert float(g_plain.abs().max()) > 0
-    torch.testing.assert_close(g_ours, g_plain, rtol=1e-4, atol=1e-6)

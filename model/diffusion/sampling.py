@@ -5,7 +5,7 @@ to a corrected x0 (the interaction correction plugs in here); then x_{t-1} is dr
 DDPM posterior q(x_{t-1} | x_t, x0) on the (possibly respaced) schedule, or computed by
 deterministic DDIM (eta = 0). The denoiser's encoder output depends on the condition only,
 so it is computed once per call (``cache_encoder=False`` recomputes it each step, for
-benchmarks), at the job's first step: the jobs that start together are encoded together.
+benchmarks).
 
 One driver for one or many processes: a ``Job`` is a reverse process in flight, and ``step``
 advances several jobs (e.g. of concurrent requests) through one network call and one pass
@@ -15,7 +15,6 @@ of their hooks, batched where a hook says it can be (``BatchedX0Hook``); ``sampl
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Generator, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
@@ -149,15 +148,13 @@ def reverse_process(
 @dataclass(eq=False)  # compared by identity: its fields hold tensors
 class Job:
     """One reverse process in flight: its steps (``reverse_process``), what conditions them
-    (the encoder output ``memory``: encoded at the job's first step, with the other jobs
-    starting then, and kept if ``cache``; else encoded again at every step), its hook."""
+    (the encoder output, computed once unless ``memory`` is None), its hook."""
 
     condition: Any
     memory: Any
     steps: Generator[Step, torch.Tensor, SampleOutput]
     hook: X0Hook | None
     rows: int
-    cache: bool = True
     pending: Step | None = None
     hook_steps: list[int] = field(default_factory=list)
     result: SampleOutput | None = None
@@ -179,47 +176,10 @@ def start(
     """A job ready for its first ``step`` (the arguments are ``sample``'s)."""
     steps = reverse_process(schedule, shape, generator, ddim=ddim, on_step=on_step,
                             temperature=temperature)
-    job = Job(condition, None, steps, x0_hook, shape[0], cache=cache_encoder)
+    memory = denoiser.encode(condition) if cache_encoder else None
+    job = Job(condition, memory, steps, x0_hook, shape[0])
     job.pending = next(steps)
     return job
-
-
-def _encode(denoiser: Denoiser, jobs: Sequence[Job]) -> list[Any]:
-    """Each job's encoder output: its cached one, or (the jobs at their first step, and those
-    that do not cache) encoded now, those of one condition layout as one batched call (the
-    encoder treats each row alone), cached where the job caches it."""
-    memory: list[Any] = [j.memory for j in jobs]
-    groups: dict[tuple, list[int]] = {}
-    for k, j in enumerate(jobs):
-        if j.memory is None:
-            groups.setdefault(_layout(j.condition), []).append(k)
-    for ks in groups.values():
-        conditions = [jobs[k].condition for k in ks]
-        encoded = denoiser.encode(conditions[0] if len(ks) == 1 else _cat(conditions))
-        parts = [encoded] if len(ks) == 1 else torch.split(encoded, [jobs[k].rows for k in ks])
-        for k, part in zip(ks, parts, strict=True):
-            memory[k] = part
-            if jobs[k].cache:
-                jobs[k].memory = part
-    return memory
-
-
-def _layout(condition: Any) -> tuple:
-    """What conditions must share to be encoded as one batch: their type and each field's
-    shape past the rows (a condition that is not a dataclass of tensors is its own)."""
-    if not dataclasses.is_dataclass(condition):
-        return (id(condition),)
-    return (type(condition), *(None if v is None else tuple(v.shape[1:])
-                               for v in (getattr(condition, f.name)
-                                         for f in dataclasses.fields(condition))))
-
-
-def _cat(conditions: Sequence[Any]) -> Any:
-    """Conditions of one layout (``_layout``) as one, row after row."""
-    first = conditions[0]
-    return type(first)(**{f.name: None if getattr(first, f.name) is None else
-                          torch.cat([getattr(c, f.name) for c in conditions])
-                          for f in dataclasses.fields(first)})
 
 
 def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
@@ -230,7 +190,8 @@ def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
     x = torch.cat([p[0] for p in pending if p is not None])
     t = torch.cat([p[1] for p in pending if p is not None])
     with section("denoiser"):
-        memory = _encode(denoiser, jobs)
+        memory = [j.memory if j.memory is not None else denoiser.encode(j.condition)
+                  for j in jobs]
         x0 = denoiser.decode(x, t, memory[0] if len(jobs) == 1 else torch.cat(memory))
     parts = torch.split(x0, [j.rows for j in jobs])
     infos = [p[2] for p in pending if p is not None]
