@@ -38,13 +38,13 @@ from tests.servers import SHIPPED_ENV, Service
 PARTS = (
     ("a batched step", "Batcher._tick"),
     ("  the denoiser (one network call)", "TracedDecoder.decode"),
-    ("  the encoder (the windows starting at this step)", "InteractionDenoiser.encode"),
     ("  the hooks", "apply_hooks"),
     ("    guidance", "guide_many"),
     ("    the corrector's correction", "correct_many"),
     ("  the sampler's update", "reverse_process"),
     ("  a window's finish (the hold, back to the world)", "finish_window"),
-    ("a window's start (its past; the encoder since session 15 in the step)", "Predictor.window"),
+    ("a window's start (its past, the encoder)", "Predictor.window"),
+    ("  the encoder", "InteractionDenoiser.encode"),
     ("a window's diagnostics (plausibility)", "plausibility_of"),
     ("a window's frames as lists", "frames_of"),
 )
