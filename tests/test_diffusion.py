@@ -109,7 +109,6 @@ def test_encoder_computed_once_per_window():
     assert count["encode"] == 1
 
 
-
 def _procedural_windows(n=4):
     seqs = [procedural.carry(frames=PAST + FUTURE, heading=0.3 * k, start=(k, -k))
             for k in range(n)]
