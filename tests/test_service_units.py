@@ -131,15 +131,19 @@ def test_calls_waiting_together_run_as_one_call_each_caller_its_own_result(net):
 
     try:
         for wave in (range(6), range(10, 16)):
-            busy = threading.Thread(target=lambda: b.runner()(_window(net, 400, 0)))
-            busy.start()
-            threading.Event().wait(0.05)  # the worker is now stepping the long window
+            # The worker held in a call of its own until every item of the wave is queued.
+            gate = threading.Event()
+            held = threading.Thread(target=lambda g=gate: b.call(lambda: g.wait(60)))
+            held.start()
             threads = [threading.Thread(target=ask, args=(i,)) for i in wave]
             for t in threads:
                 t.start()
+            while b._incoming.qsize() < len(threads):
+                threading.Event().wait(0.01)
+            gate.set()
             for t in threads:
                 t.join(60)
-            busy.join(60)
+            held.join(60)
     finally:
         b.close()
     assert {i: results[i] for i in (*range(6), 10, 11, 12, 14, 15)} == \
@@ -147,7 +151,7 @@ def test_calls_waiting_together_run_as_one_call_each_caller_its_own_result(net):
     assert isinstance(results[13], ValueError)
     first = [batch for batch in batches if min(batch) < 10]
     assert sorted(x for batch in first for x in batch) == list(range(6))
-    assert len(first) < 6  # some were run together
+    assert len(first) == 1  # all six queued together: one call
     # The failing batch was run again item by item: 13 alone failed, the rest succeeded.
     assert [13] in batches and any(len(x) > 1 and 13 in x for x in batches)
 
