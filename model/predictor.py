@@ -19,7 +19,15 @@ from model.diffusion.preconditioning import denoiser
 from model.diffusion.schedule import Schedule, cosine, respace
 from model.diffusion.target import Target
 from model.geometry import hand_object_distance, hold_until_touched
-from model.hoi import FUTURE, PAST, Motion, canonical_frame, from_canonical, to_canonical
+from model.hoi import (
+    FUTURE,
+    PAST,
+    Motion,
+    canonical_frame,
+    from_canonical,
+    resample,
+    to_canonical,
+)
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDecoder
 from model.timing import section
 
@@ -91,6 +99,15 @@ def finish_window(window: Window, output: sampling.SampleOutput) -> WindowResult
     raise RuntimeError("a window coroutine yielded twice")
 
 
+def paced(past: Motion, future: Motion, pace: float) -> Motion:
+    """``future`` (B, F) after ``past`` (B, >= 1) played at ``pace`` times its speed: frame k
+    (1-based) is the forecast at time pace * k after the past's last frame (time 0),
+    interpolated as the speed augmentation interpolates (``model.hoi.resample``)."""
+    path = past.frame_slice(past.frames - 1).cat(future)  # (B, 1 + F)
+    speed = torch.full((path.joints.shape[0],), pace)
+    return resample(path, speed, future.frames + 1).frame_slice(1)
+
+
 def subsample_points(points: torch.Tensor, count: int, generator: torch.Generator | None
                      ) -> torch.Tensor:
     """(B, P, 3) -> (B, count, 3): a seeded subset (with repeats if P < count)."""
@@ -139,6 +156,7 @@ class Predictor:
         correction: Correction | None = None,
         temperature: float = 1.0,
         hold: float = 0.0,
+        pace: float = 1.0,
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
@@ -167,6 +185,8 @@ class Predictor:
             rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                               frame.yaw.repeat_interleave(samples, 0))
             future = from_canonical(m, rep)
+            if pace != 1:
+                future = paced(past.repeat(samples), future, pace)
             next_past = past.repeat(samples).cat(future).frame_slice(-PAST)
             next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
         return WindowResult(future, 0, 0, out.hook_steps,
@@ -193,6 +213,7 @@ class Predictor:
         correction: Correction | None = None,
         temperature: float = 1.0,
         hold: float = 0.0,
+        pace: float = 1.0,
         run: Runner | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
@@ -206,6 +227,8 @@ class Predictor:
             temperature: scales the sampler's noise (1: the model's distribution).
             hold: an object no forecast wrist comes within this many metres of stays at
                 its last pose (``model.geometry.hold_until_touched``; 0: off).
+            pace: the future played at this fraction of its forecast speed (``paced``; 1:
+                as forecast).
             run: drives the window (``run_here`` when None; a batcher's runner shares the
                 network with other requests).
         Returns:
@@ -213,7 +236,7 @@ class Predictor:
         """
         return (run or self.run_here)(self.window(
             past, points, samples=samples, steps=steps, generator=generator, ddim=ddim,
-            correction=correction, temperature=temperature, hold=hold))
+            correction=correction, temperature=temperature, hold=hold, pace=pace))
 
     def rollout(
         self,
@@ -228,16 +251,22 @@ class Predictor:
         correction: Correction | None = None,
         temperature: float = 1.0,
         hold: float = 0.0,
+        pace: float = 1.0,
         run: Runner | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
 
         The last H generated frames become the next past. Each of the S samples continues
-        its own trajectory. Every tensor operation runs inside ``run`` (see
-        ``predict_window``), none on the iterating thread.
+        its own trajectory. ``pace`` < 1: every window after the first is played at that
+        fraction of the speed it was forecast at (``paced``), the slowed frames becoming
+        the next past, so the motion slows window by window (the point forecast's hedge
+        against a future it cannot see: ``docs/generalisation.md``). Every tensor operation
+        runs inside ``run`` (see ``predict_window``), none on the iterating thread.
         """
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
+        if not 0 < pace <= 1:
+            raise ValueError(f"pace must be in (0, 1], got {pace}")
         g = torch.Generator().manual_seed(seed)
         history, pts = past, points
         produced, index, per_past = 0, 0, samples
@@ -245,7 +274,7 @@ class Predictor:
             start = time.perf_counter()
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
                                     ddim=ddim, correction=correction, temperature=temperature,
-                                    hold=hold, run=run)
+                                    hold=hold, pace=pace if index > 0 else 1.0, run=run)
             take = min(FUTURE, horizon - produced)
             fut = r.future if take == FUTURE else r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,

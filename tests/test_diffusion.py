@@ -8,7 +8,7 @@ from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
 from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
-from model.predictor import Normalizer, Predictor
+from model.predictor import Normalizer, Predictor, paced
 from model.training.diffusion import TrainConfig, canonical_features, diffusion_loss
 
 STEP_COUNTS = [1000, 250, 100, 50, 20, 7, 1]
@@ -166,6 +166,50 @@ def test_rollout_horizon_and_joins():
     torch.testing.assert_close(pasts[0].joints, m.frame_slice(0, PAST).joints)
     torch.testing.assert_close(pasts[1].joints, windows[0].future.joints[:, -PAST:])
     torch.testing.assert_close(pasts[2].joints, windows[1].future.joints[:, -PAST:])
+
+
+def test_paced_future_on_a_known_motion():
+    # Joints and object moving at a constant 3 cm a frame after a still past: at pace 0.5,
+    # frame k of the future lies where the forecast was at time k / 2 (1.5 cm a frame), and
+    # at pace 1 it is the future itself.
+    b, f = 2, FUTURE
+    step = torch.tensor([0.03, 0.0, 0.0])
+    k = torch.arange(1, f + 1, dtype=torch.float32)[None, :, None]
+    future = Motion(torch.zeros(b, f, 22, 3) + (k * step)[:, :, None],
+                    torch.eye(3).expand(b, f, 3, 3), torch.ones(b, f, 3) + k * step)
+    past = Motion(torch.zeros(b, PAST, 22, 3), torch.eye(3).expand(b, PAST, 3, 3),
+                  torch.ones(b, PAST, 3))
+    same = paced(past, future, 1.0)
+    torch.testing.assert_close(same.joints, future.joints)
+    torch.testing.assert_close(same.object_translation, future.object_translation)
+    slow = paced(past, future, 0.5)
+    torch.testing.assert_close(slow.joints, torch.zeros(b, f, 22, 3) + (k * step / 2)[:, :, None])
+    torch.testing.assert_close(slow.object_translation, torch.ones(b, f, 3) + k * step / 2)
+    torch.testing.assert_close(slow.object_rotation, future.object_rotation)
+
+
+def test_a_paced_rollout_slows_the_later_windows_only():
+    pred = _predictor()
+    m = _procedural_windows(2)
+    past, pts = m.frame_slice(0, PAST), torch.randn(2, 64, 3)
+    kw = {"steps": 1, "ddim": True, "temperature": 0.0}
+    plain = list(pred.rollout(past, pts, 75, **kw))
+    slow = list(pred.rollout(past, pts, 75, pace=0.5, **kw))
+    torch.testing.assert_close(slow[0].future.joints, plain[0].future.joints)  # as forecast
+    # Each later window is the forecast from the (slowed) frames before it, played at half
+    # speed: its motion from the last frame before it is the first half of the plain one's.
+    for k in (1, 2):
+        before = Motion.concat([past] + [w.future for w in slow[:k]], 1)
+        fresh = pred.predict_window(before, pts, **kw).future
+        torch.testing.assert_close(slow[k].future.joints,
+                                   paced(before, fresh, 0.5).joints)
+    # The second window follows the same (unpaced) first one in both: it is the plain
+    # forecast's second window at half speed, and it differs from it.
+    torch.testing.assert_close(slow[1].future.joints,
+                               paced(plain[0].future, plain[1].future, 0.5).joints)
+    assert (slow[1].future.joints - plain[1].future.joints).abs().max() > 1e-3
+    with pytest.raises(ValueError):
+        next(pred.rollout(past, pts, 75, pace=0.0, **kw))
 
 
 def test_canonical_frame_invisible_to_callers():

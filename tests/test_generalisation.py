@@ -9,9 +9,8 @@ import torch
 from model.__main__ import main
 from model.consensus import medoid
 from model.diffusion.target import Target
-from model.hoi import FEATURE_DIMS, HUMAN_DIMS, PAST, WINDOW, Motion
+from model.hoi import FEATURE_DIMS, HUMAN_DIMS, PAST, WINDOW, Motion, resample
 from model.predictor import Predictor
-from model.training.data import resample
 from model.training.folds import blocked_folds, fold_split
 
 

@@ -61,7 +61,7 @@ def variants_of(args) -> list[str]:
 
 
 def sampler_of(args) -> Sampler:
-    return Sampler.parse(args.sampler, args.temperature, args.hold)
+    return Sampler.parse(args.sampler, args.temperature, args.hold, args.pace)
 
 
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:

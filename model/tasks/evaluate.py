@@ -53,7 +53,7 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
         windows = pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
                                steps=steps, seed=seed + s, correction=correction,
                                ddim=sampler.ddim, temperature=sampler.temperature,
-                               hold=sampler.hold)
+                               hold=sampler.hold, pace=sampler.pace)
         outs.append(Motion.concat([w.future for w in windows], 1))
     return Motion.concat(outs, 0)
 
@@ -73,33 +73,38 @@ class Sampler:
     deterministic DDIM updates, the initial and per-step noise scaled by ``temperature``
     (``model.diffusion.sampling.reverse_process``); ``hold``: the radius (m) within which a
     forecast wrist must come before the object may move (``model.geometry.
-    hold_until_touched``; 0: off)."""
+    hold_until_touched``; 0: off); ``pace``: every window after the first played at this
+    fraction of its forecast speed (``Predictor.rollout``; 1: off)."""
 
     ddim: bool = False
     temperature: float = 1.0
     hold: float = 0.0
+    pace: float = 1.0
 
     @staticmethod
-    def parse(name: str, temperature: float, hold: float = 0.0) -> Sampler:
-        if name not in SAMPLERS or temperature < 0 or hold < 0:
-            raise ValueError(f"sampler must be ddpm or ddim, temperature and hold >= 0: {name}, "
-                             f"{temperature}, {hold}")
-        return Sampler(name == "ddim", temperature, hold)
+    def parse(name: str, temperature: float, hold: float = 0.0, pace: float = 1.0) -> Sampler:
+        if name not in SAMPLERS or temperature < 0 or hold < 0 or not 0 < pace <= 1:
+            raise ValueError(f"sampler must be ddpm or ddim, temperature and hold >= 0, pace "
+                             f"in (0, 1]: {name}, {temperature}, {hold}, {pace}")
+        return Sampler(name == "ddim", temperature, hold, pace)
 
     def label(self) -> str:
         """'' for the evaluation's default, else e.g. 'ddim, temperature 0, hold 20 cm'."""
         if self == Sampler():
             return ""
         hold = f", hold {self.hold * 100:g} cm" if self.hold else ""
-        return f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}{hold}"
+        pace = f", pace {self.pace:g}" if self.pace != 1 else ""
+        return (f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}{hold}"
+                + pace)
 
     def argv(self) -> str:
         """The command-line arguments that give this sampler ('' for the default)."""
         if self == Sampler():
             return ""
         hold = f" --hold {self.hold:g}" if self.hold else ""
+        pace = f" --pace {self.pace:g}" if self.pace != 1 else ""
         return f"--sampler {'ddim' if self.ddim else 'ddpm'} --temperature {self.temperature:g}" \
-            + hold
+            + hold + pace
 
     def tag(self) -> str:
         """The sampler in a cached evaluation's file name ('' for the default), e.g.
@@ -107,7 +112,8 @@ class Sampler:
         if self == Sampler():
             return ""
         hold = f"-hold{self.hold:g}" if self.hold else ""
-        return f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}"
+        pace = f"-pace{self.pace:g}" if self.pace != 1 else ""
+        return f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}{pace}"
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
@@ -300,12 +306,13 @@ def main(args) -> None:
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
                     args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance),
-                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold),
+                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold, args.pace),
                     corrector_max_t=args.corrector_max_t)
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--sampler {args.sampler} --temperature {args.temperature:g} "
            + (f"--hold {args.hold:g} " if args.hold else "")
+           + (f"--pace {args.pace:g} " if args.pace != 1 else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
            + (f"--corrector-max-t {args.corrector_max_t} "
               if args.corrector_max_t is not None else "") +
@@ -414,3 +421,6 @@ def add_sampler_arguments(p) -> None:
     p.add_argument("--hold", type=float, default=0.0, metavar="METRES",
                    help="hold each object still until a forecast wrist comes this near "
                         "(model.geometry.hold_until_touched; default 0: off)")
+    p.add_argument("--pace", type=float, default=1.0,
+                   help="play every window after the first at this fraction of its forecast "
+                        "speed (Predictor.rollout; default 1: off)")

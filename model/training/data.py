@@ -9,34 +9,14 @@ from pathlib import Path
 
 import torch
 
-from model import rotations
 from model.data import omomo
 from model.data.windows import WindowSet, make_windows, mirror, rotate_z
-from model.hoi import PAST, WINDOW, Motion, canonical_window
+from model.hoi import PAST, WINDOW, Motion, canonical_window, resample
 from model.predictor import subsample_points
 
 log = logging.getLogger(__name__)
 
 MAX_SPEED = 1.25  # the fastest speed augmentation; train windows are this much longer
-
-
-def resample(m: Motion, speed: torch.Tensor, frames: int) -> Motion:
-    """Play windows (B, T) at ``speed`` (B,) times their recorded rate: ``frames`` frames at
-    positions 0, s, 2s, ... (linear interpolation; rotations re-orthonormalised)."""
-    b, t = m.joints.shape[:2]
-    pos = torch.arange(frames, dtype=torch.float32)[None] * speed[:, None]  # (B, frames)
-    assert float(pos.max()) <= t - 1 + 1e-4, "window too short for this speed"
-    i0 = pos.floor().long().clamp(max=t - 1)
-    i1 = (i0 + 1).clamp(max=t - 1)
-    f = (pos - i0)[..., None]  # (B, frames, 1)
-    rows = torch.arange(b)[:, None]
-
-    def lerp(x: torch.Tensor) -> torch.Tensor:
-        fx = f.reshape(*f.shape, *([1] * (x.ndim - 3)))
-        return x[rows, i0] * (1 - fx) + x[rows, i1] * fx
-
-    rot = rotations.sixd_to_matrix(rotations.matrix_to_6d(lerp(m.object_rotation)))
-    return Motion(lerp(m.joints), rot, lerp(m.object_translation))
 
 
 class TrainingData:
