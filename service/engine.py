@@ -60,6 +60,7 @@ class PredictParams:
     sampler: str | None = None
     temperature: float | None = None
     hold: float | None = None  # m; 0: off
+    pace: float | None = None  # (0, 1]; 1: the windows as forecast
 
 
 def resolve_sampler(sampler: str | None, temperature: float | None, samples: int,
@@ -77,6 +78,13 @@ def resolve_sampler(sampler: str | None, temperature: float | None, samples: int
     if temperature is None:
         return sampler, 0.0 if point else 1.0
     return sampler, float(temperature)
+
+
+def default_pace_of(sampler: str, temperature: float, point: float) -> float:
+    """The pace of a request that gives none: ``point`` (``INTERDIFF_POINT_PACE``) for a
+    deterministic forecast (DDIM at temperature 0), whose later windows hedge towards
+    stillness; 1 for sampling, whose samples should each move as the model forecasts."""
+    return point if sampler == "ddim" and temperature == 0.0 else 1.0
 
 
 def default_steps_of(sampler: str, temperature: float, default: int, point: int) -> int:
@@ -106,6 +114,7 @@ class ValidRequest:
     sampler: str = "ddpm"
     temperature: float = 1.0
     hold: float = 0.0  # m (model.geometry.hold_until_touched; 0: off)
+    pace: float = 1.0  # the later windows' speed (model.predictor.Predictor.rollout; 1: off)
 
 
 @dataclass
@@ -135,6 +144,7 @@ class RolloutSummary:
     temperature: float = 1.0
     correction_mode: str = "none"  # one of CORRECTIONS
     hold: float = 0.0  # m: the object held still until a forecast wrist came this near
+    pace: float = 1.0  # each window after the first played at this fraction of its speed
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -246,7 +256,8 @@ class Engine:
         list(self.predictor.rollout(
             past, pts, s.default_horizon, samples=s.default_samples, run=self.batcher.runner(),
             steps=default_steps_of(sampler, temperature, s.default_steps, s.point_steps),
-            correction=mode, ddim=sampler == "ddim", temperature=temperature))
+            correction=mode, ddim=sampler == "ddim", temperature=temperature,
+            hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace)))
 
     def close(self) -> None:
         if self.batcher is not None:
@@ -284,7 +295,8 @@ class Engine:
             "defaults": {"horizon": self.settings.default_horizon,
                          "samples": self.settings.default_samples,
                          "steps": self.settings.default_steps,
-                         "point_steps": self.settings.point_steps},
+                         "point_steps": self.settings.point_steps,
+                         "point_pace": self.settings.point_pace},
         }
 
     # Objects.
@@ -355,9 +367,13 @@ class Engine:
         hold = s.default_hold if p.hold is None else float(p.hold)
         if not 0.0 <= hold <= HAND_REACH:  # NaN fails too
             raise InvalidArgument("hold", f"must be between 0 and {HAND_REACH:g} m, got {hold}")
+        pace = (default_pace_of(sampler, temperature, s.point_pace) if p.pace is None
+                else float(p.pace))
+        if not 0.0 < pace <= 1.0:  # NaN fails too
+            raise InvalidArgument("pace", f"must be in (0, 1], got {pace}")
         return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
                              trans[-PAST:], horizon, samples, steps, correction, seed, sampler,
-                             temperature, hold)
+                             temperature, hold, pace)
 
     def _correction(self, value: bool | str | None) -> str:
         """A request's correction as one of CORRECTIONS (unset: the server's default)."""
@@ -423,7 +439,7 @@ class Engine:
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
                                      p.correction != "none", p.seed, sampler=p.sampler,
                                      temperature=p.temperature, correction_mode=p.correction,
-                                     hold=p.hold)
+                                     hold=p.hold, pace=p.pace)
             mode = self._mode(p.correction, geo.sdf)
             t0 = time.perf_counter()
             parts: list[Motion] = []
@@ -435,7 +451,8 @@ class Engine:
             for w in predictor.rollout(past, pts, p.horizon, samples=p.samples, steps=p.steps,
                                        seed=p.seed, run=run,
                                        correction=mode, ddim=p.sampler == "ddim",
-                                       temperature=p.temperature, hold=p.hold):
+                                       temperature=p.temperature, hold=p.hold,
+                                       pace=p.pace):
                 out = batcher.call_many(windows_out, (w.future, diag_points, geo.sdf,
                                                       self.body))
                 if out is None:

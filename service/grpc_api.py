@@ -74,7 +74,8 @@ def _params(req: pb.PredictRequest) -> PredictParams:
         req.correction_mode or (req.correction if req.HasField("correction") else None),
         req.seed if req.HasField("seed") else None, req.sampler or None,
         req.temperature if req.HasField("temperature") else None,
-        req.hold if req.HasField("hold") else None)
+        req.hold if req.HasField("hold") else None,
+        req.pace if req.HasField("pace") else None)
 
 
 class InterDiffServicer(pb_grpc.InterDiffServicer):

@@ -78,6 +78,10 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         hold: float | None = Field(None, ge=0.0, le=1.0, description=(
             "metres: the forecast object stays at its last pose until a forecast wrist comes "
             f"this near it; 0: off (default {s.default_hold:g})"))
+        pace: float | None = Field(None, gt=0.0, le=1.0, description=(
+            "each window after the first played at this fraction of the speed it was "
+            f"forecast at; 1: off (default {s.point_pace:g} for a deterministic forecast, DDIM "
+            "at temperature 0, and 1 for sampled ones)"))
 
     class PointsBody(BaseModel):
         model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{

@@ -195,6 +195,36 @@ def test_hold_keeps_an_untouched_object_still(service):
                   - last).max() < 1e-5
 
 
+def test_pace_plays_the_later_windows_slower(service):
+    """``pace`` over HTTP and gRPC: the first window as forecast, every later one at that
+    fraction of its forecast speed; sampled forecasts default to 1."""
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    body = {"object_id": oid, "past": _past(), "horizon": 50, "seed": 2}
+    plain = c.post("/v1/predict", json={**body, "pace": 1}).json()
+    slow = c.post("/v1/predict", json={**body, "pace": 0.5}).json()
+    assert plain["summary"]["pace"] == 1 and slow["summary"]["pace"] == 0.5
+    joints = lambda r: np.array([f["joints"] for f in r["frames"][0]])  # noqa: E731
+    a, b = joints(plain), joints(slow)
+    np.testing.assert_array_equal(b[:25], a[:25])  # the first window: the same forecast
+    # Both second windows follow the same first one: at half speed, the slowed window's
+    # frame 2m is the forecast's frame m, and frame 2m - 1 halfway to it.
+    np.testing.assert_allclose(b[25 + 1:50:2], a[25:37], atol=1e-5)
+    np.testing.assert_allclose(b[25], (a[24] + a[25]) / 2, atol=1e-5)
+    assert np.abs(b[25:] - a[25:]).max() > 1e-3
+    sampled = c.post("/v1/predict", json={**body, "samples": 2, "steps": 4}).json()
+    assert sampled["summary"]["pace"] == 1
+    for bad in (0, 1.5):
+        r = c.post("/v1/predict", json={**body, "pace": bad})
+        assert r.status_code == 422 and r.json()["field"] == "pace", r.text
+    stub = pb_grpc.InterDiffStub(grpc.insecure_channel(service.grpc_target))
+    resp = stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(body["past"]),
+                                          horizon=50, seed=2, pace=0.5))
+    assert resp.summary.pace == pytest.approx(0.5)
+    got = np.array([f.joints for f in resp.samples[0].frames]).reshape(b.shape)
+    np.testing.assert_allclose(got, b, atol=1e-5)
+
+
 def test_correction_modes(service):
     """correction: true / false as before, or none / corrector / guidance / both, over HTTP
     and gRPC; guidance changes the forecast at its late steps only."""

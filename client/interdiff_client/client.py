@@ -154,7 +154,8 @@ class Client:
             options: ``steps``, ``correction`` ("none", "corrector", "guidance", "both" or a
                 bool), ``seed``, ``sampler`` ("ddpm", "ddim"), ``temperature``, ``hold``
                 (metres: the object held still until a forecast wrist comes this near; 0:
-                off).
+                off), ``pace`` (each window after the first played at this fraction of its
+                forecast speed; 1: off).
         Returns:
             The ``Forecast``: (S, F, ...) arrays, each window's diagnostics, the summary
             (its ``consensus_sample`` is ``Forecast.consensus``).
@@ -306,7 +307,7 @@ def points_source(points, name: str) -> ObjectSource:
 
 def request_body(past: Past, object_id: str, horizon: int | None, samples: int | None,
                  options: dict[str, Any]) -> dict[str, Any]:
-    allowed = {"steps", "correction", "seed", "sampler", "temperature", "hold"}
+    allowed = {"steps", "correction", "seed", "sampler", "temperature", "hold", "pace"}
     unknown = set(options) - allowed
     if unknown:
         raise TypeError(f"unknown option(s) {sorted(unknown)}; expected {sorted(allowed)}")
