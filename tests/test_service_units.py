@@ -301,6 +301,31 @@ def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast(tmp_pa
     assert steps(point_steps=0) == 25
 
 
+def test_unset_pace_is_the_point_pace_for_a_deterministic_forecast_only(tmp_path):
+    """A request without pace gets INTERDIFF_POINT_PACE when its forecast is deterministic
+    (DDIM at temperature 0) and 1 when it samples; a given pace is kept, one out of (0, 1]
+    refused."""
+    from service.engine import Engine, PredictParams
+    from service.errors import InvalidArgument
+    from service.settings import Settings
+
+    past = np.zeros((10, 22, 3)), np.tile([0.0, 0, 0, 1], (10, 1)), np.zeros((10, 3))
+    engine = Engine(Settings(point_pace=0.6, redis_url=None, object_dir=tmp_path / "objects"))
+    try:
+        def pace(**kw) -> float:
+            return engine.validate(PredictParams("box", *past, **kw)).pace
+
+        assert pace() == 0.6  # one sample: the point forecast
+        assert pace(samples=5) == 1.0 and pace(sampler="ddpm") == 1.0  # sampled
+        assert pace(samples=5, temperature=0.0) == 0.6  # deterministic, though several
+        assert pace(pace=1.0) == 1.0 and pace(samples=5, pace=0.3) == 0.3
+        for bad in (0.0, 1.2, float("nan")):
+            with pytest.raises(InvalidArgument):
+                pace(pace=bad)
+    finally:
+        engine.close()
+
+
 def test_unset_sampler_follows_the_servers_policy():
     """auto: DDIM, one sample at temperature 0 (the point forecast), several at temperature
     1; a named policy or a request's own choice is kept."""
