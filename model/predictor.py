@@ -185,9 +185,10 @@ class Predictor:
             rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
                               frame.yaw.repeat_interleave(samples, 0))
             future = from_canonical(m, rep)
+            pasts = past.repeat(samples)
             if pace != 1:
-                future = paced(past.repeat(samples), future, pace)
-            next_past = past.repeat(samples).cat(future).frame_slice(-PAST)
+                future = paced(pasts, future, pace)
+            next_past = pasts.cat(future).frame_slice(-PAST)
             next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
         return WindowResult(future, 0, 0, out.hook_steps,
                             reference=hook.reference_name() if hook else None,

@@ -80,11 +80,17 @@ def resolve_sampler(sampler: str | None, temperature: float | None, samples: int
     return sampler, float(temperature)
 
 
+def deterministic(sampler: str, temperature: float) -> bool:
+    """Whether a forecast is the same for every seed: DDIM at temperature 0 (the
+    one-sample point forecast of the ``auto`` policy)."""
+    return sampler == "ddim" and temperature == 0.0
+
+
 def default_pace_of(sampler: str, temperature: float, point: float) -> float:
     """The pace of a request that gives none: ``point`` (``INTERDIFF_POINT_PACE``) for a
-    deterministic forecast (DDIM at temperature 0), whose later windows hedge towards
-    stillness; 1 for sampling, whose samples should each move as the model forecasts."""
-    return point if sampler == "ddim" and temperature == 0.0 else 1.0
+    deterministic forecast, whose later windows hedge towards stillness; 1 for sampling,
+    whose samples should each move as the model forecasts."""
+    return point if deterministic(sampler, temperature) else 1.0
 
 
 def default_steps_of(sampler: str, temperature: float, default: int, point: int) -> int:
@@ -95,7 +101,7 @@ def default_steps_of(sampler: str, temperature: float, default: int, point: int)
     as 25 or closer, docs/generalisation.md); ``default`` (``INTERDIFF_DEFAULT_STEPS``) for
     sampling, whose samples need the steps to differ from each other. ``point`` 0: always
     ``default``."""
-    return point if point and sampler == "ddim" and temperature == 0.0 else default
+    return point if point and deterministic(sampler, temperature) else default
 
 
 @dataclass(frozen=True)
