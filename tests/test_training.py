@@ -1,5 +1,6 @@
 """The training commands: seeded, resumable, and their checkpoints carry what they claim."""
 
+import pytest
 import torch
 
 from model.__main__ import main
@@ -159,3 +160,87 @@ def test_condition_noise_reaches_the_encoder_only(data_root, tmp_path):
     assert diff[..., ROTATION_FEATURES].abs().max() < 1e-5  # the object's rotation untouched
     for dims in (slice(0, HUMAN_DIMS), TRANSLATION_FEATURES):
         assert abs(diff[..., dims].std().item() - 0.02) < 0.002  # the asked std, in metres
+
+
+def _rollout_trainer(data_root, tmp_path, **cfg):
+    from model.tasks.train import data_split
+    from model.training.diffusion import DiffusionTrainer, TrainConfig
+
+    split = data_split(data_root, 4, 0)
+    split = {"train": split["train"][:3], "val": split["val"][:1]}
+    return DiffusionTrainer(data_root, split, "tiny", {}, TrainConfig(**cfg),
+                            tmp_path / "r", tmp_path / "s")
+
+
+def test_rollout_training_trains_the_served_point_forecast(data_root, tmp_path):
+    """What the rollout loss differentiates is the forecast the service gives: one DDIM step
+    at temperature 0, window after window, each past the previous window's last frames."""
+    from model.hoi import FUTURE, PAST
+    from model.predictor import SHAPE_POINTS, subsample_points
+
+    t = _rollout_trainer(data_root, tmp_path, steps=10, rollout_weight=1.0, rollout_from=5,
+                         rollout_windows=2)
+    for p in t.net.parameters():  # an untrained net's output is near its mean; spread it
+        p.data.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+    t.ema.module.load_state_dict(t.net.state_dict())
+    m, pts = t.data.world_batch(3, long=True)
+    assert m.frames == PAST + 2 * FUTURE
+    pts = subsample_points(pts, SHAPE_POINTS, torch.Generator().manual_seed(0))
+    past = m.frame_slice(0, PAST)
+    first = t.point_forecast(past, pts)
+    second = t.point_forecast(past.cat(first).frame_slice(-PAST), pts)
+    served = list(t.predictor().rollout(past, pts, 2 * FUTURE, steps=1, ddim=True,
+                                        temperature=0.0))
+    torch.testing.assert_close(first.joints, served[0].future.joints, atol=1e-5, rtol=0)
+    torch.testing.assert_close(second.joints, served[1].future.joints, atol=1e-5, rtol=0)
+    torch.testing.assert_close(second.object_translation,
+                               served[1].future.object_translation, atol=1e-5, rtol=0)
+    assert (first.joints - past.joints[:, -1:]).abs().max() > 1e-3  # not a still forecast
+    # gradients reach the network through both windows
+    t.net.zero_grad()
+    t.rollout_loss().backward()
+    grads = [p.grad for p in t.net.parameters()]
+    assert all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_rollout_phase_leaves_the_plain_recipe_of_its_first_steps_alone(data_root, tmp_path):
+    """Steps before ``rollout_from`` have the learning rate of the plain recipe of that many
+    steps (so a rollout run can resume from a plain run's checkpoint); the rollout phase
+    warms up again from ``rollout_lr`` and decays."""
+    plain = _rollout_trainer(data_root, tmp_path, steps=600, warmup=300)
+    ro = _rollout_trainer(data_root, tmp_path, steps=900, warmup=300, rollout_weight=1.0,
+                          rollout_from=600, rollout_lr=1e-4)
+    assert [ro.lr_at(s) for s in range(600)] == [plain.lr_at(s) for s in range(600)]
+    assert not ro.rolling(599) and ro.rolling(600)
+    assert ro.lr_at(600) == 1e-4 / 100  # a warm-up of warmup // 3 steps
+    assert abs(ro.lr_at(699) - 1e-4) < 1e-12
+    assert abs(ro.lr_at(899) - 0.05e-4) < 1e-7
+    with pytest.raises(ValueError, match="rollout_from"):
+        _rollout_trainer(data_root, tmp_path, steps=600, rollout_weight=1.0, rollout_from=600)
+
+
+def test_a_rollout_recipe_started_from_the_plain_run_is_that_recipe_from_scratch(
+        data_root, tmp_path, monkeypatch):
+    """``crossval --start-from NAME`` begins each fold at recipe NAME's finished run: with a
+    rollout phase after the plain steps, the weights are those of the rollout recipe trained
+    from nothing (what the report's command claims)."""
+    monkeypatch.chdir(tmp_path)
+    cmd = ["--data", str(data_root), "crossval", "--folds", "4", "--only", "0", "--config",
+           "tiny", "--horizon", "25", "--samples", "1", "--steps", "1", "--stride", "400",
+           "--variants", "diffusion"]
+    recipe = ["eval_every=2", "batch=4", "eval_windows=4", "eval_steps=2", "warmup=3"]
+    rollout = ["steps=4", "rollout_from=2", "rollout_weight=1", "rollout_batch=2", *recipe]
+    main([*cmd, "--name", "plain", "steps=2", *recipe])
+    main([*cmd, "--name", "ro", "--start-from", "plain", *rollout])
+    main([*cmd, "--name", "scratch", *rollout])
+    runs = tmp_path / "runs" / "crossval"
+    resumed = torch.load(runs / "ro" / "fold0" / "diffusion" / "last.pt", weights_only=False)
+    scratch = torch.load(runs / "scratch" / "fold0" / "diffusion" / "last.pt",
+                         weights_only=False)
+    plain = torch.load(runs / "plain" / "fold0" / "diffusion" / "last.pt", weights_only=False)
+    assert resumed["step"] == scratch["step"] == 4 and plain["step"] == 2
+    for k in scratch["model"]:
+        torch.testing.assert_close(resumed["model"][k], scratch["model"][k])
+    assert any(not torch.equal(plain["model"][k], scratch["model"][k]) for k in plain["model"])
+    with pytest.raises(SystemExit, match="missing"):
+        main([*cmd, "--name", "other", "--start-from", "nothing", *rollout])

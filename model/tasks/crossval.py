@@ -14,6 +14,7 @@ import argparse
 import json
 import logging
 import re
+import shutil
 import statistics
 from pathlib import Path
 
@@ -34,9 +35,27 @@ log = logging.getLogger(__name__)
 RATIOS = ("mpjpe_h/cv", "mpjpe_h/best", "trans_err/cv")  # best: the better of zero and CV
 
 
+def start_from(args, fold: int, run: Path) -> None:
+    """With ``--start-from NAME``, a fold not yet begun starts from recipe NAME's finished
+    run of the same fold (its ``last.pt``): for a recipe whose first steps are NAME's, such
+    as a rollout phase after the plain recipe (``rollout_from``, whose learning rate keeps
+    the plain recipe's over those steps)."""
+    last = run / "diffusion" / "last.pt"
+    if not args.start_from or last.exists():
+        return
+    source = Path("runs") / "crossval" / args.start_from / f"fold{fold}" / "diffusion" / "last.pt"
+    if not source.exists():
+        raise SystemExit(f"--start-from {args.start_from}: {source} is missing; run that "
+                         f"recipe's fold {fold} first")
+    last.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(source, last)
+    log.info("fold %d starts from %s", fold, source)
+
+
 def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
     ship = run / "diffusion.pt"
     if not ship.exists():
+        start_from(args, fold, run)
         run_training(argparse.Namespace(
             what="diffusion", data=args.data, config=args.config, run=run / "diffusion",
             ship=ship, folds=args.folds, fold=fold, overrides=args.overrides, crossval=None))
@@ -112,6 +131,7 @@ def command_of(args, only: bool = True) -> str:
             + (f"--corrector-max-t {args.corrector_max_t} "
                if args.corrector_max_t is not None else "")
             + (sampler_of(args).argv() + " " if sampler_of(args) != Sampler() else "")
+            + (f"--start-from {args.start_from} " if args.start_from else "")
             + (f"--only {' '.join(map(str, args.only))} " if only and args.only else "")
             + " ".join(args.overrides)).strip()
 
@@ -227,6 +247,8 @@ def add_arguments(p) -> None:
     p.add_argument("--stride", type=int, default=10)
     p.add_argument("--long-stride", type=int, default=30)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--start-from", default=None, metavar="NAME",
+                   help="each fold not yet begun starts from recipe NAME's finished run of it")
     p.add_argument("--reuse", type=Path, nargs="+", default=None, metavar="JSON",
                    help="committed reports of this same command whose folds are read, not run")
     p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,

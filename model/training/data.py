@@ -1,5 +1,6 @@
 """The training data of both models: a split's windows and object points, and augmented
-batches of them (rotation about z, left-right mirroring, speed, noise on the past)."""
+batches of them (rotation about z, left-right mirroring, speed, noise on the past), and
+optionally longer windows of several futures for rollout training."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import torch
 
 from model.data import omomo
 from model.data.windows import WindowSet, make_windows, mirror, rotate_z
-from model.hoi import PAST, WINDOW, Motion, canonical_window, resample
+from model.hoi import FUTURE, PAST, WINDOW, Motion, canonical_window, resample
 from model.predictor import subsample_points
 
 log = logging.getLogger(__name__)
@@ -26,11 +27,13 @@ class TrainingData:
         split: {"train": names, "val": names}; an empty val list trains on everything.
         speed: (low, high) range of the speed augmentation; (1, 1) turns it off.
         past_noise: std (m) of Gaussian noise added to the past joints and object translation.
+        rollout_windows: with 2 or more, ``world_batch(long=True)`` also gives windows of the
+            past and that many futures (H + n F frames), for rollout training.
     """
 
     def __init__(self, data_root: Path, split: dict[str, list[str]], seed: int,
                  mirror_prob: float = 0.5, speed: tuple[float, float] = (1.0, 1.0),
-                 past_noise: float = 0.0) -> None:
+                 past_noise: float = 0.0, rollout_windows: int = 0) -> None:
         seqs = omomo.load_all(data_root / "omomo")
         known = {s.name for s in seqs}
         missing = (set(split["train"]) | set(split.get("val", []))) - known
@@ -43,14 +46,22 @@ class TrainingData:
         val = [s for s in seqs if s.name in self.split["val"]]
         assert 1 / MAX_SPEED - 1e-6 <= speed[0] <= speed[1] <= MAX_SPEED, speed
         self.speed, self.past_noise = speed, past_noise
-        self.span = math.ceil((WINDOW - 1) * MAX_SPEED) + 1 if speed != (1.0, 1.0) else WINDOW
+        self.span = self.span_of(WINDOW)
         self.train = make_windows(train, stride=1, length=self.span)
+        self.long_frames = PAST + rollout_windows * FUTURE if rollout_windows > 1 else 0
+        self.long = make_windows(train, stride=1, length=self.span_of(self.long_frames)) \
+            if self.long_frames else None
         self.val = make_windows(val, stride=5) if val else None
         self.points = omomo.load_all_object_points(data_root / "omomo")
         self.mirror_prob = mirror_prob
         self.gen = torch.Generator().manual_seed(seed)
         log.info("train %d windows (%d sequences), val %d windows (%d sequences)",
                  len(self.train), len(train), len(self.val) if self.val else 0, len(val))
+
+    def span_of(self, frames: int) -> int:
+        """The recorded frames a window of ``frames`` frames is cut from (longer with the
+        speed augmentation, which may play it up to MAX_SPEED times faster)."""
+        return math.ceil((frames - 1) * MAX_SPEED) + 1 if self.speed != (1.0, 1.0) else frames
 
     def points_of(self, w: WindowSet, idx: torch.Tensor) -> torch.Tensor:
         return torch.stack([self.points[w.object_names[int(i)]] for i in w.object_index[idx]])
@@ -59,18 +70,20 @@ class TrainingData:
         """Every train window at its recorded speed (B, H+F), for the normaliser's statistics."""
         return self.train.motion.frame_slice(0, WINDOW)
 
-    def world_batch(self, batch: int) -> tuple[Motion, torch.Tensor]:
-        """Random train windows (B, H+F), at a random speed, rotated about z and mirrored
-        left-right at random, with noise on the past."""
+    def world_batch(self, batch: int, long: bool = False) -> tuple[Motion, torch.Tensor]:
+        """Random train windows (B, H+F; ``long``: B, H + n F), at a random speed, rotated
+        about z and mirrored left-right at random, with noise on the past."""
         g = self.gen
-        idx = torch.randint(0, len(self.train), (batch,), generator=g)
-        w = self.train.subset(idx)
-        pts = self.points_of(self.train, idx)
+        windows, frames = (self.long, self.long_frames) if long else (self.train, WINDOW)
+        assert windows is not None, "no long windows: rollout_windows was not set"
+        idx = torch.randint(0, len(windows), (batch,), generator=g)
+        w = windows.subset(idx)
+        pts = self.points_of(windows, idx)
         m = w.motion
-        if self.span > WINDOW:
+        if self.speed != (1.0, 1.0):
             lo, hi = math.log(self.speed[0]), math.log(self.speed[1])
             speed = torch.exp(lo + (hi - lo) * torch.rand(batch, generator=g))
-            m = resample(m, speed, WINDOW)
+            m = resample(m, speed, frames)
         m = rotate_z(m, torch.rand(len(idx), generator=g) * 2 * math.pi)
         flip = torch.rand(len(idx), generator=g) < self.mirror_prob
         if flip.any():

@@ -20,7 +20,16 @@ from model.diffusion.preconditioning import denoiser
 from model.diffusion.schedule import cosine
 from model.diffusion.target import Target
 from model.geometry import hand_object_distance
-from model.hoi import HUMAN_DIMS, PAST, ROTATION_FEATURES, Motion, canonical_window
+from model.hoi import (
+    HUMAN_DIMS,
+    PAST,
+    ROTATION_FEATURES,
+    Motion,
+    canonical_frame,
+    canonical_window,
+    from_canonical,
+    to_canonical,
+)
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import SHAPE_POINTS, Normalizer, Predictor, subsample_points
 from model.training.data import TrainingData
@@ -56,6 +65,18 @@ class TrainConfig:
     # Metres of Gaussian noise on the joints and object translation of the past the encoder
     # sees (canonical frame); the diffused target and its reference stay clean.
     condition_noise: float = 0.0
+    # Rollout training (off at rollout_weight 0): from step ``rollout_from`` on, each step
+    # adds the error of the served point forecast (one DDIM step from zero noise) rolled out
+    # over ``rollout_windows`` windows, each window's past the previous window's forecast,
+    # gradients through the whole rollout, so the model learns from the pasts it makes
+    # itself (the later windows of a 100-frame forecast). The first ``rollout_from`` steps
+    # are the plain recipe of that many steps, learning rate included, so a run can resume
+    # from one; the rollout phase has its own warm-up and cosine from ``rollout_lr``.
+    rollout_weight: float = 0.0
+    rollout_from: int = 0
+    rollout_windows: int = 2
+    rollout_batch: int = 32
+    rollout_lr: float = 1e-4
     eval_every: int = 500
     eval_windows: int = 128
     eval_steps: int = 20
@@ -95,8 +116,11 @@ class DiffusionTrainer(ResumableTrainer):
                  overrides: dict, cfg: TrainConfig, run_dir: Path, ship: Path) -> None:
         self.cfg, self.run_dir, self.ship = cfg, run_dir, ship
         torch.manual_seed(cfg.seed)
+        if cfg.rollout_weight and not 0 < cfg.rollout_from < cfg.steps:
+            raise ValueError(f"rollout_from must be in (0, steps), got {cfg.rollout_from}")
         self.data = TrainingData(data_root, split, cfg.seed, cfg.mirror_prob,
-                                 (cfg.speed_low, cfg.speed_high), cfg.past_noise)
+                                 (cfg.speed_low, cfg.speed_high), cfg.past_noise,
+                                 cfg.rollout_windows if cfg.rollout_weight else 0)
         feats = canonical_features(self.data.train_windows())
         self.normalizer = Normalizer.fit(feats)
         self.target = Target.fit(cfg.target, feats, PAST, cfg.damping, cfg.object_damping)
@@ -131,11 +155,57 @@ class DiffusionTrainer(ResumableTrainer):
         noise[..., ROTATION_FEATURES] = 0
         return past + noise
 
+    def rolling(self, step: int) -> bool:
+        return bool(self.cfg.rollout_weight) and step >= self.cfg.rollout_from
+
     def lr_at(self, step: int) -> float:
-        if step < self.cfg.warmup:
-            return self.cfg.lr * (step + 1) / self.cfg.warmup
-        p = (step - self.cfg.warmup) / max(1, self.cfg.steps - self.cfg.warmup)
-        return self.cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+        """Warm-up then cosine to 5 %, over the plain phase (all steps without rollout) and
+        again over the rollout phase from ``rollout_lr``."""
+        cfg = self.cfg
+        lr, start, end, warmup = cfg.lr, 0, cfg.steps, cfg.warmup
+        if cfg.rollout_weight:
+            if self.rolling(step):
+                lr, start, warmup = cfg.rollout_lr, cfg.rollout_from, cfg.warmup // 3
+            else:
+                end = cfg.rollout_from
+        k = step - start
+        if k < warmup:
+            return lr * (k + 1) / warmup
+        p = (k - warmup) / max(1, end - start - warmup)
+        return lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+    def point_forecast(self, past: Motion, points: torch.Tensor) -> Motion:
+        """The served point forecast (``Predictor.window`` with one DDIM step at temperature
+        0: x0 from zero noise at t = T-1), differentiable: the world past (B, H) -> its F
+        world future frames."""
+        frame = canonical_frame(Motion(past.joints.detach(), past.object_rotation.detach(),
+                                       past.object_translation.detach()))
+        past_x = to_canonical(past, frame).to_features()
+        target = self.target.bind(past_x)
+        contact = hand_object_distance(past, points) if self.net_config.contact_inputs \
+            else None
+        cond = Condition(self.normalizer.normalize(past_x), points, contact)
+        shape = (past_x.shape[0], PAST + self.net_config.future, past_x.shape[-1])
+        t = self.schedule.timesteps[-1].repeat(shape[0])
+        y0 = self.denoiser(torch.zeros(shape), t, cond)
+        future = Motion.from_features(target.denormalize(y0)).frame_slice(PAST)
+        return from_canonical(future, frame)
+
+    def rollout_loss(self) -> torch.Tensor:
+        """The point forecast rolled out over ``rollout_windows`` windows against the
+        recording: squared error of the canonical features (framed by the first past),
+        each feature in units of its future residual's std."""
+        m, pts = self.data.world_batch(self.cfg.rollout_batch, long=True)
+        pts = subsample_points(pts, SHAPE_POINTS, self.data.gen)
+        past, parts = m.frame_slice(0, PAST), []
+        for _ in range(self.cfg.rollout_windows):
+            future = self.point_forecast(past, pts)
+            parts.append(future)
+            past = past.cat(future).frame_slice(-PAST)
+        first = canonical_frame(m.frame_slice(0, PAST))
+        pred = to_canonical(Motion.concat(parts, 1), first).to_features()
+        true = to_canonical(m.frame_slice(PAST), first).to_features()
+        return ((pred - true) / self.target.std).pow(2).mean()
 
     def train_step(self) -> float:
         self.net.train()
@@ -145,6 +215,8 @@ class DiffusionTrainer(ResumableTrainer):
         y_t = self.schedule.q_sample(y0, i, noise).float()
         pred = self.denoiser(y_t, self.schedule.timesteps[i], cond)  # x0 estimate
         loss = diffusion_loss(pred, y0, self.cfg)
+        if self.rolling(self.step):
+            loss = loss + self.cfg.rollout_weight * self.rollout_loss()
         for g in self.opt.param_groups:
             g["lr"] = self.lr_at(self.step)
         self.opt.zero_grad(set_to_none=True)
