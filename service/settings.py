@@ -61,11 +61,12 @@ class Settings(BaseSettings):
                              "forecast) when not given; 0: default_steps (1: the network's x0 "
                              "estimate from the noisiest step, then guided; chosen by the "
                              "folds, docs/generalisation.md)")
-    point_pace: float = Field(0.6, gt=0.0, le=1.0, description="a deterministic forecast "
+    point_pace: float = Field(1.0, gt=0.0, le=1.0, description="a deterministic forecast "
                               "(DDIM at temperature 0) whose request does not say plays each "
                               "window after the first at this fraction of the speed it was "
                               "forecast at (model.predictor.Predictor.rollout); a sampled one "
-                              "at 1; 1: off (0.6: chosen by the folds, docs/generalisation.md)")
+                              "at 1; 1: off (1: by four folds 0.6 is no closer at 100 frames, "
+                              "only slower and less in the object; docs/generalisation.md)")
     max_steps: int = Field(1000, description="most steps a request may ask for")
     default_horizon: int = Field(25, description="future frames when not given")
     max_horizon: int = Field(300, description="most future frames a request may ask for")
