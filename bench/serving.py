@@ -121,7 +121,8 @@ def main() -> int:
         # steps for one sample, its sampling steps for several).
         asked = {"steps": args.steps} if args.steps else {}
         steps = (f"{args.steps} steps" if args.steps else
-                 f"the service's default steps ({settings.default_steps} sampled, "
+                 f"the service's default steps ({settings.sample_steps or settings.default_steps} "
+                 f"sampled, "
                  f"{settings.point_steps or settings.default_steps} for the point forecast)")
 
         def predict(past: dict, **kw):

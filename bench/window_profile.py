@@ -65,7 +65,8 @@ def main() -> int:
     # Without --steps, requests give none: the service's defaults (its point forecast's
     # steps for one sample, its sampling steps for several).
     steps = (f"{args.steps} steps" if args.steps else
-             f"the service's default steps ({settings.default_steps} sampled, "
+             f"the service's default steps ({settings.sample_steps or settings.default_steps} "
+             f"sampled, "
              f"{settings.point_steps or settings.default_steps} for the point forecast)")
     engine = Engine(settings)
     assert engine.load(batcher_thread=False) and engine.batcher is not None

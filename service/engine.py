@@ -93,15 +93,20 @@ def default_pace_of(sampler: str, temperature: float, point: float) -> float:
     return point if deterministic(sampler, temperature) else 1.0
 
 
-def default_steps_of(sampler: str, temperature: float, default: int, point: int) -> int:
+def default_steps_of(sampler: str, temperature: float, default: int, point: int,
+                     sampled: int = 0) -> int:
     """The steps of a request that gives none: ``point`` (``INTERDIFF_POINT_STEPS``) for a
     deterministic forecast (DDIM at temperature 0: the one-sample point forecast of the
     ``auto`` policy), whose x0 estimate from the first, noisiest step is already the mean
     forecast and whose later steps only sharpen it (by cross-validation 2 steps are as close
-    as 25 or closer, docs/generalisation.md); ``default`` (``INTERDIFF_DEFAULT_STEPS``) for
-    sampling, whose samples need the steps to differ from each other. ``point`` 0: always
-    ``default``."""
-    return point if point and deterministic(sampler, temperature) else default
+    as 25 or closer, docs/generalisation.md); ``sampled`` (``INTERDIFF_SAMPLE_STEPS``) for
+    DDIM samples at a temperature above 0 (the ``auto`` policy's several samples: by four
+    folds 5 steps are as close as 25, best of 5 and consensus alike); ``default``
+    (``INTERDIFF_DEFAULT_STEPS``) for DDPM, whose ancestral steps were never tried that few.
+    ``point`` or ``sampled`` 0: ``default`` in their place."""
+    if deterministic(sampler, temperature):
+        return point or default
+    return sampled if sampled and sampler == "ddim" else default
 
 
 @dataclass(frozen=True)
@@ -261,7 +266,8 @@ class Engine:
                                                s.default_sampler)
         list(self.predictor.rollout(
             past, pts, s.default_horizon, samples=s.default_samples, run=self.batcher.runner(),
-            steps=default_steps_of(sampler, temperature, s.default_steps, s.point_steps),
+            steps=default_steps_of(sampler, temperature, s.default_steps, s.point_steps,
+                                   s.sample_steps),
             correction=mode, ddim=sampler == "ddim", temperature=temperature,
             hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace)))
 
@@ -302,6 +308,7 @@ class Engine:
                          "samples": self.settings.default_samples,
                          "steps": self.settings.default_steps,
                          "point_steps": self.settings.point_steps,
+                         "sample_steps": self.settings.sample_steps,
                          "point_pace": self.settings.point_pace},
         }
 
@@ -368,7 +375,8 @@ class Engine:
         if not 0.0 <= temperature <= 1.0:  # NaN fails too
             raise InvalidArgument("temperature", f"must be between 0 and 1, got {temperature}")
         steps = bounded("steps", p.steps, default_steps_of(sampler, temperature,
-                                                           s.default_steps, s.point_steps),
+                                                           s.default_steps, s.point_steps,
+                                                           s.sample_steps),
                         min(s.max_steps, 1000))
         hold = s.default_hold if p.hold is None else float(p.hold)
         if not 0.0 <= hold <= HAND_REACH:  # NaN fails too

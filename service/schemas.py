@@ -58,8 +58,10 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         samples: int | None = Field(None, ge=1, le=s.max_samples, description=(
             f"independent samples (default {s.default_samples})"))
         steps: int | None = Field(None, ge=1, le=min(s.max_steps, 1000), description=(
-            f"reverse diffusion steps (default {s.default_steps}; {s.point_steps} for a "
-            f"deterministic forecast, DDIM at temperature 0: one sample by default)"))
+            f"reverse diffusion steps (default {s.point_steps or s.default_steps} for a "
+            f"deterministic forecast, DDIM at temperature 0: one sample by default; "
+            f"{s.sample_steps or s.default_steps} for DDIM samples at a temperature above 0: "
+            f"several by default; {s.default_steps} for DDPM)"))
         correction: Literal[True, False, "none", "corrector", "guidance", "both"] | None = Field(
             None, description='what corrects the forecast: "corrector" (the interaction '
             'corrector), "guidance" (physics guidance: penetration, the floor, the held '

@@ -54,8 +54,13 @@ class Settings(BaseSettings):
     local_cache_objects: int = Field(64, description="objects kept in the in-process cache")
     surface_points: int = Field(2048, description="surface points derived per object")
     sdf_resolution: int = Field(64, description="SDF grid resolution per axis")
-    default_steps: int = Field(25, description="reverse diffusion steps when not given "
-                               "(25: chosen by the folds, docs/generalisation.md)")
+    default_steps: int = Field(25, description="reverse diffusion steps when not given and "
+                               "neither point_steps nor sample_steps applies (DDPM; 25: "
+                               "chosen by the folds, docs/generalisation.md)")
+    sample_steps: int = Field(5, ge=0, description="reverse diffusion steps of DDIM samples at "
+                              "a temperature above 0 (by default several samples) when not "
+                              "given; 0: default_steps (5: as close as 25 by four folds, for a "
+                              "fifth of the denoiser calls, docs/generalisation.md)")
     point_steps: int = Field(1, ge=0, description="reverse diffusion steps of a deterministic "
                              "forecast (DDIM at temperature 0: by default the one-sample point "
                              "forecast) when not given; 0: default_steps (1: the network's x0 "

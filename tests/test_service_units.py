@@ -273,20 +273,25 @@ def test_cancelling_one_of_several_jobs_leaves_the_others_running(net):
 
 def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast(tmp_path):
     """A request without steps gets INTERDIFF_POINT_STEPS when its forecast is deterministic
-    (DDIM at temperature 0, the one-sample default) and INTERDIFF_DEFAULT_STEPS when it
-    samples; given steps are kept; point steps 0 turn the split off."""
+    (DDIM at temperature 0, the one-sample default), INTERDIFF_SAMPLE_STEPS when it samples
+    with DDIM and INTERDIFF_DEFAULT_STEPS with DDPM; given steps are kept; point or sample
+    steps 0 fall back to the default."""
     from service.engine import Engine, PredictParams, default_steps_of
     from service.settings import Settings
 
     assert default_steps_of("ddim", 0.0, 25, 2) == 2
     assert default_steps_of("ddim", 1.0, 25, 2) == 25
-    assert default_steps_of("ddim", 0.5, 25, 2) == 25
-    assert default_steps_of("ddpm", 0.0, 25, 2) == 25
-    assert default_steps_of("ddim", 0.0, 25, 0) == 25
+    assert default_steps_of("ddim", 1.0, 25, 2, 5) == 5
+    assert default_steps_of("ddim", 0.5, 25, 2, 5) == 5
+    assert default_steps_of("ddim", 0.0, 25, 2, 5) == 2
+    assert default_steps_of("ddpm", 1.0, 25, 2, 5) == 25
+    assert default_steps_of("ddpm", 0.0, 25, 2, 5) == 25
+    assert default_steps_of("ddim", 0.0, 25, 0, 5) == 25
     past = np.zeros((10, 22, 3)), np.tile([0.0, 0, 0, 1], (10, 1)), np.zeros((10, 3))
 
-    def steps(point_steps: int = 3, **kw) -> int:
-        engine = Engine(Settings(default_steps=25, point_steps=point_steps, redis_url=None,
+    def steps(point_steps: int = 3, sample_steps: int = 4, **kw) -> int:
+        engine = Engine(Settings(default_steps=25, point_steps=point_steps,
+                                 sample_steps=sample_steps, redis_url=None,
                                  object_dir=tmp_path / "objects"))
         try:
             return engine.validate(PredictParams("box", *past, **kw)).steps
@@ -294,11 +299,11 @@ def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast(tmp_pa
             engine.close()
 
     assert steps() == 3  # one sample: the point forecast
-    assert steps(samples=5) == 25  # several: sampled at temperature 1
+    assert steps(samples=5) == 4  # several: DDIM samples at temperature 1
     assert steps(samples=5, temperature=0.0) == 3  # deterministic, though several
-    assert steps(sampler="ddpm") == 25
+    assert steps(sampler="ddpm") == 25 and steps(samples=5, sampler="ddpm") == 25
     assert steps(steps=7) == 7 and steps(samples=5, steps=7) == 7
-    assert steps(point_steps=0) == 25
+    assert steps(point_steps=0) == 25 and steps(samples=5, sample_steps=0) == 25
 
 
 def test_unset_pace_is_the_point_pace_for_a_deterministic_forecast_only(tmp_path):
