@@ -39,6 +39,7 @@ from model.data import default_data_root, examples
 from model.diffusion import sampling
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
 from model.predictor import Predictor, finish_window
+from service.engine import default_steps
 from service.settings import Settings
 from tests.servers import ROOT, SHIPPED_ENV, Service
 
@@ -121,9 +122,8 @@ def main() -> int:
         # steps for one sample, its sampling steps for several).
         asked = {"steps": args.steps} if args.steps else {}
         steps = (f"{args.steps} steps" if args.steps else
-                 f"the service's default steps ({settings.sample_steps or settings.default_steps} "
-                 f"sampled, "
-                 f"{settings.point_steps or settings.default_steps} for the point forecast)")
+                 f"the service's default steps ({default_steps(settings, 'ddim', 1.0)} sampled, "
+                 f"{default_steps(settings, 'ddim', 0.0)} for the point forecast)")
 
         def predict(past: dict, **kw):
             def call() -> None:

@@ -38,7 +38,7 @@ from bench.output import emit, stamp
 from model import timing
 from model.data import default_data_root, examples
 from service.derivation import MeshFile
-from service.engine import Engine, PredictParams, WindowOut
+from service.engine import Engine, PredictParams, WindowOut, default_steps
 from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
@@ -65,9 +65,8 @@ def main() -> int:
     # Without --steps, requests give none: the service's defaults (its point forecast's
     # steps for one sample, its sampling steps for several).
     steps = (f"{args.steps} steps" if args.steps else
-             f"the service's default steps ({settings.sample_steps or settings.default_steps} "
-             f"sampled, "
-             f"{settings.point_steps or settings.default_steps} for the point forecast)")
+             f"the service's default steps ({default_steps(settings, 'ddim', 1.0)} sampled, "
+             f"{default_steps(settings, 'ddim', 0.0)} for the point forecast)")
     engine = Engine(settings)
     assert engine.load(batcher_thread=False) and engine.batcher is not None
     results: dict[int, dict[str, float]] = {}

@@ -109,6 +109,12 @@ def default_steps_of(sampler: str, temperature: float, default: int, point: int,
     return sampled if sampled and sampler == "ddim" else default
 
 
+def default_steps(s: Settings, sampler: str, temperature: float) -> int:
+    """``default_steps_of`` under these settings (the steps a request that gives none gets)."""
+    return default_steps_of(sampler, temperature, s.default_steps, s.point_steps,
+                            s.sample_steps)
+
+
 @dataclass(frozen=True)
 class ValidRequest:
     """A checked request: the last H past frames, every default filled in."""
@@ -266,8 +272,7 @@ class Engine:
                                                s.default_sampler)
         list(self.predictor.rollout(
             past, pts, s.default_horizon, samples=s.default_samples, run=self.batcher.runner(),
-            steps=default_steps_of(sampler, temperature, s.default_steps, s.point_steps,
-                                   s.sample_steps),
+            steps=default_steps(s, sampler, temperature),
             correction=mode, ddim=sampler == "ddim", temperature=temperature,
             hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace)))
 
@@ -374,9 +379,7 @@ class Engine:
                                                s.default_sampler)
         if not 0.0 <= temperature <= 1.0:  # NaN fails too
             raise InvalidArgument("temperature", f"must be between 0 and 1, got {temperature}")
-        steps = bounded("steps", p.steps, default_steps_of(sampler, temperature,
-                                                           s.default_steps, s.point_steps,
-                                                           s.sample_steps),
+        steps = bounded("steps", p.steps, default_steps(s, sampler, temperature),
                         min(s.max_steps, 1000))
         hold = s.default_hold if p.hold is None else float(p.hold)
         if not 0.0 <= hold <= HAND_REACH:  # NaN fails too

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from model.hoi import NUM_JOINTS, PAST
 from model.objects import MAX_COORDINATE_M, OBJECT_ID_PATTERN
 from service.engine import MAX_COORDINATE_M as MAX_PAST_VALUE
-from service.engine import RolloutSummary
+from service.engine import RolloutSummary, default_steps
 from service.settings import Settings
 
 Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
@@ -58,10 +58,10 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         samples: int | None = Field(None, ge=1, le=s.max_samples, description=(
             f"independent samples (default {s.default_samples})"))
         steps: int | None = Field(None, ge=1, le=min(s.max_steps, 1000), description=(
-            f"reverse diffusion steps (default {s.point_steps or s.default_steps} for a "
+            f"reverse diffusion steps (default {default_steps(s, 'ddim', 0.0)} for a "
             f"deterministic forecast, DDIM at temperature 0: one sample by default; "
-            f"{s.sample_steps or s.default_steps} for DDIM samples at a temperature above 0: "
-            f"several by default; {s.default_steps} for DDPM)"))
+            f"{default_steps(s, 'ddim', 1.0)} for DDIM samples at a temperature above 0: "
+            f"several by default; {default_steps(s, 'ddpm', 1.0)} for DDPM)"))
         correction: Literal[True, False, "none", "corrector", "guidance", "both"] | None = Field(
             None, description='what corrects the forecast: "corrector" (the interaction '
             'corrector), "guidance" (physics guidance: penetration, the floor, the held '

@@ -281,6 +281,9 @@ def test_unset_steps_are_the_point_forecasts_for_a_deterministic_forecast(tmp_pa
 
     assert default_steps_of("ddim", 0.0, 25, 2) == 2
     assert default_steps_of("ddim", 1.0, 25, 2) == 25
+    assert default_steps_of("ddim", 0.5, 25, 2) == 25
+    assert default_steps_of("ddpm", 0.0, 25, 2) == 25
+    assert default_steps_of("ddim", 0.0, 25, 0) == 25
     assert default_steps_of("ddim", 1.0, 25, 2, 5) == 5
     assert default_steps_of("ddim", 0.5, 25, 2, 5) == 5
     assert default_steps_of("ddim", 0.0, 25, 2, 5) == 2

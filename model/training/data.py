@@ -46,8 +46,7 @@ class TrainingData:
         val = [s for s in seqs if s.name in self.split["val"]]
         assert 1 / MAX_SPEED - 1e-6 <= speed[0] <= speed[1] <= MAX_SPEED, speed
         self.speed, self.past_noise = speed, past_noise
-        self.span = self.span_of(WINDOW)
-        self.train = make_windows(train, stride=1, length=self.span)
+        self.train = make_windows(train, stride=1, length=self.span_of(WINDOW))
         self.long_frames = PAST + rollout_windows * FUTURE if rollout_windows > 1 else 0
         self.long = make_windows(train, stride=1, length=self.span_of(self.long_frames)) \
             if self.long_frames else None
