@@ -404,6 +404,13 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     farther than ``ceiling`` from every point, so it cannot decide a value below it. No
     gradient is meant to flow (the measures are diagnostics).
     """
+    return capsule_sdf_below_and_capsule(c, points, ceiling)[0]
+
+
+def capsule_sdf_below_and_capsule(c: Capsules, points: torch.Tensor, ceiling: float = 0.0
+                                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``capsule_sdf_below``'s values (..., N) and, for each, the index (..., N) into the K
+    capsules of the capsule that decides it (any where the value is ``ceiling``)."""
     lead, n, k = points.shape[:-2], points.shape[-2], c.a.shape[-2]
     rows = math.prod(lead)
     p = points.reshape(rows, n, 3)
@@ -415,14 +422,16 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     near = capsules_near(Capsules(a, b, r), centre[:, 0], reach + ceiling)  # (L, K)
     width = int(near.sum(-1).max()) if rows else 0
     if width == 0:
-        return points.new_full((*lead, n), ceiling)
+        return (points.new_full((*lead, n), ceiling),
+                torch.zeros((*lead, n), dtype=torch.long, device=points.device))
     pick = near.to(torch.int8).argsort(dim=-1, descending=True, stable=True)[:, :width]  # (L, K')
     valid = near.gather(-1, pick)
     sub = Capsules(a.gather(1, pick[..., None].expand(-1, -1, 3)),
                    b.gather(1, pick[..., None].expand(-1, -1, 3)), r.gather(-1, pick))
     _, length = _segments(sub, p)  # (L, N, K')
-    d = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling)
-    return d.amin(-1).clamp(max=ceiling).reshape(*lead, n)
+    d, best = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling).min(-1)
+    capsule = pick.gather(-1, best)  # (L, N): back to the K capsules' indices
+    return d.clamp(max=ceiling).reshape(*lead, n), capsule.reshape(*lead, n)
 
 
 def surface_capsule() -> torch.Tensor:

@@ -28,7 +28,9 @@ from model.body import (
     HAND_MARKERS,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
+    Capsules,
     capsule_sdf_and_normal,
+    capsule_sdf_below_and_capsule,
 )
 from model.correction import (
     CONTACT,
@@ -92,7 +94,14 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     carry points out, not just onto the surface (the body-into-object term has none: it would
     fight the contact term's pull onto the object). ``whole_body``: the body's points kept
     out of the object are every capsule's, not only the hands' and forearms'. The skating
-    term: ``skating_energy``."""
+    term: ``skating_energy``.
+
+    The penetration and contact terms are sums over a few points of many (the points inside,
+    the nearest pair): each first finds them without gradient, then measures only them with
+    it (``_inside_object``, ``_inside_body``, ``_hand_gap``); the rest add nothing to the
+    energy nor to its gradient, so it is the same energy and gradient as measuring every
+    point, to rounding, for a fraction of the work. (With none found, a term is still a
+    zero that autograd differentiates: to a zero gradient.)"""
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
     c = body.capsules(m.joints, scale)  # one capsule set for every term
@@ -101,29 +110,76 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     if weights.body_into_object:
         local = torch.einsum("btji,btnj->btni", m.object_rotation,
                              arms - m.object_translation[:, :, None])
-        if isinstance(sdf, SDFGrid):
-            total = total + weights.body_into_object * (
-                (-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
-        else:
-            for grid, rows in sdf:
-                inside = ((-grid.query(local[rows])).clamp(min=0) ** 2).mean((1, 2))
-                total = total.index_add(0, rows, weights.body_into_object * inside)
+        total = total + weights.body_into_object * _inside_object(sdf, local)
     if weights.object_into_body:
-        d = body.signed_distance(m.joints, wp, capsules=c)
-        total = total + weights.object_into_body * ((margin - d).clamp(min=0) ** 2).mean((1, 2))
+        total = total + weights.object_into_body * _inside_body(c, wp, margin)
     if weights.ground:
         below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)  # (B, F, K)
         total = total + weights.ground * (below ** 2).mean((1, 2))
     if weights.contact and (reach > 0 or bool(holding.any())):
         hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]  # the two hand capsules come first
-        near = marker_object_distance(hands, wp).amin(-1)  # (B, F)
-        beyond = (near - gap).clamp(min=0)
-        # The frames that hold (0 or 1): the whole row's, or where the hand reaches.
-        frames = torch.maximum(holding[:, None], (near.detach() < reach).float())
-        total = total + weights.contact * (beyond ** 2 * frames).mean(1)
+        total = total + weights.contact * _hand_gap(hands, wp, holding, gap, reach)
     if weights.skating:
         total = total + weights.skating * skating_energy(m)
     return total
+
+
+def _inside_object(sdf: Grids, local: torch.Tensor) -> torch.Tensor:
+    """(B,): the mean over frames and points of the squared depth inside the object of the
+    object-frame points ``local`` (B, F, N, 3), by the object's grid (``energy``'s ``sdf``).
+    The grid is read once without gradient to find the points inside, then again with it
+    at those only."""
+    b, f, n, _ = local.shape
+    groups = [(sdf, None)] if isinstance(sdf, SDFGrid) else sdf
+    total = local.new_zeros(b)
+    for grid, rows in groups:
+        mine = local if rows is None else local[rows]
+        with torch.no_grad():
+            inside = (grid.query(mine) < 0).nonzero(as_tuple=True)
+        depth = (-grid.query(mine[inside])).clamp(min=0) ** 2  # (n,)
+        owner = inside[0] if rows is None else rows[inside[0]]
+        total = total.index_add(0, owner, depth / (f * n))
+    return total
+
+
+def _inside_body(c: Capsules, wp: torch.Tensor, margin: float) -> torch.Tensor:
+    """(B,): the mean over frames and points of the squared depth of the object's points
+    ``wp`` (B, F, P, 3) inside the capsule body, counted until they are ``margin`` out of
+    it. The points within ``margin`` and the capsule that decides each are found without
+    gradient (``capsule_sdf_below_and_capsule``: only the capsules near the object); each
+    such point's distance to its capsule is then measured with it."""
+    b, f, p, _ = wp.shape
+    with torch.no_grad():
+        plain = Capsules(c.a.detach(), c.b.detach(), c.r.detach())
+        d, capsule = capsule_sdf_below_and_capsule(plain, wp.detach(), margin)
+        near = (d < margin).nonzero(as_tuple=True)  # (row, frame, point) indices
+    row, frame, _ = near
+    k = capsule[near]
+    a, ab, r = c.a[row, frame, k], (c.b - c.a)[row, frame, k], c.r[row, frame, k]
+    ap = wp[near] - a  # (n, 3)
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
+    # Below a micrometre from the segment reads as one, so the gradient stays finite.
+    dist = (ap - t[:, None] * ab).pow(2).sum(-1).clamp_min(1e-12).sqrt() - r
+    return wp.new_zeros(b).index_add(0, row, (margin - dist).clamp(min=0) ** 2 / (f * p))
+
+
+def _hand_gap(hands: torch.Tensor, wp: torch.Tensor, holding: torch.Tensor, gap: float,
+              reach: float) -> torch.Tensor:
+    """(B,): the mean over frames of the squared distance beyond ``gap`` from the hands'
+    surface points (B, F, M, 3) to the object's points (B, F, P, 3), at their nearest pair,
+    in the frames that hold: every frame of a row that ``holding`` (B,) marks, and each frame
+    whose nearest pair is within ``reach``. The pair is found without gradient; only its
+    distance is measured with it."""
+    b, f, p = hands.shape[0], hands.shape[1], wp.shape[2]
+    with torch.no_grad():
+        near, pair = torch.cdist(hands.detach(), wp.detach()).flatten(-2).min(-1)  # (B, F)
+        frames = torch.maximum(holding[:, None], (near < reach).to(holding.dtype))
+        on = (frames > 0).nonzero(as_tuple=True)  # (row, frame)
+    hand, point = pair[on] // p, pair[on] % p
+    dist = (hands[on[0], on[1], hand] - wp[on[0], on[1], point]
+            ).pow(2).sum(-1).clamp_min(1e-12).sqrt()  # (n,)
+    beyond = (dist - gap).clamp(min=0)
+    return hands.new_zeros(b).index_add(0, on[0], beyond ** 2 * frames[on] / f)
 
 
 def skating_energy(m: Motion) -> torch.Tensor:

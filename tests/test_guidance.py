@@ -9,7 +9,7 @@ import pytest
 import torch
 import trimesh
 
-from model.body import BONE, BodyConfig, CapsuleBody
+from model.body import BONE, SURFACE_PER_CAPSULE, BodyConfig, CapsuleBody
 from model.correction import CONTACT, scheduled_steps
 from model.data import procedural
 from model.diffusion import sampling
@@ -122,6 +122,80 @@ def test_contact_gradient_pulls_the_held_object_to_the_hand(cube):
     assert held > 0 and torch.dot(-g[0, 0], hand - centre) > 0
     free = energy(BODY, m, _cube_points(), cube, torch.zeros(1), _only(contact=1.0))
     assert (free == 0).all()  # no pull on an object the hand does not hold
+
+
+def _every_point_energy(m: Motion, points: torch.Tensor, sdf, holding: torch.Tensor,
+                        margin: float, reach: float) -> torch.Tensor:
+    """``energy`` with every weight 1 (skating 0) and a gap of 0, as its docstring defines
+    it, every point measured: each arm surface point's depth in the grid, each object
+    point's distance to every capsule by its offset, each hand-object pair's distance."""
+    wp = object_points_world(m, points)  # (B, F, P, 3)
+    c = BODY.capsules(m.joints)
+    arms = BODY.surface_grid(m.joints, only=GUIDED_CAPSULES, capsules=c)
+    local = torch.einsum("btji,btnj->btni", m.object_rotation,
+                         arms - m.object_translation[:, :, None])
+    into_object = ((-sdf.query(local)).clamp(min=0) ** 2).mean((1, 2))
+    ap = wp[..., :, None, :] - c.a[:, :, None]  # (B, F, P, K, 3)
+    ab = (c.b - c.a)[:, :, None]
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1)).clamp(0, 1)
+    d = ((ap - t[..., None] * ab).norm(dim=-1) - c.r[:, :, None]).amin(-1)  # (B, F, P)
+    into_body = ((margin - d).clamp(min=0) ** 2).mean((1, 2))
+    below = (c.r - torch.minimum(c.a[..., 2], c.b[..., 2])).clamp(min=0)
+    hands = arms[:, :, :2 * SURFACE_PER_CAPSULE]
+    near = (hands[..., :, None, :] - wp[..., None, :, :]).norm(dim=-1).flatten(-2).amin(-1)
+    frames = torch.maximum(holding[:, None], (near < reach).to(near.dtype))
+    return into_object + into_body + (below ** 2).mean((1, 2)) + (near ** 2 * frames).mean(1)
+
+
+def test_energy_measuring_only_the_points_that_count_is_the_energy_of_every_point(cube):
+    """The energy finds the points inside and the nearest pair without gradient and measures
+    only those: its value and gradient are the every-point definition's (float64)."""
+    j = _still(6).double()
+    c = BODY.capsules(j)
+    hand = c.b[0, 0, BONE["l_hand"]]
+    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
+    # The cube around the hand, through the chest, 3 cm off the hand (within reach), 11 cm
+    # off it, sunk to the floor under a lowered body, far away.
+    off = torch.tensor([HALF - 0.03, 0.0, 0.0], dtype=torch.float64)
+    centres = torch.stack([hand + torch.tensor([0.05, 0.03, 0.0], dtype=torch.float64),
+                           chest + torch.tensor([HALF + 0.05, 0.0, 0.0], dtype=torch.float64),
+                           hand + off + torch.tensor([0.06, 0.0, 0.0], dtype=torch.float64),
+                           hand + off + torch.tensor([0.14, 0.0, 0.0], dtype=torch.float64),
+                           torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64),
+                           torch.tensor([5.0, 5.0, 1.0], dtype=torch.float64)])
+    j = torch.cat([j, j])  # two rows: one holding, one not
+    j[:, 4, :, 2] -= 0.2
+    g = torch.Generator().manual_seed(3)
+    joints = (j + 0.01 * torch.randn(j.shape, generator=g, dtype=torch.float64)
+              ).requires_grad_(True)
+    t = (centres.expand(2, -1, -1) + 0.01 * torch.randn(2, 6, 3, generator=g,
+                                                        dtype=torch.float64)
+         ).requires_grad_(True)
+    yaw = torch.linspace(0, 1, 6, dtype=torch.float64)
+    rot = torch.zeros(6, 3, 3, dtype=torch.float64)
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = yaw.cos(), -yaw.sin(), \
+        yaw.sin(), yaw.cos()
+    rot[:, 2, 2] = 1
+    m = Motion(joints, rot.expand(2, -1, -1, -1), t)
+    points, holding = _cube_points().double().expand(2, -1, -1), torch.tensor([1.0, 0.0],
+                                                                             dtype=torch.float64)
+    weights = Weights(1.0, 1.0, 1.0, 1.0, 0.0)
+    got = energy(BODY, m, points, cube, holding, weights, gap=0.0, margin=0.01, reach=0.05)
+    want = _every_point_energy(m, points, cube, holding, margin=0.01, reach=0.05)
+    got_g = torch.autograd.grad(got.sum(), (joints, t))
+    want_g = torch.autograd.grad(want.sum(), (joints, t))
+    torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+    for a, b in zip(got_g, want_g, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-10)
+    # Each term is met: an arm point inside the object, an object point inside the body, a
+    # body below the floor, a holding row's gap and (in the row that does not hold) a
+    # reached frame's.
+    with torch.no_grad():
+        for term, row in (("body_into_object", 0), ("object_into_body", 0), ("ground", 0),
+                          ("contact", 0), ("contact", 1)):
+            alone = energy(BODY, m, points, cube, holding, _only(**{term: 1.0}), gap=0.0,
+                           reach=0.05)
+            assert alone[row] > 0, term
 
 
 def _walk(step: float, height: float) -> tuple[torch.Tensor, Motion]:
