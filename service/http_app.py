@@ -2,7 +2,6 @@
 at /docs (served by the service itself, no internet needed)."""
 
 import asyncio
-import json
 import logging
 import threading
 import time
@@ -11,6 +10,7 @@ from pathlib import Path as FilePath
 from typing import Annotated, Any
 
 import numpy as np
+import orjson
 from fastapi import Depends, FastAPI, Path, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
@@ -326,7 +326,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     @app.post("/v1/predict", response_model=PredictResponse, dependencies=BEARER,
               responses=errors(400, 404, 422, 429, 504))
     async def predict(body: PredictBody, request: Request,  # type: ignore[valid-type]
-                      engine: EngineDep) -> JSONResponse:
+                      engine: EngineDep) -> Response:
         """Forecast ``horizon`` future frames; answers when the whole rollout is done. A
         client that disconnects stops the work at the next diffusion step."""
         items: list = []
@@ -338,8 +338,12 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         windows = [w for w in items if isinstance(w, WindowOut)]
         summary = next(w for w in items if isinstance(w, RolloutSummary))
         frames = [sum((w.frames[s] for w in windows), []) for s in range(summary.samples)]
-        return JSONResponse({"frames": frames, "windows": [w.diagnostics for w in windows],
-                             "summary": summary.to_dict()})
+        # orjson: the same JSON numbers as the standard library's, 10-15x sooner for a
+        # forecast's thousands of frame values (the frames are finite: the engine checks).
+        return Response(orjson.dumps({"frames": frames,
+                                      "windows": [w.diagnostics for w in windows],
+                                      "summary": summary.to_dict()}),
+                        media_type="application/json")
 
     @app.post("/v1/predict/stream", dependencies=BEARER, responses={
         200: {"content": {"application/x-ndjson": {"schema": {"type": "string"}},
@@ -359,9 +363,10 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
             return error_response(e)
         t_start = time.perf_counter()
 
-        def encode(msg: dict) -> str:
-            text = json.dumps(msg, separators=(",", ":"), allow_nan=False)
-            return f"event: {msg['type']}\ndata: {text}\n\n" if sse else text + "\n"
+        def encode(msg: dict) -> bytes:
+            text = orjson.dumps(msg)  # as in predict
+            return b"event: %s\ndata: %s\n\n" % (msg["type"].encode(), text) if sse \
+                else text + b"\n"
 
         def message(item: WindowOut | RolloutSummary) -> dict:
             if isinstance(item, WindowOut):
@@ -369,7 +374,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                         "frames": item.frames, "diagnostics": item.diagnostics}
             return {"type": "summary", **item.to_dict()}
 
-        async def body_iter() -> AsyncIterator[str]:
+        async def body_iter() -> AsyncIterator[bytes]:
             metrics.FIRST_WINDOW.observe(time.perf_counter() - t_start)
             try:
                 yield encode(message(first))

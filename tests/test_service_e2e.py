@@ -432,6 +432,12 @@ def test_grpc_end_to_end(service):
     # The same seed gives the same numbers over both APIs' unary and streaming forms.
     assert list(stream[0].window.samples[0].frames[3].joints) == \
         list(resp.samples[0].frames[3].joints)
+    http = httpx.post(f"{service.url}/v1/predict", timeout=120, json={
+        "object_id": pts.object_id, "past": _past(), "horizon": 40, "samples": 3,
+        "steps": 8, "seed": 3}).json()
+    for s in (0, 2):  # JSON's numbers are the float32 forecast's, as gRPC's floats are
+        got = np.float32([f["joints"] for f in http["frames"][s]]).reshape(40, 66)
+        assert (got == np.float32([list(f.joints) for f in resp.samples[s].frames])).all()
     with pytest.raises(grpc.RpcError) as e:
         stub.GetObject(pb.GetObjectRequest(object_id="obj_missing"))
     assert e.value.code() == grpc.StatusCode.NOT_FOUND
