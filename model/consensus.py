@@ -3,6 +3,7 @@ others, so a caller who wants one answer gets the most typical one, not sample 0
 
 from __future__ import annotations
 
+import roma
 import torch
 
 from model.hoi import Motion
@@ -26,3 +27,15 @@ def medoids(m: Motion, samples: int) -> torch.Tensor:
 def medoid(m: Motion) -> int:
     """Index of the sample whose summed distance to all others is smallest (ties: lowest)."""
     return int(medoids(m, m.joints.shape[0])[0])
+
+
+def sample_means(m: Motion, samples: int) -> Motion:
+    """(B*S, F) element-major samples -> (B, F) their average: the mean of each joint's and
+    of the object's positions, and the rotation nearest the mean of the object's rotation
+    matrices (``roma.special_procrustes``). Not a sample the model drew: its motion is the
+    samples' blur (a candidate point forecast, measured by ``model evaluate``)."""
+    n, f = m.joints.shape[:2]
+    b = n // samples
+    mean = lambda x: x.reshape(b, samples, *x.shape[1:]).mean(1)  # noqa: E731
+    return Motion(mean(m.joints), roma.special_procrustes(mean(m.object_rotation)),
+                  mean(m.object_translation))

@@ -64,6 +64,10 @@ def test_deterministic_ddim_rows_are_named_and_all_samples_agree(data_root, tmp_
     name = "diffusion without correction [ddim, temperature 0], 25 frames"
     one, best = ddim[f"{name}, 1 sample"], ddim[f"{name}, 2 samples"]
     assert one["mpjpe_h"] == pytest.approx(best["mpjpe_h"], abs=1e-6)
+    # Identical samples: their average is each of them.
+    mean = ddim[f"{name}, mean of 2"]
+    assert mean["mpjpe_h"] == pytest.approx(one["mpjpe_h"], abs=1e-5)
+    assert mean["trans_err"] == pytest.approx(one["trans_err"], abs=1e-5)
     ddpm = table(None)
     plain = "diffusion without correction, 25 frames"
     assert ddpm[f"{plain}, 2 samples"]["mpjpe_h"] < ddpm[f"{plain}, 1 sample"]["mpjpe_h"]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from model.__main__ import main
-from model.consensus import medoid
+from model.consensus import medoid, sample_means
 from model.diffusion.target import Target
 from model.hoi import FEATURE_DIMS, HUMAN_DIMS, PAST, WINDOW, Motion, resample
 from model.predictor import Predictor
@@ -95,6 +95,27 @@ def test_medoid_on_a_constructed_example():
     rot = torch.eye(3).expand(5, 4, 3, 3)
     assert medoid(Motion(joints, rot, trans)) == 3
     assert medoid(Motion(joints[:1], rot[:1], trans[:1])) == 0
+
+
+def test_sample_means_average_positions_and_give_the_rotation_between():
+    # Two forecasts of two samples each: joints 0 and 4 cm along x average to 2 cm, and
+    # object yaws of +0.2 and -0.2 rad to the identity (the rotation nearest their mean).
+    joints = torch.zeros(4, 3, 22, 3)
+    joints[1, ..., 0] = 0.04
+    joints[2:, ..., 2] = 1.0  # the second forecast: both samples at 1 m height
+    yaw = torch.tensor([0.2, -0.2, 0.0, 0.0])
+    rot = torch.zeros(4, 3, 3, 3)
+    rot[:, :, 0, 0], rot[:, :, 0, 1] = yaw.cos()[:, None], -yaw.sin()[:, None]
+    rot[:, :, 1, 0], rot[:, :, 1, 1] = yaw.sin()[:, None], yaw.cos()[:, None]
+    rot[:, :, 2, 2] = 1.0
+    trans = torch.zeros(4, 3, 3)
+    trans[0, :, 1] = 0.1
+    mean = sample_means(Motion(joints, rot, trans), 2)
+    assert mean.joints.shape == (2, 3, 22, 3)
+    torch.testing.assert_close(mean.joints[0, ..., 0], torch.full((3, 22), 0.02))
+    torch.testing.assert_close(mean.joints[1, ..., 2], torch.ones(3, 22))
+    torch.testing.assert_close(mean.object_rotation, torch.eye(3).expand(2, 3, 3, 3))
+    torch.testing.assert_close(mean.object_translation[0, :, 1], torch.full((3,), 0.05))
 
 
 def test_the_ema_weights_are_saved_and_served(data_root, tmp_path):

@@ -22,7 +22,7 @@ import torch
 
 from model import baselines, metrics
 from model.body import CapsuleBody
-from model.consensus import medoids
+from model.consensus import medoids, sample_means
 from model.correction import CorrectionMode, Corrector
 from model.data import omomo
 from model.data.windows import make_windows, split_of
@@ -58,13 +58,17 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
     return Motion.concat(outs, 0)
 
 
+def first_of(f: Motion, samples: int, k: int) -> Motion:
+    """(B*S, T) element-major futures -> (B*k, T): each window's first k samples."""
+    b = f.joints.shape[0] // samples
+    keep = (torch.arange(b)[:, None] * samples + torch.arange(k)).reshape(-1)  # (B*k,)
+    return Motion(f.joints[keep], f.object_rotation[keep], f.object_translation[keep])
+
+
 def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
     """(B*S, T) element-major futures -> (B,) index of the medoid among each window's first k
     samples (``model.consensus``)."""
-    b = f.joints.shape[0] // samples
-    keep = (torch.arange(b)[:, None] * samples + torch.arange(k)).reshape(-1)  # (B*k,)
-    return medoids(Motion(f.joints[keep], f.object_rotation[keep], f.object_translation[keep]),
-                   k)
+    return medoids(first_of(f, samples, k), k)
 
 
 @dataclass(frozen=True)
@@ -234,6 +238,11 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
                     rows[f"{labels[variant]}, {h} frames, consensus of {k}"] = {
                         n: float(v[torch.arange(len(pick)), pick].mean())
                         for n, v in per.items()}
+                    # A candidate point forecast: the k samples' average.
+                    m = metrics.window_metrics(metrics.Forecast(
+                        sample_means(first_of(f, max_s, k), k), 1), fut, pts, body, grids)
+                    rows[f"{labels[variant]}, {h} frames, mean of {k}"] = {
+                        n: float(v.mean()) for n, v in m.items()}
             rows[f"_cost, {variant}, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
             log.info("%s at %d frames: %.0f s", variant, h, secs)
     return rows
