@@ -4,7 +4,8 @@
 
 The shipped service (``python -m service``, default settings) on free ports, the OMOMO large
 box registered from its mesh, ``--clients`` threads sending the default request (100 frames
-from the held past of ``sub8_largebox_000``, 1 sample, 50 steps, over HTTP) one after
+from the held past of ``sub8_largebox_000``, 1 sample, the service's default steps and
+correction, over HTTP) one after
 another; while they run, ``py-spy record`` samples every thread of the service ``--rate``
 times a second for ``--seconds``. py-spy leaves out a thread while the operating system has
 it waiting, so a thread's samples over ``--rate`` x ``--seconds`` is the share of the time it
@@ -90,8 +91,10 @@ def main() -> int:
                       **{**SHIPPED_ENV, "INTERDIFF_TORCH_THREADS": "0"}).wait_ready(180)
     raw = Path(tempfile.mkdtemp(prefix="load-profile-")) / "stacks.txt"
     try:
+        # No steps nor correction: what a request that does not say gets (the point
+        # forecast's one step, guidance).
         body = {"object_id": register_mesh(service.url, mesh), "past": past, "horizon": 100,
-                "steps": 50, "samples": 1}
+                "samples": 1}
 
         def one(c: httpx.Client) -> None:
             c.post("/v1/predict", json=body).raise_for_status()
