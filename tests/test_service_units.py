@@ -87,31 +87,6 @@ def test_batched_steps_equal_unbatched(net):
             torch.testing.assert_close(results[k], alone, atol=1e-4, rtol=1e-4)
 
 
-def test_jobs_starting_together_are_encoded_in_one_call(net):
-    """At their first step, jobs (of concurrent requests) get their encoder outputs from one
-    call over all their rows, each the memory its own ``encode`` gives; later steps reuse it."""
-    jobs = [sampling.start(net, respace(cosine(), 3), _cond(k), SHAPE,
-                           torch.Generator().manual_seed(k)) for k in range(3)]
-    calls: list[int] = []
-    original = net.encode
-
-    def counting(c: Condition) -> torch.Tensor:
-        calls.append(c.past.shape[0])
-        return original(c)
-
-    net.encode = counting
-    try:
-        with torch.no_grad():
-            sampling.step(net, jobs)
-            sampling.step(net, jobs)
-    finally:
-        del net.encode
-    assert calls == [6]  # the three jobs' two rows each, once
-    with torch.no_grad():
-        for k, j in enumerate(jobs):
-            torch.testing.assert_close(j.memory, net.encode(_cond(k)), atol=1e-5, rtol=1e-5)
-
-
 def test_batcher_cancel_and_deadline(net):
     import time
 

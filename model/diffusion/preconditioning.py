@@ -37,9 +37,6 @@ class Preconditioned:
     def encode(self, condition: Any) -> Any:
         return self.net.encode(condition)
 
-    def encode_many(self, conditions: list) -> list:
-        return self.net.encode_many(conditions)
-
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: Any) -> torch.Tensor:
         """x_t (B, T, D), t (B,) original timesteps -> x0 estimate (B, T, D)."""
         v = self.net.decode(x_t, t, memory)

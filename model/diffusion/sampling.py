@@ -4,9 +4,8 @@ The denoiser predicts x0. Each step: x0_hat = denoiser(x_t, t); an optional hook
 to a corrected x0 (the interaction correction plugs in here); then x_{t-1} is drawn from the
 DDPM posterior q(x_{t-1} | x_t, x0) on the (possibly respaced) schedule, or computed by
 deterministic DDIM (eta = 0). The denoiser's encoder output depends on the condition only,
-so it is computed once per process, at its first step (``cache_encoder=False`` recomputes it
-each step, for benchmarks); the jobs that start together are encoded in one call where the
-denoiser can (``encode_many``).
+so it is computed once per call (``cache_encoder=False`` recomputes it each step, for
+benchmarks).
 
 One driver for one or many processes: a ``Job`` is a reverse process in flight, and ``step``
 advances several jobs (e.g. of concurrent requests) through one network call and one pass
@@ -28,10 +27,6 @@ from model.timing import section
 SAMPLERS = ("ddpm", "ddim")  # the DDPM posterior, or deterministic DDIM updates (``ddim=``)
 
 class Denoiser(Protocol):
-    """What the sampler calls. It may also have ``encode_many(conditions) -> memories``:
-    several conditions encoded in one call, each memory as ``encode`` gives it alone (to
-    rounding); ``step`` uses it for the jobs that start together."""
-
     def encode(self, condition: Any) -> Any: ...
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: Any) -> torch.Tensor: ...
@@ -153,15 +148,13 @@ def reverse_process(
 @dataclass(eq=False)  # compared by identity: its fields hold tensors
 class Job:
     """One reverse process in flight: its steps (``reverse_process``), what conditions them
-    (the encoder output ``memory``: None until its first step encodes it, and again after
-    each step unless ``cache_encoder``), its hook."""
+    (the encoder output, computed once unless ``memory`` is None), its hook."""
 
     condition: Any
     memory: Any
     steps: Generator[Step, torch.Tensor, SampleOutput]
     hook: X0Hook | None
     rows: int
-    cache_encoder: bool = True
     pending: Step | None = None
     hook_steps: list[int] = field(default_factory=list)
     result: SampleOutput | None = None
@@ -183,23 +176,10 @@ def start(
     """A job ready for its first ``step`` (the arguments are ``sample``'s)."""
     steps = reverse_process(schedule, shape, generator, ddim=ddim, on_step=on_step,
                             temperature=temperature)
-    job = Job(condition, None, steps, x0_hook, shape[0], cache_encoder)
+    memory = denoiser.encode(condition) if cache_encoder else None
+    job = Job(condition, memory, steps, x0_hook, shape[0])
     job.pending = next(steps)
     return job
-
-
-def encode_jobs(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
-    """Give each job without one its encoder output: in one ``encode_many`` call when the
-    denoiser has it and there are several (the jobs of concurrent requests starting
-    together), else one ``encode`` each."""
-    fresh = [j for j in jobs if j.memory is None]
-    many = getattr(denoiser, "encode_many", None)
-    if len(fresh) > 1 and many is not None:
-        memories = many([j.condition for j in fresh])
-    else:
-        memories = [denoiser.encode(j.condition) for j in fresh]
-    for j, m in zip(fresh, memories, strict=True):
-        j.memory = m
 
 
 def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
@@ -210,12 +190,9 @@ def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
     x = torch.cat([p[0] for p in pending if p is not None])
     t = torch.cat([p[1] for p in pending if p is not None])
     with section("denoiser"):
-        encode_jobs(denoiser, jobs)
-        memory = [j.memory for j in jobs]
+        memory = [j.memory if j.memory is not None else denoiser.encode(j.condition)
+                  for j in jobs]
         x0 = denoiser.decode(x, t, memory[0] if len(jobs) == 1 else torch.cat(memory))
-        for j in jobs:
-            if not j.cache_encoder:
-                j.memory = None  # the published procedure: the encoder again at each step
     parts = torch.split(x0, [j.rows for j in jobs])
     infos = [p[2] for p in pending if p is not None]
     with section("hooks"):

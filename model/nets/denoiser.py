@@ -9,7 +9,6 @@ D features per frame, P points, W width.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -148,25 +147,6 @@ class InteractionDenoiser(nn.Module):
         tokens = self.past_in(past) + self.past_pos + shape[:, None]
         return self.encoder(tokens)
 
-    def encode_many(self, conds: Sequence[Condition]) -> list[torch.Tensor]:
-        """Several windows' conditions (e.g. of concurrent requests) encoded in one call:
-        each one's memory, as ``encode`` gives it alone (to rounding). Conditions whose
-        points or contact inputs differ in shape are encoded apart."""
-        groups: dict[tuple, list[int]] = {}
-        for k, c in enumerate(conds):
-            key = (c.points.shape[1:], None if c.contact is None else c.contact.shape[1:])
-            groups.setdefault(key, []).append(k)
-        out: list[torch.Tensor | None] = [None] * len(conds)
-        for ks in groups.values():
-            cs = [conds[k] for k in ks]
-            joint = Condition(torch.cat([c.past for c in cs]), torch.cat([c.points for c in cs]),
-                              None if cs[0].contact is None else
-                              torch.cat([c.contact for c in cs if c.contact is not None]))
-            parts = torch.split(self.encode(joint), [c.past.shape[0] for c in cs])
-            for k, m in zip(ks, parts, strict=True):
-                out[k] = m
-        return out  # type: ignore[return-value]
-
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """x_t (B, T, D), t (B,) original timesteps, memory (B, H, W) -> x0 estimate (B, T, D)."""
         b, n, d = x_t.shape
@@ -202,7 +182,6 @@ class TracedDecoder:
     def __init__(self, net: InteractionDenoiser, example_rows: int = 5) -> None:
         c = net.config
         self.config, self.network, self.encode = c, net.eval(), net.encode
-        self.encode_many = net.encode_many
         with torch.no_grad():
             cond = Condition(torch.zeros(example_rows, c.past, c.features),
                              torch.zeros(example_rows, 64, 3),
