@@ -34,8 +34,7 @@ def sample_means(m: Motion, samples: int) -> Motion:
     of the object's positions, and the rotation nearest the mean of the object's rotation
     matrices (``roma.special_procrustes``). Not a sample the model drew: its motion is the
     samples' blur (a candidate point forecast, measured by ``model evaluate``)."""
-    n, f = m.joints.shape[:2]
-    b = n // samples
+    b = m.joints.shape[0] // samples
     mean = lambda x: x.reshape(b, samples, *x.shape[1:]).mean(1)  # noqa: E731
     return Motion(mean(m.joints), roma.special_procrustes(mean(m.object_rotation)),
                   mean(m.object_translation))

@@ -150,8 +150,7 @@ def _inside_body(c: Capsules, wp: torch.Tensor, margin: float) -> torch.Tensor:
     such point's distance to its capsule is then measured with it."""
     b, f, p, _ = wp.shape
     with torch.no_grad():
-        plain = Capsules(c.a.detach(), c.b.detach(), c.r.detach())
-        d, capsule = capsule_sdf_below_and_capsule(plain, wp.detach(), margin)
+        d, capsule = capsule_sdf_below_and_capsule(c, wp, margin)
         near = (d < margin).nonzero(as_tuple=True)  # (row, frame, point) indices
     row, frame, _ = near
     k = capsule[near]
@@ -172,7 +171,7 @@ def _hand_gap(hands: torch.Tensor, wp: torch.Tensor, holding: torch.Tensor, gap:
     distance is measured with it."""
     b, f, p = hands.shape[0], hands.shape[1], wp.shape[2]
     with torch.no_grad():
-        near, pair = torch.cdist(hands.detach(), wp.detach()).flatten(-2).min(-1)  # (B, F)
+        near, pair = torch.cdist(hands, wp).flatten(-2).min(-1)  # (B, F)
         frames = torch.maximum(holding[:, None], (near < reach).to(holding.dtype))
         on = (frames > 0).nonzero(as_tuple=True)  # (row, frame)
     hand, point = pair[on] // p, pair[on] % p

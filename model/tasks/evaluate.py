@@ -65,12 +65,6 @@ def first_of(f: Motion, samples: int, k: int) -> Motion:
     return Motion(f.joints[keep], f.object_rotation[keep], f.object_translation[keep])
 
 
-def consensus_of(f: Motion, samples: int, k: int) -> torch.Tensor:
-    """(B*S, T) element-major futures -> (B,) index of the medoid among each window's first k
-    samples (``model.consensus``)."""
-    return medoids(first_of(f, samples, k), k)
-
-
 @dataclass(frozen=True)
 class Sampler:
     """How the forecasts are drawn: the DDPM posterior (the evaluation's default) or
@@ -234,13 +228,14 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
                 name = f"{labels[variant]}, {h} frames, {k} sample{'s' if k > 1 else ''}"
                 rows[name] = {n: float(v.mean()) for n, v in bom.items()}
                 if k > 1:  # the one answer a caller gets: the medoid of the k samples
-                    pick = consensus_of(f, max_s, k)
+                    firsts = first_of(f, max_s, k)
+                    pick = medoids(firsts, k)  # (B,)
                     rows[f"{labels[variant]}, {h} frames, consensus of {k}"] = {
                         n: float(v[torch.arange(len(pick)), pick].mean())
                         for n, v in per.items()}
                     # A candidate point forecast: the k samples' average.
                     m = metrics.window_metrics(metrics.Forecast(
-                        sample_means(first_of(f, max_s, k), k), 1), fut, pts, body, grids)
+                        sample_means(firsts, k), 1), fut, pts, body, grids)
                     rows[f"{labels[variant]}, {h} frames, mean of {k}"] = {
                         n: float(v.mean()) for n, v in m.items()}
             rows[f"_cost, {variant}, {h} frames"] = {"seconds": secs, "windows": float(len(w))}
