@@ -125,8 +125,9 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
     """The body's surface inside the object, by the object's SDF grid (trilinear,
     differentiable in the motion).
 
-    Only the capsules near the object are sampled (the same figures: the others' points all
-    lie outside its grid). Returns:
+    Only the capsules near the object's inside are sampled, and the grid is read only at
+    their points near it (the same figures: the others' points all read zero or more).
+    Returns:
         depth (B, T): the deepest body point inside the object (m; 0 when none is),
         share (B, T): the share of body surface points inside,
         hand_share (B, T): the share of the hands' surface points inside.
@@ -134,21 +135,27 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
     c = body.capsules(m.joints, scale) if capsules is None else capsules
     every = c.r.shape[-1] * SURFACE_PER_CAPSULE  # the body's surface points, N
     hand_capsules = [BONE[n] for n in HAND_CAPSULES]
-    # Only the capsules that reach the sphere around the object's grid in some frame: the
-    # grid's border lies outside the object (sdf_grid pads it), so a point beyond the grid
-    # reads positive, and the others' points cannot be inside.
-    lo, hi = (torch.as_tensor(x, dtype=m.joints.dtype) for x in (sdf.lo, sdf.hi))
+    zero = m.joints.new_zeros(m.joints.shape[:2])
+    box = sdf.negative_box
+    if box is None:  # nothing in the grid is inside
+        return zero, zero, zero
+    # Only the capsules that reach, in some frame, the sphere around the part of the grid
+    # that can read below zero (``SDFGrid.negative_box``); the others' points cannot be
+    # inside. Where that part touches the grid's border (which sdf_grid pads, so it does not
+    # for a registered object), a point beyond the grid may read from it: the sphere around
+    # the whole grid then.
+    lo, hi = (torch.as_tensor(x, dtype=m.joints.dtype)
+              for x in (box[:2] if box[2] else (sdf.lo, sdf.hi)))
     centre = torch.einsum("btij,j->bti", m.object_rotation, (lo + hi) / 2) + \
         m.object_translation  # (B, T, 3)
     near = capsules_near(c, centre, (hi - lo).norm() / 2).flatten(0, 1).any(0)  # (K,)
     only = near.nonzero()[:, 0].tolist()
     if not only:
-        zero = m.joints.new_zeros(m.joints.shape[:2])
         return zero, zero, zero
     pts = body.surface_grid(m.joints, scale, only=only, capsules=c)  # (B, T, n, 3), world
     local = torch.einsum("btji,btnj->btni", m.object_rotation,
                          pts - m.object_translation[:, :, None])  # R^T (x - t)
-    d = sdf.query(local)  # (B, T, n)
+    d = sdf.query_inside(local)  # (B, T, n): below zero inside, 0 elsewhere
     inside = d < 0
     hands = torch.isin(torch.tensor(only).repeat_interleave(SURFACE_PER_CAPSULE),
                        torch.tensor(hand_capsules))

@@ -127,15 +127,15 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
 def _inside_object(sdf: Grids, local: torch.Tensor) -> torch.Tensor:
     """(B,): the mean over frames and points of the squared depth inside the object of the
     object-frame points ``local`` (B, F, N, 3), by the object's grid (``energy``'s ``sdf``).
-    The grid is read once without gradient to find the points inside, then again with it
-    at those only."""
+    The points inside are found without gradient (``SDFGrid.query_inside``: the grid read
+    only near the object's inside), then the grid is read again with it at those only."""
     b, f, n, _ = local.shape
     groups = [(sdf, None)] if isinstance(sdf, SDFGrid) else sdf
     total = local.new_zeros(b)
     for grid, rows in groups:
         mine = local if rows is None else local[rows]
         with torch.no_grad():
-            inside = (grid.query(mine) < 0).nonzero(as_tuple=True)
+            inside = (grid.query_inside(mine) < 0).nonzero(as_tuple=True)
         depth = (-grid.query(mine[inside])).clamp(min=0) ** 2  # (n,)
         owner = inside[0] if rows is None else rows[inside[0]]
         total = total.index_add(0, owner, depth / (f * n))

@@ -26,6 +26,7 @@ import hashlib
 import io
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -226,6 +227,45 @@ class SDFGrid:
         flat = uvw.reshape(1, -1, 1, 1, 3)
         v = torch.nn.functional.grid_sample(grid, flat, mode="bilinear", align_corners=True)
         return v.reshape(points.shape[:-1]) + outside
+
+    @cached_property
+    def negative_box(self) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """The object-frame box (lo, hi) outside which ``query`` reads nothing below zero,
+        and whether it lies inside the grid's border; None when no node is below zero.
+
+        A trilinear value is a weighted mean of its cell's eight nodes, so it is negative
+        only in a cell with a negative node: the box spans the negative nodes widened by one
+        cell. A point beyond the grid reads its nearest grid point's value plus a positive
+        distance, so it is negative only if that grid point lies in the box."""
+        neg = np.argwhere(self.values < 0)
+        if not len(neg):
+            return None
+        top = self.resolution - 1
+        first, last = neg.min(0) - 1, neg.max(0) + 1
+        step = (self.hi - self.lo).astype(np.float64) / top
+        # A thousandth of a cell more on each side: a point on the box's face by rounding.
+        lo = self.lo + (np.maximum(first, 0) - 1e-3) * step
+        hi = self.lo + (np.minimum(last, top) + 1e-3) * step
+        return lo, hi, bool((first > 0).all() and (last < top).all())
+
+    def query_inside(self, points: torch.Tensor) -> torch.Tensor:
+        """``query``'s value where it is below zero, 0 elsewhere (...): what the inside
+        measures read (the depth and whether a point is inside), equal to
+        ``query(points).clamp(max=0)`` but read from the grid only at the points in
+        ``negative_box`` (in a body's surface near an object, a few in a hundred)."""
+        out = points.new_zeros(points.shape[:-1])
+        box = self.negative_box
+        if box is None:
+            return out
+        lo, hi = (torch.as_tensor(x, dtype=points.dtype, device=points.device)
+                  for x in (self.lo, self.hi))
+        blo, bhi = (torch.as_tensor(x, dtype=points.dtype, device=points.device)
+                    for x in box[:2])
+        clamped = torch.minimum(torch.maximum(points, lo), hi)  # where ``query`` reads
+        maybe = ((clamped >= blo) & (clamped <= bhi)).all(-1).nonzero(as_tuple=True)
+        if not maybe[0].numel():
+            return out
+        return out.index_put(maybe, self.query(points[maybe]).clamp(max=0))
 
     def to_bytes(self) -> bytes:
         return binary.pack({"values": self.values, "lo": self.lo, "hi": self.hi},

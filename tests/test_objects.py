@@ -42,6 +42,49 @@ def test_sdf_query_is_differentiable():
     assert torch.nn.functional.cosine_similarity(p.grad, p.detach()).item() > 0.9
 
 
+def _hand_built_grid(negative: tuple[slice, slice, slice] | None) -> SDFGrid:
+    """A 16^3 grid over [-1, 1]^3 of positive values, negative in the ``negative`` nodes."""
+    values = np.random.default_rng(3).uniform(0.01, 0.5, (16, 16, 16)).astype(np.float32)
+    if negative is not None:
+        values[negative] = -np.random.default_rng(4).uniform(0.01, 0.5, values[negative].shape)
+    return SDFGrid("hand-built", values, np.full(3, -1.0, np.float32), np.ones(3, np.float32))
+
+
+@pytest.mark.parametrize("case", ["mesh", "inner nodes", "border nodes", "no negative node"])
+def test_query_inside_reads_the_grid_only_where_it_can_be_negative(case):
+    """``query_inside`` is ``query`` clipped at zero, bit for bit, at points inside the grid,
+    on its faces, beyond it, and next to the negative nodes' box (each value the one the
+    whole-set query gives), though it reads the grid only near those nodes."""
+    grid = {"mesh": lambda: sdf_grid(ObjectAsset.from_mesh(MESHES["box"]), resolution=32),
+            "inner nodes": lambda: _hand_built_grid((slice(5, 9), slice(6, 8), slice(7, 12))),
+            "border nodes": lambda: _hand_built_grid((slice(0, 3), slice(6, 8), slice(14, 16))),
+            "no negative node": lambda: _hand_built_grid(None)}[case]()
+    rng = np.random.default_rng(0)
+    span = grid.hi - grid.lo
+    pts = [rng.uniform(grid.lo - 0.5 * span, grid.hi + 0.5 * span, (4000, 3))]
+    box = grid.negative_box
+    if box is not None:  # points in the box, on and just beside its faces (a cell's end)
+        lo, hi, _ = box
+        edge = rng.uniform(lo, hi, (2000, 3))
+        axis = rng.integers(0, 3, 2000)
+        side = np.where(rng.random(2000) < 0.5, lo[axis], hi[axis])
+        edge[np.arange(2000), axis] = side + rng.normal(0, 1e-3, 2000) * span[axis]
+        pts += [edge, rng.uniform(lo, hi, (2000, 3))]
+    p = torch.tensor(np.concatenate(pts), dtype=torch.float32).reshape(4, -1, 3)
+    want = grid.query(p).clamp(max=0)
+    got = grid.query_inside(p)
+    assert torch.equal(got, want)
+    if case == "no negative node":
+        assert box is None and (want == 0).all()
+    else:
+        assert (want < 0).sum() > 100  # the case reaches the inside
+    if case == "border nodes":
+        # Beyond the grid, yet inside: the box touches the border.
+        assert not box[2] and (grid.query(torch.tensor([[-1.02, -0.13, 0.95]])) < 0).all()
+    elif case != "no negative node":
+        assert box[2]
+
+
 def test_open_mesh_counts_as_shell():
     box = MESHES["box"].copy()
     box.update_faces(np.arange(len(box.faces)) > 1)  # remove two triangles: a hole
