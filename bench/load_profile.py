@@ -38,7 +38,7 @@ from tests.servers import SHIPPED_ENV, Service
 # The parts of the served path, by a function their stacks pass through (py-spy's names).
 PARTS = (
     ("a batched step", "Batcher._tick"),
-    ("  the denoiser (one network call)", "TracedDecoder.decode"),
+    ("  the denoiser (one network call)", "TracedDenoiser.decode"),
     ("  the hooks", "apply_hooks"),
     ("    guidance", "guide_many"),
     ("    the corrector's correction", "correct_many"),

@@ -6,7 +6,9 @@ origin, heading +x), sampled, and moved back, so callers never see the canonical
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,11 +30,12 @@ from model.hoi import (
     resample,
     to_canonical,
 )
-from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDecoder
+from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDenoiser
 from model.timing import section
 
 SHAPE_POINTS = 256  # points the shape encoder sees per window (a fixed subset)
 POINTS_SEED = 0  # the subset: the same for every request, so only the noise draws on a seed
+SHAPE_CACHE = 64  # objects whose shape embedding a predictor keeps
 DEFAULT_STEPS = 50
 
 
@@ -126,15 +129,39 @@ class Predictor:
                  traced: bool = False) -> None:
         self.base_schedule = cosine(net.config.num_train_timesteps)
         self.network = net.eval()  # the module; ``net`` is it as the sampler calls it
-        self.net = denoiser(TracedDecoder(net) if traced else net, self.base_schedule)
+        self.net = denoiser(TracedDenoiser(net) if traced else net, self.base_schedule)
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
+        self._shapes: OrderedDict[tuple, torch.Tensor] = OrderedDict()
+        self._shapes_lock = threading.Lock()
+
+    def shape_embedding(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) object points -> their shape embeddings (B, W), each row's computed
+        alone (so it does not depend on what else is in the batch) and kept for the
+        SHAPE_CACHE objects last seen: an object's windows, and its later requests', see the
+        same fixed subset of its points (``subsample_points``). (A predictor's network is
+        not trained further: its embeddings would go stale.)"""
+        rows = []
+        for p in points.detach():
+            key = (p.dtype, p.shape, p.numpy().tobytes())
+            with self._shapes_lock:
+                known = self._shapes.get(key)
+                if known is not None:
+                    self._shapes.move_to_end(key)
+            if known is None:
+                known = self.network.shape(p[None])[0]
+                with self._shapes_lock:
+                    self._shapes[key] = known
+                    while len(self._shapes) > SHAPE_CACHE:
+                        self._shapes.popitem(last=False)
+            rows.append(known)
+        return torch.stack(rows)
 
     @staticmethod
     def load(path: str | Path, *, traced: bool = False) -> Predictor:
-        """A checkpoint's predictor; ``traced``: its decoder run as a TorchScript graph
-        (``model.nets.denoiser.TracedDecoder``), as the service serves it."""
+        """A checkpoint's predictor; ``traced``: its decoder and encoder run as TorchScript
+        graphs (``model.nets.denoiser.TracedDenoiser``), as the service serves it."""
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         net = InteractionDenoiser(DenoiserConfig(**ckpt["config"]))
         net.load_state_dict(ckpt["model"])
@@ -168,15 +195,18 @@ class Predictor:
             past_x = past_c.to_features().repeat_interleave(samples, 0)  # (B*S, H, D)
             feats = self.normalizer.normalize(past_x)
             target = self.target.bind(past_x)
-            pts = subsample_points(points, SHAPE_POINTS, torch.Generator().manual_seed(
-                POINTS_SEED)).repeat_interleave(samples, 0)
+            shown = subsample_points(points, SHAPE_POINTS, torch.Generator().manual_seed(
+                POINTS_SEED))
+            pts = shown.repeat_interleave(samples, 0)
+            shape_emb = self.shape_embedding(shown).repeat_interleave(samples, 0)
             schedule = respace(self.base_schedule, steps)
             past_s = past_c.repeat(samples)
             hook = correction.hook(target, past_s, pts, schedule) if correction else None
             contact = hand_object_distance(past_s, pts) if self.net.config.contact_inputs \
                 else None
             shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
-            job = sampling.start(self.net, schedule, Condition(feats, pts, contact), shape,
+            job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb),
+                                 shape,
                                  generator, x0_hook=hook, ddim=ddim, temperature=temperature)
         out = yield job
         with torch.no_grad(), section("window: finish"):

@@ -276,3 +276,31 @@ def test_traced_decoder_gives_the_same_forecast(shipped):
     assert a.joints.shape == (6, 40, 22, 3)
     torch.testing.assert_close(b.joints, a.joints, atol=1e-4, rtol=0)
     torch.testing.assert_close(b.object_translation, a.object_translation, atol=1e-4, rtol=0)
+
+
+def test_an_objects_shape_embedding_is_computed_once_and_is_each_rows_own(monkeypatch):
+    """The predictor keeps each object's shape embedding: every row's is the one the
+    PointNet gives that row alone, the memory the encoder makes from it is the one it makes
+    from the points (bit for bit), a second window of the same object does not run the
+    PointNet again, and no more than SHAPE_CACHE objects are kept."""
+    import model.predictor as predictor_module
+
+    pred = _predictor()
+    net = pred.network
+    g = torch.Generator().manual_seed(3)
+    objects = torch.randn(3, 64, 3, generator=g) * 0.2
+    rows = objects[[0, 1, 1, 2, 0]]
+    with torch.no_grad():
+        got = pred.shape_embedding(rows)
+        for k in range(len(rows)):
+            assert torch.equal(got[k], net.shape(rows[k:k + 1])[0])
+        past = torch.randn(1, PAST, FEATURE_DIMS, generator=g)
+        assert torch.equal(net.encode(Condition(past, rows[:1], shape=got[:1])),
+                           net.encode(Condition(past, rows[:1])))
+        calls = []
+        monkeypatch.setattr(net.shape, "forward", lambda p: calls.append(p) or torch.zeros(1))
+        pred.shape_embedding(objects)  # all three already known
+        assert calls == []
+        monkeypatch.setattr(predictor_module, "SHAPE_CACHE", 2)
+        pred.shape_embedding(torch.randn(1, 64, 3, generator=g))  # a fourth: one is dropped
+        assert len(calls) == 1 and len(pred._shapes) == 2

@@ -60,11 +60,14 @@ CONFIGS = {
 @dataclass(frozen=True)
 class Condition:
     """What a window is conditioned on: past (B, H, D) normalised features, points (B, P, 3)
-    of the object, and optionally contact (B, H, C) hand-object distances (m)."""
+    of the object, optionally contact (B, H, C) hand-object distances (m), and the points'
+    shape embedding (B, W) when it is known (``InteractionDenoiser.shape`` of each row's
+    points: an object's is the same in every window)."""
 
     past: torch.Tensor
     points: torch.Tensor
     contact: torch.Tensor | None = None
+    shape: torch.Tensor | None = None
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -136,16 +139,23 @@ class InteractionDenoiser(nn.Module):
 
     def encode(self, cond: Condition) -> torch.Tensor:
         """Condition -> memory (B, H, W); depends on the past only, so once per window."""
+        shape = self.shape(cond.points) if cond.shape is None else cond.shape  # (B, W)
+        return self.encode_past(self.past_inputs(cond), shape)
+
+    def past_inputs(self, cond: Condition) -> torch.Tensor:
+        """The encoder's inputs per past frame (B, H, D + C): the features, and the contact
+        distances when the model takes them."""
         b, h, d = cond.past.shape
         assert h == self.config.past and d == self.config.features, cond.past.shape
-        shape = self.shape(cond.points)  # (B, W)
-        past = cond.past
-        if self.config.contact_inputs:
-            assert cond.contact is not None and cond.contact.shape == (
-                b, h, self.config.contact_inputs), "this model needs the contact inputs"
-            past = torch.cat([past, cond.contact / CONTACT_SCALE], -1)
-        tokens = self.past_in(past) + self.past_pos + shape[:, None]
-        return self.encoder(tokens)
+        if not self.config.contact_inputs:
+            return cond.past
+        assert cond.contact is not None and cond.contact.shape == (
+            b, h, self.config.contact_inputs), "this model needs the contact inputs"
+        return torch.cat([cond.past, cond.contact / CONTACT_SCALE], -1)
+
+    def encode_past(self, past: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
+        """``past_inputs`` (B, H, D + C) and the shape embedding (B, W) -> memory (B, H, W)."""
+        return self.encoder(self.past_in(past) + self.past_pos + shape[:, None])
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """x_t (B, T, D), t (B,) original timesteps, memory (B, H, W) -> x0 estimate (B, T, D)."""
@@ -173,23 +183,41 @@ class _Decode(nn.Module):
         return self.net.decode(x_t, t, memory)
 
 
-class TracedDecoder:
-    """The network with its decoder traced and frozen by TorchScript, for serving: the step
-    the sampler repeats, 0.64x eager's time for one row and 0.86x for sixteen on the 2-core
-    CPU, the same answer to rounding (``bench/cpu_trials.py``). The encoder (once per window)
-    stays eager."""
+class _EncodePast(nn.Module):
+    def __init__(self, net: InteractionDenoiser) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, past: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
+        return self.net.encode_past(past, shape)
+
+
+class TracedDenoiser:
+    """The network with its decoder and its encoder's transformer traced and frozen by
+    TorchScript, for serving: the decoder step the sampler repeats, 0.64x eager's time for
+    one row and 0.86x for sixteen on the 2-core CPU (``bench/cpu_trials.py``), the encoder
+    about half (``docs/profile.md``, section 11), the same answer to rounding. The shape
+    encoder (the object's PointNet) stays eager: an object's embedding is computed once
+    (``Predictor.shape_embedding``)."""
 
     def __init__(self, net: InteractionDenoiser, example_rows: int = 5) -> None:
         c = net.config
-        self.config, self.network, self.encode = c, net.eval(), net.encode
+        self.config, self.network = c, net.eval()
         with torch.no_grad():
             cond = Condition(torch.zeros(example_rows, c.past, c.features),
                              torch.zeros(example_rows, 64, 3),
                              torch.zeros(example_rows, c.past, c.contact_inputs)
                              if c.contact_inputs else None)
+            past, shape = net.past_inputs(cond), net.shape(cond.points)
             example = (torch.zeros(example_rows, c.past + c.future, c.features),
-                       torch.zeros(example_rows, dtype=torch.long), net.encode(cond))
+                       torch.zeros(example_rows, dtype=torch.long), net.encode_past(past, shape))
         self._decode = frozen_trace(_Decode(net), example)
+        self._encode_past = frozen_trace(_EncodePast(net), (past, shape))
+
+    def encode(self, cond: Condition) -> torch.Tensor:
+        net = self.network
+        shape = net.shape(cond.points) if cond.shape is None else cond.shape
+        return self._encode_past(net.past_inputs(cond), shape)
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         return self._decode(x_t, t, memory)
