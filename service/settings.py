@@ -122,9 +122,10 @@ class Settings(BaseSettings):
         default_factory=list, description="comma-separated API keys; empty: no auth")
     shutdown_grace_s: float = Field(20.0, description="SIGTERM: time for in-flight work")
     torch_threads: int = Field(0, description="torch CPU threads (0: torch's default)")
-    torchscript: bool = Field(True, description="run the diffusion decoder and the corrector's "
-                              "network as frozen TorchScript graphs (faster on the CPU, the "
-                              "same answer to rounding; false: eager torch)")
+    torchscript: bool = Field(True, description="run the diffusion model's decoder and "
+                              "encoder and the corrector's network as frozen TorchScript "
+                              "graphs (faster on the CPU, the same answer to rounding; false: "
+                              "eager torch)")
     malloc_arenas: int = Field(2, description="glibc malloc arenas (0: glibc's default of 8 "
                                "per core, which lets RSS creep under many threads)")
     log_level: str = Field("INFO", description="logging level")
