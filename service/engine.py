@@ -101,7 +101,7 @@ def default_steps_of(sampler: str, temperature: float, default: int, point: int,
     forecast and whose later steps only sharpen it (by cross-validation 2 steps are as close
     as 25 or closer, docs/generalisation.md); ``sampled`` (``INTERDIFF_SAMPLE_STEPS``) for
     DDIM samples at a temperature above 0 (the ``auto`` policy's several samples: by four
-    folds 5 steps are as close as 25, best of 5 and consensus alike); ``default``
+    folds 3 steps are as close as 5 and 25, best of 5 and consensus alike); ``default``
     (``INTERDIFF_DEFAULT_STEPS``) for DDPM, whose ancestral steps were never tried that few.
     ``point`` or ``sampled`` 0: ``default`` in their place."""
     if deterministic(sampler, temperature):

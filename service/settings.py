@@ -57,10 +57,10 @@ class Settings(BaseSettings):
     default_steps: int = Field(25, description="reverse diffusion steps when not given and "
                                "neither point_steps nor sample_steps applies (DDPM; 25: "
                                "chosen by the folds, docs/generalisation.md)")
-    sample_steps: int = Field(5, ge=0, description="reverse diffusion steps of DDIM samples at "
+    sample_steps: int = Field(3, ge=0, description="reverse diffusion steps of DDIM samples at "
                               "a temperature above 0 (by default several samples) when not "
-                              "given; 0: default_steps (5: as close as 25 by four folds, for a "
-                              "fifth of the denoiser calls, docs/generalisation.md)")
+                              "given; 0: default_steps (3: as close as 5 and 25 by four folds, "
+                              "for 3 / 25 of the denoiser calls, docs/generalisation.md)")
     point_steps: int = Field(1, ge=0, description="reverse diffusion steps of a deterministic "
                              "forecast (DDIM at temperature 0: by default the one-sample point "
                              "forecast) when not given; 0: default_steps (1: the network's x0 "
