@@ -139,8 +139,11 @@ class InteractionDenoiser(nn.Module):
 
     def encode(self, cond: Condition) -> torch.Tensor:
         """Condition -> memory (B, H, W); depends on the past only, so once per window."""
-        shape = self.shape(cond.points) if cond.shape is None else cond.shape  # (B, W)
-        return self.encode_past(self.past_inputs(cond), shape)
+        return self.encode_past(self.past_inputs(cond), self.shape_of(cond))
+
+    def shape_of(self, cond: Condition) -> torch.Tensor:
+        """The condition's shape embedding (B, W): the one it carries, else its points'."""
+        return self.shape(cond.points) if cond.shape is None else cond.shape
 
     def past_inputs(self, cond: Condition) -> torch.Tensor:
         """The encoder's inputs per past frame (B, H, D + C): the features, and the contact
@@ -215,9 +218,7 @@ class TracedDenoiser:
         self._encode_past = frozen_trace(_EncodePast(net), (past, shape))
 
     def encode(self, cond: Condition) -> torch.Tensor:
-        net = self.network
-        shape = net.shape(cond.points) if cond.shape is None else cond.shape
-        return self._encode_past(net.past_inputs(cond), shape)
+        return self._encode_past(self.network.past_inputs(cond), self.network.shape_of(cond))
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         return self._decode(x_t, t, memory)
