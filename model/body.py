@@ -174,6 +174,13 @@ class CapsuleBody:
         self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
         self._marker_s = torch.tensor([m[2] for m in MARKERS])
         self._marker_dir = torch.tensor([m[3] for m in MARKERS])
+        # Each joint's largest radius over the capsules that end at it (``joint_floor``).
+        height = [0.0] * len(JOINT)
+        for start, end, r in zip(self._start, self._end, self._radii.tolist(), strict=True):
+            for j in (start, end):
+                if j < len(JOINT):
+                    height[j] = max(height[j], r)
+        self._joint_floor = torch.tensor(height, dtype=torch.float32)
 
     def scale(self, joints: torch.Tensor) -> torch.Tensor:
         """(B, T, J, 3) -> (B,): each body's size relative to the reference adult (1 when
@@ -203,12 +210,7 @@ class CapsuleBody:
         """(B,) body sizes -> (B, J): the lowest height of each joint at which no capsule
         that ends at it reaches below z = 0 (its largest radius). The end segments' tips
         are not joints, and are left out."""
-        height = torch.zeros(len(JOINT))
-        for start, end, r in zip(self._start, self._end, self._radii.tolist(), strict=True):
-            for j in (start, end):
-                if j < len(JOINT):
-                    height[j] = max(float(height[j]), r)
-        return scale[:, None] * height.to(scale)
+        return scale[:, None] * self._joint_floor.to(scale)
 
     def signed_distance(self, joints: torch.Tensor, points: torch.Tensor,
                         scale: torch.Tensor | None = None, *,
@@ -363,7 +365,11 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
     offsets), so that a near tie is decided as precisely as the direct formula would.
     """
     _, length = _segments(c, points)
-    best = (length - c.r[..., None, :]).topk(2, dim=-1, largest=False).indices  # (..., N, 2)
+    rank = length - c.r[..., None, :]  # (..., N, K)
+    # The two least, by two minima (topk's selection here costs several times as much).
+    first = rank.argmin(-1, keepdim=True)
+    second = rank.scatter(-1, first, float("inf")).argmin(-1, keepdim=True)
+    best = torch.cat([first, second], -1)  # (..., N, 2)
     shape = (*points.shape[:-1], c.a.shape[-2], 3)
     idx = best[..., None].expand(*best.shape, 3)
     a = c.a[..., None, :, :].expand(shape).gather(-2, idx)  # (..., N, 2, 3)
@@ -382,7 +388,7 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
     _, length = _segments(c, points)
-    return (length - c.r[..., None, :]).min(dim=-1).values
+    return (length - c.r[..., None, :]).amin(-1)
 
 
 def capsules_near(c: Capsules, centre: torch.Tensor, radius: torch.Tensor | float

@@ -176,7 +176,7 @@ def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = 
     if distance is None:
         markers = body.markers(m.joints, scale) if markers is None else markers
         distance = marker_object_distance(markers, wp)
-    return (depth < eps1) & (distance.min(-1).values < eps2).all(1)
+    return (depth < eps1) & (distance.amin(-1) < eps2).all(1)
 
 
 def blend(x0: torch.Tensor, corrected: torch.Tensor, t: float | torch.Tensor,

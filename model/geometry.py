@@ -35,7 +35,7 @@ def object_points_world(m: Motion, points: torch.Tensor) -> torch.Tensor:
 
 def marker_object_distance(markers: torch.Tensor, object_points: torch.Tensor) -> torch.Tensor:
     """Each marker's distance to the nearest object point: (B,T,M,3), (B,T,P,3) -> (B,T,M)."""
-    return torch.cdist(markers, object_points).min(dim=-1).values
+    return torch.cdist(markers, object_points).amin(-1)
 
 
 def contact_state(body: CapsuleBody, m: Motion, points: torch.Tensor,

@@ -171,7 +171,7 @@ def _hand_gap(hands: torch.Tensor, wp: torch.Tensor, holding: torch.Tensor, gap:
     distance is measured with it."""
     b, f, p = hands.shape[0], hands.shape[1], wp.shape[2]
     with torch.no_grad():
-        near, pair = torch.cdist(hands, wp).flatten(-2).min(-1)  # (B, F)
+        near, pair = _nearest_pair(torch.cdist(hands, wp))  # (B, F)
         frames = torch.maximum(holding[:, None], (near < reach).to(holding.dtype))
         on = (frames > 0).nonzero(as_tuple=True)  # (row, frame)
     hand, point = pair[on] // p, pair[on] % p
@@ -179,6 +179,17 @@ def _hand_gap(hands: torch.Tensor, wp: torch.Tensor, holding: torch.Tensor, gap:
             ).pow(2).sum(-1).clamp_min(1e-12).sqrt()  # (n,)
     beyond = (dist - gap).clamp(min=0)
     return hands.new_zeros(b).index_add(0, on[0], beyond ** 2 * frames[on] / f)
+
+
+def _nearest_pair(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The least of each (B, F)'s distances d (B, F, M, P) and its index into the M x P
+    flattened, the first in that order where several are least (as ``d.flatten(-2).min(-1)``
+    gives them): by each hand point's least first, which is several times cheaper here
+    than a minimum with its index over the M x P."""
+    per_hand = d.amin(-1)  # (B, F, M)
+    hand = per_hand.argmin(-1, keepdim=True)  # (B, F, 1): the first point to reach the least
+    row = d.gather(2, hand[..., None].expand(-1, -1, 1, d.shape[-1]))[:, :, 0]  # (B, F, P)
+    return per_hand.gather(-1, hand)[..., 0], hand[..., 0] * d.shape[-1] + row.argmin(-1)
 
 
 def skating_energy(m: Motion) -> torch.Tensor:

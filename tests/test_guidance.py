@@ -26,6 +26,7 @@ from model.guidance import (
     GuidanceHook,
     GuidanceMode,
     Weights,
+    _nearest_pair,
     carry_hands,
     energy,
     floor_clamp,
@@ -207,6 +208,20 @@ def _walk(step: float, height: float) -> tuple[torch.Tensor, Motion]:
     j[0, :, foot, 0] += step * torch.arange(3.0)
     j.requires_grad_(True)
     return j, Motion(j, torch.eye(3).expand(1, 3, 3, 3), torch.full((1, 3, 3), 5.0))
+
+
+def test_the_nearest_hand_object_pair_is_the_first_least_of_all_pairs():
+    """``_nearest_pair`` gives what the minimum over all M x P pairs gives, value and flat
+    index, ties going to the first pair in that order: on random distances and on
+    distances with the least repeated across hands and points."""
+    g = torch.Generator().manual_seed(0)
+    d = torch.rand(3, 7, 84, 64, generator=g)
+    ties = torch.randint(0, 4, (3, 7, 84, 64), generator=g).float()  # many least pairs
+    for case in (d, ties):
+        value, index = _nearest_pair(case)
+        want_value, want_index = case.flatten(-2).min(-1)
+        assert torch.equal(value, want_value) and torch.equal(index, want_index)
+    assert (ties.flatten(-2) == 0).sum(-1).min() > 1  # the tie case does have ties
 
 
 def test_skating_energy_counts_a_planted_foot_sliding_past_the_threshold_only():
