@@ -209,17 +209,14 @@ class CorrectionHook:
     relative: bool = True
     applied: list[int] = field(default_factory=list)
     references: list[int] = field(default_factory=list)
-    _past_body: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+    _scale: torch.Tensor | None = field(default=None, repr=False)
 
-    def past_body(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The body's size (B,) and markers (B, H, M, 3) over the past, computed once: the
-        past is known, so the corrector and the gate use it as it is, and the body's size
-        as the past shows it (the estimate's own bones are only an estimate)."""
-        if self._past_body is None:
-            body = self.corrector.body
-            scale = body.scale(self.past.joints)
-            self._past_body = scale, body.markers(self.past.joints, scale)
-        return self._past_body
+    def scale(self) -> torch.Tensor:
+        """The body's size (B,) as the past shows it, computed once (the estimate's own
+        bones are only an estimate)."""
+        if self._scale is None:
+            self._scale = self.corrector.body.scale(self.past.joints)
+        return self._scale
 
     def __call__(self, x0: torch.Tensor, info: StepInfo) -> Hooked:
         return correct_many([(self, x0, info)])[0]
@@ -270,12 +267,17 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     t_max = calls[due[0]][2].num_train_timesteps
     points = torch.cat([h.points for h in hooks])
     past = Motion.concat([h.past for h in hooks], 0)
-    scale = torch.cat([h.past_body()[0] for h in hooks])
+    scale = torch.cat([h.scale() for h in hooks])
     fut = Motion.from_features(feats[:, PAST:])
-    # Only the future is estimated: the past's markers and the body's size are the hooks'.
+    # Only the future is estimated; the body's size is the past's. The past's markers are
+    # measured with the future's, in one call (its cost is in its number of operations,
+    # not in the frames).
     with section("correction: body and markers"):
-        capsules = body.capsules(fut.joints, scale)
-        markers = body.markers(fut.joints, capsules=capsules)  # (R, F, M, 3)
+        window = torch.cat([past.joints, fut.joints], 1)
+        capsules = body.capsules(window, scale)
+        every = body.markers(window, capsules=capsules)  # (R, H + F, M, 3)
+        markers = every[:, PAST:]
+        capsules = Capsules(capsules.a[:, PAST:], capsules.b[:, PAST:], capsules.r[:, PAST:])
         distance = marker_object_distance(markers, object_points_world(fut, points))
     with section("correction: gate"):
         todo = ~gate | ~plausible(body, fut, points, scale=scale, distance=distance,
@@ -285,10 +287,8 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     with section("correction: corrector"):
         ref = torch.where(relative, choose_reference(contact_counts(body, fut, points,
                                                                     distance=distance)), 0)
-        rot, trans = hooks[0].corrector.predict(
-            torch.cat([past.joints, fut.joints], 1), past.object_rotation,
-            past.object_translation,
-            torch.cat([torch.cat([h.past_body()[1] for h in hooks]), markers], 1), nodes=ref)
+        rot, trans = hooks[0].corrector.predict(window, past.object_rotation,
+                                                past.object_translation, every, nodes=ref)
     with section("correction: blend"):
         corrected = torch.cat([rotations.matrix_to_6d(rot), trans], -1)
         obj = slice(HUMAN_DIMS, None)
