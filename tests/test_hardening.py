@@ -179,6 +179,12 @@ def test_coincident_points_are_refused(client):
 def test_derivation_worker_enforces_its_time_and_memory_limits():
     sphere = trimesh.creation.icosphere(subdivisions=4).export(file_type="ply")
     source = MeshFile(sphere, "ply", "sphere", 200_000)
+    # First a derivation within its limits, which also starts the workers' process server,
+    # so that the timed call below measures the limit, not that start (seconds on a busy
+    # machine).
+    ok = Workers(timeout_s=60, memory_bytes=2**30).run(source, 256, 16)
+    assert ok.asset.kind == "mesh" and ok.points.points.shape == (256, 3)
+    assert ok.sdf.values.shape == (16, 16, 16)
     slow = Workers(timeout_s=0.05, memory_bytes=2**30)
     t0 = time.perf_counter()
     with pytest.raises(ObjectError, match="took over 0.05 s"):
@@ -187,9 +193,6 @@ def test_derivation_worker_enforces_its_time_and_memory_limits():
     tight = Workers(timeout_s=60, memory_bytes=4 * 2**20)
     with pytest.raises(ObjectError, match="more than 4 MiB|memory limit"):
         tight.run(source, 2048, 64)
-    ok = Workers(timeout_s=60, memory_bytes=2**30).run(source, 256, 16)
-    assert ok.asset.kind == "mesh" and ok.points.points.shape == (256, 3)
-    assert ok.sdf.values.shape == (16, 16, 16)
     # Errors the worker finds come back with their field.
     with pytest.raises(ObjectError) as e:
         Workers(timeout_s=60, memory_bytes=2**30).run(
