@@ -166,11 +166,13 @@ def choose_reference(counts: torch.Tensor) -> torch.Tensor:
 def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = EPSILON1,
               eps2: float = CONTACT, markers: torch.Tensor | None = None,
               scale: torch.Tensor | None = None, distance: torch.Tensor | None = None,
-              capsules: Capsules | None = None) -> torch.Tensor:
+              capsules: Capsules | None = None, world: torch.Tensor | None = None
+              ) -> torch.Tensor:
     """(B,) bool: penetration below eps1 and, in every frame, some marker within eps2.
     ``markers`` (B, T, M, 3) or their ``distance`` to the object (B, T, M), ``scale`` (B,),
-    the body's size, and its ``capsules``: when the caller has them."""
-    wp = object_points_world(m, points)
+    the body's size, its ``capsules`` and the object's points placed by m (``world``,
+    B, T, P, 3): when the caller has them."""
+    wp = object_points_world(m, points) if world is None else world
     depth = (-body.signed_distance(m.joints, wp, scale, capsules=capsules)).clamp(min=0) \
         .mean((1, 2))
     if distance is None:
@@ -278,10 +280,11 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
         every = body.markers(window, capsules=capsules)  # (R, H + F, M, 3)
         markers = every[:, PAST:]
         capsules = Capsules(capsules.a[:, PAST:], capsules.b[:, PAST:], capsules.r[:, PAST:])
-        distance = marker_object_distance(markers, object_points_world(fut, points))
+        world = object_points_world(fut, points)
+        distance = marker_object_distance(markers, world)
     with section("correction: gate"):
         todo = ~gate | ~plausible(body, fut, points, scale=scale, distance=distance,
-                                  capsules=capsules)
+                                  capsules=capsules, world=world)
         if not todo.any():
             return unchanged
     with section("correction: corrector"):
