@@ -126,7 +126,7 @@ def schemathesis_row(s: Service, cases: int, tmp: Path) -> Row:
            "-H", f"Authorization: Bearer {KEY}", "--report", "json",
            "--report-dir", str(report), "--no-color", "--request-timeout", "60",
            "--seed", "1", "--generation-database", "none", "-w", "2",
-           "--max-time", str(max(60, cases // 25))]
+           "--max-time", str(max(30, cases // 25))]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     found = sorted(report.glob("json-*.json"))
     if not found:
@@ -570,8 +570,10 @@ def soak_row(s: Service, clients: int, seconds: float) -> Row:
 
 def run(short: bool = False, tiny: bool = False, soak_s: float | None = None,
         cases: int | None = None) -> list[Row]:
-    cases = cases or (400 if short else 10_000)
-    soak_s = soak_s if soak_s is not None else (20.0 if short else 600.0)
+    # The short version's share of CI's test time (about 2.5 minutes of 16 in session 20 on an
+    # AMD EPYC, schemathesis 62 s of it, held by its time cap) is kept to about 1.5 minutes.
+    cases = cases or (250 if short else 10_000)
+    soak_s = soak_s if soak_s is not None else (12.0 if short else 600.0)
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="reliability-") as d:
         tmp = Path(d)
