@@ -13,6 +13,7 @@ tensor operation (``service/batcher.py`` says why).
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import logging
 import signal
 import threading
@@ -121,6 +122,9 @@ def main() -> None:
     # uvicorn runs on a thread of its own, so it leaves signals to this (main) thread.
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, server.handle_exit)
+    # `kill -USR1 <pid>`: every thread's stack to stderr, the service going on (for a
+    # process that does not stop or answer; tests/servers.py asks before it kills one).
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     http = threading.Thread(target=serve_http, name="http")
     http.start()
     # The main thread loads the model and then runs torch, all of it (service/batcher.py:

@@ -97,6 +97,10 @@ class Service:
             try:
                 self.proc.wait(30)
             except subprocess.TimeoutExpired:
+                # Its threads' stacks into its log first (service/__main__.py), so that a
+                # service that did not stop says where it was.
+                self.proc.send_signal(signal.SIGUSR1)
+                time.sleep(1)
                 self.proc.kill()
                 self.proc.wait()
         self.log.close()

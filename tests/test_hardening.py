@@ -13,6 +13,7 @@ import socket
 import struct
 import threading
 import time
+from pathlib import Path
 
 import grpc
 import httpx
@@ -198,6 +199,21 @@ def test_derivation_worker_enforces_its_time_and_memory_limits():
         Workers(timeout_s=60, memory_bytes=2**30).run(
             PointCloud(np.zeros((10, 3)), "flat"), 64, 8)
     assert e.value.field == "points"
+
+
+def test_sigusr1_writes_every_threads_stack_to_the_log_and_the_service_goes_on(client, stack):
+    """What tests/servers.py asks of a service that does not stop before it kills it."""
+    s = stack[0]
+    log = Path(s.log.name)
+    before = log.read_text()
+    s.proc.send_signal(signal.SIGUSR1)
+    end = time.monotonic() + 10
+    while "Thread 0x" not in log.read_text()[len(before):] and time.monotonic() < end:
+        time.sleep(0.1)
+    dump = log.read_text()[len(before):]
+    assert "Thread 0x" in dump and 'File "' in dump, dump[-2000:]
+    assert s.proc.poll() is None
+    assert client.get("/v2/health/ready").status_code == 200
 
 
 # 3. Work that outlives its client.
