@@ -570,8 +570,8 @@ def soak_row(s: Service, clients: int, seconds: float) -> Row:
 
 def run(short: bool = False, tiny: bool = False, soak_s: float | None = None,
         cases: int | None = None) -> list[Row]:
-    # The short version's share of CI's test time (about 2.5 minutes of 16 in session 20 on an
-    # AMD EPYC, schemathesis 62 s of it, held by its time cap) is kept to about 1.5 minutes.
+    # The short version's share of CI's test time: 142 s of 959 in session 20's CI on an AMD
+    # EPYC (schemathesis 62 s of it, held by its time cap), 110-120 s with these sizes.
     cases = cases or (250 if short else 10_000)
     soak_s = soak_s if soak_s is not None else (12.0 if short else 600.0)
     rows: list[Row] = []

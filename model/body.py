@@ -365,11 +365,7 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
     offsets), so that a near tie is decided as precisely as the direct formula would.
     """
     _, length = _segments(c, points)
-    rank = length - c.r[..., None, :]  # (..., N, K)
-    # The two least, by two minima (topk's selection here costs several times as much).
-    first = rank.argmin(-1, keepdim=True)
-    second = rank.scatter(-1, first, float("inf")).argmin(-1, keepdim=True)
-    best = torch.cat([first, second], -1)  # (..., N, 2)
+    best = (length - c.r[..., None, :]).topk(2, dim=-1, largest=False).indices  # (..., N, 2)
     shape = (*points.shape[:-1], c.a.shape[-2], 3)
     idx = best[..., None].expand(*best.shape, 3)
     a = c.a[..., None, :, :].expand(shape).gather(-2, idx)  # (..., N, 2, 3)

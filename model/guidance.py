@@ -187,7 +187,7 @@ def _nearest_pair(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     gives them): by each hand point's least first, which is several times cheaper here
     than a minimum with its index over the M x P."""
     per_hand = d.amin(-1)  # (B, F, M)
-    hand = per_hand.argmin(-1, keepdim=True)  # (B, F, 1): the first point to reach the least
+    hand = per_hand.argmin(-1, keepdim=True)  # (B, F, 1): the first hand point reaching it
     row = d.gather(2, hand[..., None].expand(-1, -1, 1, d.shape[-1]))[:, :, 0]  # (B, F, P)
     return per_hand.gather(-1, hand)[..., 0], hand[..., 0] * d.shape[-1] + row.argmin(-1)
 
