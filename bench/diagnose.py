@@ -8,6 +8,7 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py folds              # DDIM point forecast and stillness gate, 4 folds
     python bench/diagnose.py hold --runs runs/crossval/long6k  # the point forecast held, 4 folds
     python bench/diagnose.py ground             # the floor and foot skating on the ground truth
+    python bench/diagnose.py mirror --runs runs/crossval/w192 --folds 0 1  # mirror averaging
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
 Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
@@ -28,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from model import baselines  # noqa: E402
 from model.body import HAND_MARKERS, BodyConfig, CapsuleBody  # noqa: E402
 from model.data import default_data_root, omomo  # noqa: E402
-from model.data.windows import make_windows  # noqa: E402
+from model.data.windows import make_windows, mirror  # noqa: E402
 from model.diffusion.schedule import cosine  # noqa: E402
 from model.geometry import (  # noqa: E402
     FOOT_CONTACT_HEIGHT,
@@ -217,6 +218,60 @@ def folds(args) -> None:
     summarise(rows, "sampler / post-process")
 
 
+def mirror_averaged(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
+                    average: bool) -> Motion:
+    """The served point forecast (one DDIM step at temperature 0, the hold at 20 cm, no
+    correction) rolled out to ``horizon`` frames; with ``average``, every window is the mean
+    of the forecast and the mirror image of the forecast from the mirrored past (left and
+    right swapped, y reflected: ``model.data.windows.mirror``, the training's augmentation),
+    the object's rotation the one nearest the mean."""
+    import roma
+
+    kw = dict(steps=1, ddim=True, temperature=0.0, hold=0.2)
+    history, parts, made = past, [], 0
+    while made < horizon:
+        f = pred.predict_window(history, pts, **kw).future
+        if average:
+            mp, mpts = mirror(history, pts)
+            g = mirror(pred.predict_window(mp, mpts, **kw).future, mpts)[0]
+            f = Motion((f.joints + g.joints) / 2,
+                       roma.special_procrustes((f.object_rotation + g.object_rotation) / 2),
+                       (f.object_translation + g.object_translation) / 2)
+        parts.append(f)
+        history = history.cat(f).frame_slice(-PAST)
+        made += f.frames
+    return Motion.concat(parts, 1).frame_slice(0, horizon)
+
+
+def mirror_probe(args) -> None:
+    """Test-time mirror averaging of the point forecast against the plain one, at 25 frames
+    (windows every 10) and 100 (every 30), as the crossval table cuts them; MPJPE-H and
+    Trans. Err. in mm, the same windows for both."""
+    seqs = omomo.load_all(args.data / "omomo")
+    points = omomo.load_all_object_points(args.data / "omomo")
+    for k in args.folds:
+        pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
+        names = data_split(args.data, 4, k)["val"]
+        chosen = [s for s in seqs if s.name in names]
+        for horizon, stride in ((25, 10), (100, 30)):
+            w = make_windows(chosen, stride=stride, length=PAST + horizon)
+            past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
+            pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
+            figures = []
+            for average in (False, True):
+                m = Motion.concat([mirror_averaged(
+                    pred, Motion(past.joints[s:s + 64], past.object_rotation[s:s + 64],
+                                 past.object_translation[s:s + 64]), pts[s:s + 64], horizon,
+                    average) for s in range(0, len(w), 64)], 0)
+                figures.append((float(mm(m.joints, fut.joints, (1, 2)).mean()),
+                                float(mm(m.object_translation, fut.object_translation,
+                                         (1,)).mean())))
+            (j0, t0), (j1, t1) = figures
+            print(f"fold {k}, {horizon} frames, {len(w)} windows: plain {j0:.1f} / {t0:.1f}, "
+                  f"mirror-averaged {j1:.1f} / {t1:.1f} ({j1 / j0 - 1:+.1%} / "
+                  f"{t1 / t0 - 1:+.1%})", flush=True)
+
+
 def ground(args) -> None:
     """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high
     the capsule body's lowest point stands above z = 0, and how often its feet skate."""
@@ -242,15 +297,15 @@ def ground(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
-                                     "hold", "ground"])
+                                     "hold", "ground", "mirror"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
-                   help="the folds the hold probe reads")
+                   help="the folds the hold and mirror probes read")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
-     "folds": folds, "hold": hold, "ground": ground}[args.probe](args)
+     "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe}[args.probe](args)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ The service's own threads, in this process: the engine with its batcher on the m
 ``sub8_largebox_000`` while the box is held, 100 frames, the service's default steps
 (``--steps`` for others), the correction that
 ``--correction`` names (default ``both``, the served default), 1 and 5 samples) and
-encodes each window as the HTTP stream does (``json.dumps``). The code's named sections
+encodes each window as the HTTP stream does (``orjson.dumps``). The code's named sections
 (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
 markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy``, ``gradient``,
 ``floor``; ``sampler update``; ``window: prepare`` / ``finish``; ``frames to lists``;
@@ -26,12 +26,12 @@ code's small operations than they cost: a window took 3-4x as long under it.)
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import threading
 import time
 from pathlib import Path
 
+import orjson
 import torch
 
 from bench.output import emit, stamp
@@ -94,9 +94,10 @@ def main() -> int:
                     for item in engine.rollout(params):
                         t0 = time.perf_counter()
                         if isinstance(item, WindowOut):
-                            json.dumps({"type": "window", "frames": item.frames,
-                                        "diagnostics": item.diagnostics},
-                                       separators=(",", ":"), allow_nan=False)
+                            orjson.dumps({"type": "window", "index": item.index,
+                                          "first_frame": item.first_frame,
+                                          "frames": item.frames,
+                                          "diagnostics": item.diagnostics})
                         spent += time.perf_counter() - t0
                     return spent
 
