@@ -310,7 +310,9 @@ class GuidanceConfig:
     # only (t = 0), two Gauss-Newton steps that would each remove a depth (rate 2), the
     # object's points pushed 1 cm out of the body at 16 times the weight of the other terms,
     # the hand pulled onto the object (weight 4) in every frame where the past ends holding
-    # it or the forecast brings a hand within 5 cm of it, each joint clamped above the floor.
+    # it or the forecast brings a hand within 5 cm of it, each joint clamped above the floor;
+    # then (session 21, all four folds) the object pushed rigidly out of the body in three
+    # Gauss-Newton steps, the hands that touch it carried along.
     weights: Weights = field(default_factory=lambda: Weights(object_into_body=16.0,
                                                              contact=4.0))
     max_t: int = 0
@@ -322,8 +324,8 @@ class GuidanceConfig:
     rate: float = 2.0  # the share of the Gauss-Newton step taken (``GuidanceHook.rate``)
     points: int = HOOK_POINTS  # how many of the request's object points the energy sees
     whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
-    push: int = 0  # at the last guided step, this many ``push_out`` iterations (0: none)
-    carry: int = 0  # 1: the push moves the wrists of the hands that touch the object with it
+    push: int = 3  # at the last guided step, this many ``push_out`` iterations (0: none)
+    carry: int = 1  # 1: the push moves the wrists of the hands that touch the object with it
 
     def __post_init__(self) -> None:
         bad = [f"{k}={getattr(self, k)}" for k, ok in (
