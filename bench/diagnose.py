@@ -42,6 +42,7 @@ from model.geometry import (  # noqa: E402
 from model.hoi import JOINT, PAST, Motion, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
 from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
+from model.tasks.evaluate import Sampler, forecast_diffusion  # noqa: E402
 from model.tasks.train import data_split  # noqa: E402
 
 
@@ -218,25 +219,24 @@ def folds(args) -> None:
     summarise(rows, "sampler / post-process")
 
 
-def mirror_averaged(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int,
-                    average: bool) -> Motion:
+def mirror_averaged(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int) -> Motion:
     """The served point forecast (one DDIM step at temperature 0, the hold at 20 cm, no
-    correction) rolled out to ``horizon`` frames; with ``average``, every window is the mean
-    of the forecast and the mirror image of the forecast from the mirrored past (left and
-    right swapped, y reflected: ``model.data.windows.mirror``, the training's augmentation),
-    the object's rotation the one nearest the mean."""
+    correction) rolled out to ``horizon`` frames, every window the mean of the forecast and
+    the mirror image of the forecast from the mirrored past (left and right swapped, y
+    reflected: ``model.data.windows.mirror``, the training's augmentation), the object's
+    rotation the one nearest the mean."""
     import roma
 
-    kw = dict(steps=1, ddim=True, temperature=0.0, hold=0.2)
     history, parts, made = past, [], 0
     while made < horizon:
-        f = pred.predict_window(history, pts, **kw).future
-        if average:
-            mp, mpts = mirror(history, pts)
-            g = mirror(pred.predict_window(mp, mpts, **kw).future, mpts)[0]
-            f = Motion((f.joints + g.joints) / 2,
-                       roma.special_procrustes((f.object_rotation + g.object_rotation) / 2),
-                       (f.object_translation + g.object_translation) / 2)
+        f = pred.predict_window(history, pts, steps=1, ddim=True, temperature=0.0,
+                                hold=0.2).future
+        mp, mpts = mirror(history, pts)
+        g = mirror(pred.predict_window(mp, mpts, steps=1, ddim=True, temperature=0.0,
+                                       hold=0.2).future, mpts)[0]
+        f = Motion((f.joints + g.joints) / 2,
+                   roma.special_procrustes((f.object_rotation + g.object_rotation) / 2),
+                   (f.object_translation + g.object_translation) / 2)
         parts.append(f)
         history = history.cat(f).frame_slice(-PAST)
         made += f.frames
@@ -257,16 +257,15 @@ def mirror_probe(args) -> None:
             w = make_windows(chosen, stride=stride, length=PAST + horizon)
             past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
             pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
-            figures = []
-            for average in (False, True):
-                m = Motion.concat([mirror_averaged(
-                    pred, Motion(past.joints[s:s + 64], past.object_rotation[s:s + 64],
-                                 past.object_translation[s:s + 64]), pts[s:s + 64], horizon,
-                    average) for s in range(0, len(w), 64)], 0)
-                figures.append((float(mm(m.joints, fut.joints, (1, 2)).mean()),
-                                float(mm(m.object_translation, fut.object_translation,
-                                         (1,)).mean())))
-            (j0, t0), (j1, t1) = figures
+            plain = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0,
+                                       sampler=Sampler(ddim=True, temperature=0.0, hold=0.2))
+            averaged = Motion.concat([mirror_averaged(
+                pred, Motion(past.joints[s:s + 64], past.object_rotation[s:s + 64],
+                             past.object_translation[s:s + 64]), pts[s:s + 64], horizon)
+                for s in range(0, len(w), 64)], 0)
+            (j0, t0), (j1, t1) = ((float(mm(m.joints, fut.joints, (1, 2)).mean()),
+                                   float(mm(m.object_translation, fut.object_translation,
+                                            (1,)).mean())) for m in (plain, averaged))
             print(f"fold {k}, {horizon} frames, {len(w)} windows: plain {j0:.1f} / {t0:.1f}, "
                   f"mirror-averaged {j1:.1f} / {t1:.1f} ({j1 / j0 - 1:+.1%} / "
                   f"{t1 / t0 - 1:+.1%})", flush=True)
