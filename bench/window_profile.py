@@ -12,7 +12,8 @@ The service's own threads, in this process: the engine with its batcher on the m
 encodes each window as the HTTP stream does (``orjson.dumps``). The code's named sections
 (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
 markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy``, ``gradient``,
-``floor``; ``sampler update``; ``window: prepare`` / ``finish``; ``frames to lists``;
+``floor``, ``push out``, ``carry``; ``sampler update``; ``window: prepare`` / ``finish``;
+``frames to lists``;
 ``plausibility``, the window's diagnostics) are timed on the torch thread; "hand-offs and
 waits" is the request's wall time less all of those and the JSON: the batcher's queue and
 bookkeeping and the threads' hand-offs. ``--clients K``: instead of 1 and 5 samples, one
@@ -43,7 +44,8 @@ from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
           "correction: corrector", "correction: blend", "guidance: energy",
-          "guidance: gradient", "guidance: floor", "sampler update", "window: prepare",
+          "guidance: gradient", "guidance: floor", "guidance: push out",
+          "guidance: carry", "sampler update", "window: prepare",
           "window: finish", "frames to lists", "plausibility")
 TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",
        "frames to lists", "plausibility")
@@ -132,7 +134,7 @@ def main() -> int:
     engine.batcher.serve()
     if failure:
         raise failure[0]
-    names = (*TOP[:2], *LABELS[2:9], *TOP[2:], "JSON", "hand-offs and waits")
+    names = (*TOP[:2], *LABELS[2:11], *TOP[2:], "JSON", "hand-offs and waits")
     second = f"{args.clients} clients at once" if args.clients else "5 samples"
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "

@@ -413,6 +413,47 @@ def capsule_sdf_below_and_capsule(c: Capsules, points: torch.Tensor, ceiling: fl
                                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """``capsule_sdf_below``'s values (..., N) and, for each, the index (..., N) into the K
     capsules of the capsule that decides it (any where the value is ``ceiling``)."""
+    lead, n = points.shape[:-2], points.shape[-2]
+    near = _near_capsules(c, points, ceiling)
+    if near is None:
+        return (points.new_full((*lead, n), ceiling),
+                torch.zeros((*lead, n), dtype=torch.long, device=points.device))
+    p, sub, valid, pick = near
+    _, length = _segments(sub, p)  # (L, N, K')
+    d, best = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling).min(-1)
+    capsule = pick.gather(-1, best)  # (L, N): back to the K capsules' indices
+    return d.clamp(max=ceiling).reshape(*lead, n), capsule.reshape(*lead, n)
+
+
+def capsule_sdf_and_normal_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0
+                                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``capsule_sdf_and_normal`` (..., N) and (..., N, 3) where the distance is below
+    ``ceiling`` (m), measured only against the capsules that come that near each set of
+    points (as ``capsule_sdf_below``): there the same values as ``capsule_sdf_and_normal``
+    (the capsule that decides a point below ``ceiling`` is always among those measured);
+    elsewhere a distance of at least ``ceiling`` (+inf where no capsule comes near the set)
+    and a normal not meant to be used."""
+    lead, n = points.shape[:-2], points.shape[-2]
+    near = _near_capsules(c, points, ceiling, least=2)  # the two that it ranks
+    if near is None:
+        return points.new_full((*lead, n), math.inf), torch.zeros_like(points)
+    p, sub, valid, _ = near
+    # A capsule padded in where a set has fewer near ones than the widest: of radius -inf, so
+    # no point's distance to it (+inf) is ever the least.
+    sub = Capsules(sub.a, sub.b, sub.r.masked_fill(~valid, -math.inf))
+    d, normal = capsule_sdf_and_normal(sub, p)
+    return d.reshape(*lead, n), normal.reshape(*lead, n, 3)
+
+
+def _near_capsules(c: Capsules, points: torch.Tensor, ceiling: float, least: int = 1
+                   ) -> tuple[torch.Tensor, Capsules, torch.Tensor, torch.Tensor] | None:
+    """For each set of points (..., N, 3) (one frame's object), bounded by a sphere, the
+    capsules that come within ``ceiling`` of that sphere (those of the hands that hold it, not
+    the 24 of the body), padded to the most any set needs: the points (L, N, 3), those
+    capsules (L, K'), which of them are near (L, K') and their indices into the K (L, K');
+    None where no set has any; at least ``least`` capsules (or all K), near or not.
+    A capsule left out is farther than ``ceiling`` from every
+    point of its set, so it cannot decide a distance below it."""
     lead, n, k = points.shape[:-2], points.shape[-2], c.a.shape[-2]
     rows = math.prod(lead)
     p = points.reshape(rows, n, 3)
@@ -424,16 +465,12 @@ def capsule_sdf_below_and_capsule(c: Capsules, points: torch.Tensor, ceiling: fl
     near = capsules_near(Capsules(a, b, r), centre[:, 0], reach + ceiling)  # (L, K)
     width = int(near.sum(-1).max()) if rows else 0
     if width == 0:
-        return (points.new_full((*lead, n), ceiling),
-                torch.zeros((*lead, n), dtype=torch.long, device=points.device))
+        return None
+    width = min(k, max(width, least))
     pick = near.to(torch.int8).argsort(dim=-1, descending=True, stable=True)[:, :width]  # (L, K')
-    valid = near.gather(-1, pick)
     sub = Capsules(a.gather(1, pick[..., None].expand(-1, -1, 3)),
                    b.gather(1, pick[..., None].expand(-1, -1, 3)), r.gather(-1, pick))
-    _, length = _segments(sub, p)  # (L, N, K')
-    d, best = (length - sub.r[:, None]).masked_fill(~valid[:, None], ceiling).min(-1)
-    capsule = pick.gather(-1, best)  # (L, N): back to the K capsules' indices
-    return d.clamp(max=ceiling).reshape(*lead, n), capsule.reshape(*lead, n)
+    return p, sub, near.gather(-1, pick), pick
 
 
 def surface_capsule() -> torch.Tensor:

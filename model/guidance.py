@@ -29,7 +29,7 @@ from model.body import (
     SURFACE_PER_CAPSULE,
     CapsuleBody,
     Capsules,
-    capsule_sdf_and_normal,
+    capsule_sdf_and_normal_below,
     capsule_sdf_below_and_capsule,
 )
 from model.correction import (
@@ -257,8 +257,11 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
     moved = False
     eye = torch.eye(3, dtype=t.dtype)
     for _ in range(iterations):
-        d, normal = capsule_sdf_and_normal(
-            c, object_points_world(Motion(m.joints, m.object_rotation, t), points))  # (B, F, P)
+        # Only the capsules that come within the margin of the frame's object: the same
+        # depths and normals where it matters (``capsule_sdf_and_normal_below``).
+        d, normal = capsule_sdf_and_normal_below(
+            c, object_points_world(Motion(m.joints, m.object_rotation, t), points),
+            margin)  # (B, F, P)
         short = (margin - d).clamp(min=0)  # how far each point must move out
         if not bool((short > 0).any()):
             break
@@ -517,22 +520,23 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                 moved |= changed
                 fut = torch.where(changed[:, None, None], lifted.to_features(), fut)
     if bool(push.any()):
+        m = Motion.from_features(fut)
         with section("guidance: push out"):
-            m = Motion.from_features(fut)
             pushed = push_out(first.body, m, points, c.margin, c.push)
-            if pushed is not m and c.carry:
+        if pushed is not m and c.carry:
+            with section("guidance: carry"):
                 pushed = carry_hands(first.body, m, pushed, points, scale)
-            if pushed is not m:
-                changed = push & (pushed.object_translation != m.object_translation
-                                  ).flatten(1).any(1)
-                moved |= changed
-                # Only the translation's and the joints' features: the rotation's stay as
-                # they were.
-                fut = fut.clone()
-                fut[..., TRANSLATION_FEATURES] = torch.where(
-                    changed[:, None, None], pushed.object_translation, m.object_translation)
-                fut[..., :HUMAN_DIMS] = torch.where(
-                    changed[:, None, None], pushed.joints.flatten(2), m.joints.flatten(2))
+        if pushed is not m:
+            changed = push & (pushed.object_translation != m.object_translation
+                              ).flatten(1).any(1)
+            moved |= changed
+            # Only the translation's and the joints' features: the rotation's stay as
+            # they were.
+            fut = fut.clone()
+            fut[..., TRANSLATION_FEATURES] = torch.where(
+                changed[:, None, None], pushed.object_translation, m.object_translation)
+            fut[..., :HUMAN_DIMS] = torch.where(
+                changed[:, None, None], pushed.joints.flatten(2), m.joints.flatten(2))
     out = []
     start = 0
     for (h, x0, info), n in zip(calls, sizes, strict=True):

@@ -13,6 +13,7 @@ from model.body import (
     Capsules,
     capsule_sdf,
     capsule_sdf_and_normal,
+    capsule_sdf_and_normal_below,
     capsule_sdf_below,
     skeleton_size,
 )
@@ -104,6 +105,53 @@ def test_capsule_sdf_and_normal_is_the_nearest_capsule_by_the_direct_formula(joi
     again, normal_again = capsule_sdf_and_normal(twice, pts)
     torch.testing.assert_close(again, want, atol=1e-9, rtol=0)
     torch.testing.assert_close(normal_again, normal, atol=1e-9, rtol=0)
+
+
+def _direct_sdf_and_normal(c, pts):
+    """The least distance and its capsule's outward normal, by each capsule's offset from
+    the point (the direct formula; capsules (..., K), points (..., N, 3))."""
+    ab = c.b - c.a
+    ap = pts[..., :, None, :] - c.a[..., None, :, :]  # (..., N, K, 3)
+    t = ((ap * ab[..., None, :, :]).sum(-1) / (ab * ab).sum(-1)[..., None, :]).clamp(0, 1)
+    offset = ap - t[..., None] * ab[..., None, :, :]
+    d = offset.norm(dim=-1) - c.r[..., None, :]
+    best = d.argmin(-1)
+    off = offset.gather(-2, best[..., None, None].expand(*best.shape, 1, 3))[..., 0, :]
+    return d.gather(-1, best[..., None])[..., 0], off / off.norm(dim=-1, keepdim=True)
+
+
+@pytest.mark.parametrize("ceiling", [0.0, 0.01, 0.2])
+def test_capsule_sdf_and_normal_below_is_the_direct_formula_below_its_ceiling(joints, ceiling):
+    """Measuring only the capsules near each frame's object gives, wherever the distance is
+    below the ceiling, the distance and normal of the nearest capsule by the direct formula
+    (float64), and at least the ceiling elsewhere: each frame's box through the chest, at a
+    hand, beside the body, far off."""
+    c = CapsuleBody().capsules(joints.double())  # (1, 20, K)
+    g = torch.Generator().manual_seed(0)
+    box = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) \
+        * torch.tensor([0.5, 0.4, 0.3], dtype=torch.float64)
+    centres = torch.stack([torch.tensor([0.0, 0.0, 1.2]), c.b[0, 0, 10].float(), torch.tensor(
+        [0.45, 0.0, 1.0]), torch.tensor([4.0, 4.0, 1.0])]).double()[torch.arange(20) % 4]
+    pts = (box[None] + centres[:, None])[None]  # (1, 20, 300, 3)
+    want, want_normal = _direct_sdf_and_normal(c, pts)
+    got, normal = capsule_sdf_and_normal_below(c, pts, ceiling)
+    below = want < ceiling
+    assert below.any() and (want < 0).any() and (want[0, 3::4] > ceiling).all()
+    torch.testing.assert_close(got[below], want[below], atol=1e-9, rtol=0)
+    torch.testing.assert_close(normal[below], want_normal[below], atol=1e-9, rtol=0)
+    assert (got[~below] >= ceiling).all()
+    assert (capsule_sdf_and_normal_below(c, pts + 100.0, ceiling)[0] == math.inf).all()
+
+
+def test_capsule_sdf_and_normal_below_with_one_capsule_near():
+    """A set of points near one capsule of two (the other far off): that capsule's distance
+    and normal (the ranking of two still has two to rank)."""
+    c = Capsules(torch.tensor([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]]),
+                 torch.tensor([[0.0, 0.0, 1.0], [5.0, 0.0, 1.0]]), torch.tensor([0.1, 0.1]))
+    pts = torch.tensor([[0.05, 0.0, 0.5], [0.0, 0.15, 0.2]])  # 5 cm inside, 5 cm out
+    d, normal = capsule_sdf_and_normal_below(c, pts, 0.1)
+    torch.testing.assert_close(d, torch.tensor([-0.05, 0.05]))
+    torch.testing.assert_close(normal, torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
 
 
 def test_sdf_gradient_flows_to_joints(joints):
