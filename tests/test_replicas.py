@@ -55,7 +55,12 @@ def test_a_replica_killed_mid_stream_is_resumed_on_the_next(tmp_path, redis_url,
             theirs: list = []
             watcher = threading.Thread(target=lambda: theirs.extend(bystander.stream(
                 past, obj, horizon=150, samples=2, steps=40)))
-            kw = {"horizon": 150, "samples": 2, "steps": 40, "seed": 5}
+            # No correction: guidance's thresholds (a hand within reach of the object is
+            # carried with it, a point within the margin pushed) turn a rounding-sized
+            # difference into a millimetre one now and then (1.0-1.5 mm at one wrist on an AMD
+            # EPYC, session 22); and a resumed request that lost its options would get the
+            # default correction, which this then tells apart.
+            kw = {"horizon": 150, "samples": 2, "steps": 40, "seed": 5, "correction": "none"}
             stream = c.stream(past, obj, **kw)
             got = []
             with caplog.at_level(logging.INFO, "interdiff_client.client"):
