@@ -219,6 +219,10 @@ def folds(args) -> None:
     summarise(rows, "sampler / post-process")
 
 
+# The served point forecast's sampler (no correction), both arms of the mirror probe.
+POINT_FORECAST = Sampler(ddim=True, temperature=0.0, hold=0.2)
+
+
 def mirror_averaged(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int) -> Motion:
     """The served point forecast (one DDIM step at temperature 0, the hold at 20 cm, no
     correction) rolled out to ``horizon`` frames, every window the mean of the forecast and
@@ -227,13 +231,13 @@ def mirror_averaged(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: i
     rotation the one nearest the mean."""
     import roma
 
+    s = POINT_FORECAST
+    kw = dict(steps=1, ddim=s.ddim, temperature=s.temperature, hold=s.hold)
     history, parts, made = past, [], 0
     while made < horizon:
-        f = pred.predict_window(history, pts, steps=1, ddim=True, temperature=0.0,
-                                hold=0.2).future
+        f = pred.predict_window(history, pts, **kw).future
         mp, mpts = mirror(history, pts)
-        g = mirror(pred.predict_window(mp, mpts, steps=1, ddim=True, temperature=0.0,
-                                       hold=0.2).future, mpts)[0]
+        g = mirror(pred.predict_window(mp, mpts, **kw).future, mpts)[0]
         f = Motion((f.joints + g.joints) / 2,
                    roma.special_procrustes((f.object_rotation + g.object_rotation) / 2),
                    (f.object_translation + g.object_translation) / 2)
@@ -258,7 +262,7 @@ def mirror_probe(args) -> None:
             past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
             pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
             plain = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0,
-                                       sampler=Sampler(ddim=True, temperature=0.0, hold=0.2))
+                                       sampler=POINT_FORECAST)
             averaged = Motion.concat([mirror_averaged(
                 pred, Motion(past.joints[s:s + 64], past.object_rotation[s:s + 64],
                              past.object_translation[s:s + 64]), pts[s:s + 64], horizon)

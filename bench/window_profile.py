@@ -13,11 +13,10 @@ encodes each window as the HTTP stream does (``orjson.dumps``). The code's named
 (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
 markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy``, ``gradient``,
 ``floor``, ``push out``, ``carry``; ``sampler update``; ``window: prepare`` / ``finish``;
-``frames to lists``;
-``plausibility``, the window's diagnostics) are timed on the torch thread; "hand-offs and
-waits" is the request's wall time less all of those and the JSON: the batcher's queue and
-bookkeeping and the threads' hand-offs. ``--clients K``: instead of 1 and 5 samples, one
-sample from one client thread against K client threads at once (each sending
+``frames to lists``; ``plausibility``, the window's diagnostics) are timed on the torch
+thread; "hand-offs and waits" is the request's wall time less all of those and the JSON: the
+batcher's queue and bookkeeping and the threads' hand-offs. ``--clients K``: instead of 1
+and 5 samples, one sample from one client thread against K client threads at once (each sending
 ``--requests``), every section per window served (its total over all requests / their
 windows), so the two columns' wall rows are the inverse throughputs, without HTTP. (The
 torch profiler adds more to each of this
@@ -134,7 +133,8 @@ def main() -> int:
     engine.batcher.serve()
     if failure:
         raise failure[0]
-    names = (*TOP[:2], *LABELS[2:11], *TOP[2:], "JSON", "hand-offs and waits")
+    within = [k for k in LABELS if k.startswith(("correction", "guidance"))]
+    names = (*TOP[:2], *within, *TOP[2:], "JSON", "hand-offs and waits")
     second = f"{args.clients} clients at once" if args.clients else "5 samples"
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
@@ -148,8 +148,7 @@ def main() -> int:
     one_, two = results[0], results[1]
     for k in names:
         a, b = one_[k], two[k]
-        label = f"  within hooks: {k.split(': ')[1]}" \
-            if k.startswith(("correction", "guidance")) else k
+        label = f"  within hooks: {k.split(': ')[1]}" if k in within else k
         lines.append(f"| {label} | {a:.1f} | {a / one_['wall']:.0%} | {b:.1f} | "
                      f"{b / two['wall']:.0%} |")
     lines.append(f"| whole window (wall) | {one_['wall']:.1f} | 100% | "

@@ -451,9 +451,9 @@ def _near_capsules(c: Capsules, points: torch.Tensor, ceiling: float, least: int
     capsules that come within ``ceiling`` of that sphere (those of the hands that hold it, not
     the 24 of the body), padded to the most any set needs: the points (L, N, 3), those
     capsules (L, K'), which of them are near (L, K') and their indices into the K (L, K');
-    None where no set has any; at least ``least`` capsules (or all K), near or not.
-    A capsule left out is farther than ``ceiling`` from every
-    point of its set, so it cannot decide a distance below it."""
+    None where no set has any; at least ``least`` capsules (or all K), near or not. A
+    capsule left out is farther than ``ceiling`` from every point of its set, so it cannot
+    decide a distance below it."""
     lead, n, k = points.shape[:-2], points.shape[-2], c.a.shape[-2]
     rows = math.prod(lead)
     p = points.reshape(rows, n, 3)

@@ -78,35 +78,6 @@ def test_capsule_sdf_below_is_the_sdf_clipped_at_its_ceiling(joints, ceiling):
     assert (far == ceiling).all()
 
 
-def test_capsule_sdf_and_normal_is_the_nearest_capsule_by_the_direct_formula(joints):
-    """The union SDF and normal equal, per point, those of the capsule with the least
-    distance measured directly (offset from the segment, float64): on the body's capsules
-    with points all around it, and where two capsules are the same (an exact tie)."""
-    c = CapsuleBody().capsules(joints[:, :3].double())  # (1, 3, K)
-    g = torch.Generator().manual_seed(2)
-    pts = (torch.rand(1, 3, 500, 3, generator=g, dtype=torch.float64) - 0.5) \
-        * torch.tensor([1.2, 1.2, 2.0], dtype=torch.float64) + torch.tensor(
-            [0.0, 0.0, 1.0], dtype=torch.float64)
-    ab = c.b - c.a  # (1, 3, K, 3)
-    ap = pts[:, :, :, None] - c.a[:, :, None]  # (1, 3, N, K, 3)
-    t = ((ap * ab[:, :, None]).sum(-1) / (ab * ab).sum(-1)[:, :, None]).clamp(0, 1)
-    offset = ap - t[..., None] * ab[:, :, None]
-    d = offset.norm(dim=-1) - c.r[:, :, None]  # (1, 3, N, K)
-    best = d.argmin(-1)
-    want = d.gather(-1, best[..., None])[..., 0]
-    off = offset.gather(-2, best[..., None, None].expand(-1, -1, -1, 1, 3))[..., 0, :]
-    got, normal = capsule_sdf_and_normal(c, pts)
-    torch.testing.assert_close(got, want, atol=1e-9, rtol=0)
-    torch.testing.assert_close(normal, off / off.norm(dim=-1, keepdim=True), atol=1e-9, rtol=0)
-    assert (got < 0).any() and (got > 0).any()
-    # The first capsule twice: every point's two best are a tie at the same distance.
-    twice = Capsules(torch.cat([c.a[..., :1, :], c.a], -2), torch.cat([c.b[..., :1, :], c.b], -2),
-                     torch.cat([c.r[..., :1], c.r], -1))
-    again, normal_again = capsule_sdf_and_normal(twice, pts)
-    torch.testing.assert_close(again, want, atol=1e-9, rtol=0)
-    torch.testing.assert_close(normal_again, normal, atol=1e-9, rtol=0)
-
-
 def _direct_sdf_and_normal(c, pts):
     """The least distance and its capsule's outward normal, by each capsule's offset from
     the point (the direct formula; capsules (..., K), points (..., N, 3))."""
@@ -120,6 +91,28 @@ def _direct_sdf_and_normal(c, pts):
     return d.gather(-1, best[..., None])[..., 0], off / off.norm(dim=-1, keepdim=True)
 
 
+def test_capsule_sdf_and_normal_is_the_nearest_capsule_by_the_direct_formula(joints):
+    """The union SDF and normal equal, per point, those of the capsule with the least
+    distance measured directly (offset from the segment, float64): on the body's capsules
+    with points all around it, and where two capsules are the same (an exact tie)."""
+    c = CapsuleBody().capsules(joints[:, :3].double())  # (1, 3, K)
+    g = torch.Generator().manual_seed(2)
+    pts = (torch.rand(1, 3, 500, 3, generator=g, dtype=torch.float64) - 0.5) \
+        * torch.tensor([1.2, 1.2, 2.0], dtype=torch.float64) + torch.tensor(
+            [0.0, 0.0, 1.0], dtype=torch.float64)
+    want, want_normal = _direct_sdf_and_normal(c, pts)
+    got, normal = capsule_sdf_and_normal(c, pts)
+    torch.testing.assert_close(got, want, atol=1e-9, rtol=0)
+    torch.testing.assert_close(normal, want_normal, atol=1e-9, rtol=0)
+    assert (got < 0).any() and (got > 0).any()
+    # The first capsule twice: every point's two best are a tie at the same distance.
+    twice = Capsules(torch.cat([c.a[..., :1, :], c.a], -2), torch.cat([c.b[..., :1, :], c.b], -2),
+                     torch.cat([c.r[..., :1], c.r], -1))
+    again, normal_again = capsule_sdf_and_normal(twice, pts)
+    torch.testing.assert_close(again, want, atol=1e-9, rtol=0)
+    torch.testing.assert_close(normal_again, normal, atol=1e-9, rtol=0)
+
+
 @pytest.mark.parametrize("ceiling", [0.0, 0.01, 0.2])
 def test_capsule_sdf_and_normal_below_is_the_direct_formula_below_its_ceiling(joints, ceiling):
     """Measuring only the capsules near each frame's object gives, wherever the distance is
@@ -130,8 +123,10 @@ def test_capsule_sdf_and_normal_below_is_the_direct_formula_below_its_ceiling(jo
     g = torch.Generator().manual_seed(0)
     box = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) \
         * torch.tensor([0.5, 0.4, 0.3], dtype=torch.float64)
-    centres = torch.stack([torch.tensor([0.0, 0.0, 1.2]), c.b[0, 0, 10].float(), torch.tensor(
-        [0.45, 0.0, 1.0]), torch.tensor([4.0, 4.0, 1.0])]).double()[torch.arange(20) % 4]
+    f64 = torch.float64
+    centres = torch.stack([torch.tensor([0.0, 0.0, 1.2], dtype=f64), c.b[0, 0, 10], torch.tensor(
+        [0.45, 0.0, 1.0], dtype=f64), torch.tensor([4.0, 4.0, 1.0], dtype=f64)])[
+        torch.arange(20) % 4]
     pts = (box[None] + centres[:, None])[None]  # (1, 20, 300, 3)
     want, want_normal = _direct_sdf_and_normal(c, pts)
     got, normal = capsule_sdf_and_normal_below(c, pts, ceiling)
