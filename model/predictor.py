@@ -24,6 +24,7 @@ from model.geometry import hand_object_distance, hold_until_touched
 from model.hoi import (
     FUTURE,
     PAST,
+    CanonicalFrame,
     Motion,
     canonical_frame,
     from_canonical,
@@ -111,6 +112,25 @@ def paced(past: Motion, future: Motion, pace: float) -> Motion:
     return resample(path, speed, future.frames + 1).frame_slice(1)
 
 
+def history_condition(context: Motion, frame: CanonicalFrame, normalizer: Normalizer,
+                      count: int, stride: int) -> torch.Tensor:
+    """A longer past's history tokens (B, K, D + 1), oldest first: of ``context`` (B, N >= H),
+    whose last H frames are the past, the frames ``stride``, 2 ``stride``, ... ``count``
+    ``stride`` before the past's first, in the past's canonical ``frame``, normalised, with a
+    last feature 1 where the frame is known: 0 (and zero features) where the context does not
+    reach back that far or the frame is not finite (NaN marks a frame before a recording's
+    start)."""
+    n = context.frames
+    idx = n - PAST - stride * torch.arange(count, 0, -1)  # (K,)
+    at = idx.clamp(min=0)
+    m = Motion(context.joints[:, at], context.object_rotation[:, at],
+               context.object_translation[:, at])
+    x = to_canonical(m, frame).to_features()  # (B, K, D)
+    known = (idx >= 0)[None] & torch.isfinite(x).all(-1)  # (B, K)
+    x = torch.where(known[..., None], normalizer.normalize(torch.nan_to_num(x)), 0.0)
+    return torch.cat([x, known[..., None].to(x.dtype)], -1)
+
+
 def subsample_points(points: torch.Tensor, count: int, generator: torch.Generator | None
                      ) -> torch.Tensor:
     """(B, P, 3) -> (B, count, 3): a seeded subset (with repeats if P < count)."""
@@ -133,6 +153,8 @@ class Predictor:
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
+        # The past frames a window reads (the last H, and a history's span before them).
+        self.context_frames = net.config.context_frames
         self._shapes: OrderedDict[tuple, torch.Tensor] = OrderedDict()
         self._shapes_lock = threading.Lock()
 
@@ -189,9 +211,14 @@ class Predictor:
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
         with torch.no_grad(), section("window: prepare"):
             assert past.frames >= PAST, f"need at least {PAST} past frames, got {past.frames}"
+            context = past.frame_slice(max(0, past.frames - self.context_frames))
             past = past.frame_slice(past.frames - PAST)
             frame = canonical_frame(past)
             past_c = to_canonical(past, frame)
+            c = self.network.config
+            history = history_condition(context, frame, self.normalizer, c.history,
+                                        c.history_stride).repeat_interleave(samples, 0) \
+                if c.history else None
             past_x = past_c.to_features().repeat_interleave(samples, 0)  # (B*S, H, D)
             feats = self.normalizer.normalize(past_x)
             target = self.target.bind(past_x)
@@ -205,7 +232,8 @@ class Predictor:
             contact = hand_object_distance(past_s, pts) if self.net.config.contact_inputs \
                 else None
             shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
-            job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb),
+            job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb,
+                                                                     history),
                                  shape,
                                  generator, x0_hook=hook, ddim=ddim, temperature=temperature)
         out = yield job
@@ -218,7 +246,8 @@ class Predictor:
             pasts = past.repeat(samples)
             if pace != 1:
                 future = paced(pasts, future, pace)
-            next_past = pasts.cat(future).frame_slice(-PAST)
+            known = context.repeat(samples) if self.context_frames > PAST else pasts
+            next_past = known.cat(future).frame_slice(-self.context_frames)
             next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
         return WindowResult(future, 0, 0, out.hook_steps,
                             reference=hook.reference_name() if hook else None,

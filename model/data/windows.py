@@ -81,20 +81,27 @@ class WindowSet:
                          self.sequence_index[idx], self.sequence_names)
 
 
-def make_windows(seqs: list[Sequence], stride: int = 1, length: int = WINDOW) -> WindowSet:
-    """Every window of ``length`` frames, starting every ``stride`` frames."""
+def make_windows(seqs: list[Sequence], stride: int = 1, length: int = WINDOW,
+                 lead: int = 0) -> WindowSet:
+    """Every window of ``length`` frames, starting every ``stride`` frames; with ``lead``,
+    each also carries the ``lead`` frames before its start (``lead + length`` frames), NaN
+    where they fall before the recording's first frame (not in contact)."""
     objects = tuple(sorted({s.object_name for s in seqs}))
     parts, obj, contact, seq_idx = [], [], [], []
     for k, s in enumerate(seqs):
         if len(s) < length:
             continue
-        starts = range(0, len(s) - length + 1, stride)
+        starts = range(lead, len(s) + lead - length + 1, stride)
         m = Motion.from_sequences([s])
-        idx = torch.stack([torch.arange(st, st + length) for st in starts])  # (n, length)
+        if lead:  # the lead frames before the recording's start: NaN
+            m = Motion.concat([Motion(torch.full((1, lead, *m.joints.shape[2:]), torch.nan),
+                                      torch.full((1, lead, 3, 3), torch.nan),
+                                      torch.full((1, lead, 3), torch.nan)), m], 1)
+        idx = torch.stack([torch.arange(st - lead, st + length) for st in starts])
         parts.append(Motion(m.joints[0][idx], m.object_rotation[0][idx],
                             m.object_translation[0][idx]))
         c = s.contact if s.contact is not None else torch.zeros(len(s), dtype=torch.bool)
-        contact.append(c[idx])
+        contact.append(torch.cat([torch.zeros(lead, dtype=torch.bool), c])[idx])
         obj.append(torch.full((len(idx),), objects.index(s.object_name)))
         seq_idx.append(torch.full((len(idx),), k))
     motion = Motion(torch.cat([p.joints for p in parts]),

@@ -1,9 +1,11 @@
 """The interaction denoiser: predicts the clean window x0 from a noisy one x_t.
 
 Encoder: a transformer over the H past frames, the object's shape embedding (PointNet)
-added to each. Decoder: a transformer over the H + F noisy frames with a timestep
-embedding, cross-attending to the encoder's output. Shape letters: B batch, T frames (H+F),
-D features per frame, P points, W width.
+added to each; optionally (``history``) also over K earlier frames, one every
+``history_stride``, each with a flag that says whether the caller's past reached back to
+it. Decoder: a transformer over the H + F noisy frames with a timestep embedding,
+cross-attending to the encoder's output. Shape letters: B batch, T frames (H+F), D features
+per frame, P points, W width.
 """
 
 from __future__ import annotations
@@ -43,6 +45,16 @@ class DenoiserConfig:
     contact_inputs: int = 0
     # What the output layer predicts: "x0", or "v" (model/diffusion/preconditioning.py).
     output: str = "x0"
+    # A longer past: this many earlier frames as extra encoder tokens, one every
+    # ``history_stride`` frames before the H past frames (frames -stride*K ... -stride of the
+    # past's first), each with a flag, 0 where the caller's past does not reach. 0: off.
+    history: int = 0
+    history_stride: int = 5
+
+    @property
+    def context_frames(self) -> int:
+        """The past frames the model reads: the H past frames and the history's span."""
+        return self.past + self.history * self.history_stride
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,14 +72,17 @@ CONFIGS = {
 @dataclass(frozen=True)
 class Condition:
     """What a window is conditioned on: past (B, H, D) normalised features, points (B, P, 3)
-    of the object, optionally contact (B, H, C) hand-object distances (m), and the points'
+    of the object, optionally contact (B, H, C) hand-object distances (m), the points'
     shape embedding (B, W) when it is known (``InteractionDenoiser.shape`` of each row's
-    points: an object's is the same in every window)."""
+    points: an object's is the same in every window), and the history (B, K, D + 1): the
+    earlier frames' normalised features and their known flag (``model.predictor.
+    history_condition``) for a model with ``history``."""
 
     past: torch.Tensor
     points: torch.Tensor
     contact: torch.Tensor | None = None
     shape: torch.Tensor | None = None
+    history: torch.Tensor | None = None
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -120,6 +135,9 @@ class InteractionDenoiser(nn.Module):
         self.past_in = nn.Linear(c.features + c.contact_inputs, c.width)
         self.x_in = nn.Linear(c.features, c.width)
         self.past_pos = nn.Parameter(torch.randn(c.past, c.width) * 0.02)
+        if c.history:
+            self.history_in = nn.Linear(c.features + 1, c.width)
+            self.history_pos = nn.Parameter(torch.randn(c.history, c.width) * 0.02)
         self.x_pos = nn.Parameter(torch.randn(c.past + c.future, c.width) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(c.width, c.width), nn.SiLU(),
                                    nn.Linear(c.width, c.width))
@@ -138,8 +156,18 @@ class InteractionDenoiser(nn.Module):
         self.out = nn.Linear(c.width, c.features)
 
     def encode(self, cond: Condition) -> torch.Tensor:
-        """Condition -> memory (B, H, W); depends on the past only, so once per window."""
-        return self.encode_past(self.past_inputs(cond), self.shape_of(cond))
+        """Condition -> memory (B, K + H, W); depends on the past only, so once per window."""
+        return self.encode_past(self.past_inputs(cond), self.shape_of(cond),
+                                *self.history_inputs(cond))
+
+    def history_inputs(self, cond: Condition) -> tuple[torch.Tensor, ...]:
+        """``(cond.history,)`` for a model with a history, checked; else ``()``."""
+        if not self.config.history:
+            return ()
+        b = cond.past.shape[0]
+        assert cond.history is not None and cond.history.shape == (
+            b, self.config.history, self.config.features + 1), "this model needs the history"
+        return (cond.history,)
 
     def shape_of(self, cond: Condition) -> torch.Tensor:
         """The condition's shape embedding (B, W): the one it carries, else its points'."""
@@ -156,9 +184,15 @@ class InteractionDenoiser(nn.Module):
             b, h, self.config.contact_inputs), "this model needs the contact inputs"
         return torch.cat([cond.past, cond.contact / CONTACT_SCALE], -1)
 
-    def encode_past(self, past: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
-        """``past_inputs`` (B, H, D + C) and the shape embedding (B, W) -> memory (B, H, W)."""
-        return self.encoder(self.past_in(past) + self.past_pos + shape[:, None])
+    def encode_past(self, past: torch.Tensor, shape: torch.Tensor,
+                    history: torch.Tensor | None = None) -> torch.Tensor:
+        """``past_inputs`` (B, H, D + C), the shape embedding (B, W) and, for a model with a
+        history, the history (B, K, D + 1) -> memory (B, K + H, W)."""
+        tokens = self.past_in(past) + self.past_pos + shape[:, None]
+        if history is not None:
+            earlier = self.history_in(history) + self.history_pos + shape[:, None]
+            tokens = torch.cat([earlier, tokens], 1)
+        return self.encoder(tokens)
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """x_t (B, T, D), t (B,) original timesteps, memory (B, H, W) -> x0 estimate (B, T, D)."""
@@ -191,8 +225,9 @@ class _EncodePast(nn.Module):
         super().__init__()
         self.net = net
 
-    def forward(self, past: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
-        return self.net.encode_past(past, shape)
+    def forward(self, past: torch.Tensor, shape: torch.Tensor,
+                history: torch.Tensor | None = None) -> torch.Tensor:
+        return self.net.encode_past(past, shape, history)
 
 
 class TracedDenoiser:
@@ -210,15 +245,18 @@ class TracedDenoiser:
             cond = Condition(torch.zeros(example_rows, c.past, c.features),
                              torch.zeros(example_rows, 64, 3),
                              torch.zeros(example_rows, c.past, c.contact_inputs)
-                             if c.contact_inputs else None)
-            past, shape = net.past_inputs(cond), net.shape(cond.points)
+                             if c.contact_inputs else None,
+                             history=torch.zeros(example_rows, c.history, c.features + 1)
+                             if c.history else None)
+            inputs = (net.past_inputs(cond), net.shape(cond.points), *net.history_inputs(cond))
             example = (torch.zeros(example_rows, c.past + c.future, c.features),
-                       torch.zeros(example_rows, dtype=torch.long), net.encode_past(past, shape))
+                       torch.zeros(example_rows, dtype=torch.long), net.encode_past(*inputs))
         self._decode = frozen_trace(_Decode(net), example)
-        self._encode_past = frozen_trace(_EncodePast(net), (past, shape))
+        self._encode_past = frozen_trace(_EncodePast(net), inputs)
 
     def encode(self, cond: Condition) -> torch.Tensor:
-        return self._encode_past(self.network.past_inputs(cond), self.network.shape_of(cond))
+        return self._encode_past(self.network.past_inputs(cond), self.network.shape_of(cond),
+                                 *self.network.history_inputs(cond))
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         return self._decode(x_t, t, memory)

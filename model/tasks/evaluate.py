@@ -200,8 +200,13 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
     rows: dict[str, dict[str, float]] = {}
     max_s = max(samples)
     for h in horizons:
-        w = make_windows(chosen, stride=stride if h <= 25 else long_stride, length=PAST + h)
-        past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
+        # A model with a longer past (a history) also reads the frames before each window's
+        # past (NaN before a recording's start); every other forecaster, the H past frames.
+        lead = pred.context_frames - PAST
+        w = make_windows(chosen, stride=stride if h <= 25 else long_stride, length=PAST + h,
+                         lead=lead)
+        context = w.motion.frame_slice(0, lead + PAST)
+        past, fut = w.motion.frame_slice(lead, lead + PAST), w.motion.frame_slice(lead + PAST)
         pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
         names = [w.object_names[i] for i in w.object_index]
         grids = [sdfs[n] for n in names] if sdfs and all(n in sdfs for n in names) else None
@@ -218,7 +223,7 @@ def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
             rows[f"{name}, {h} frames"] = {k: float(v.mean()) for k, v in m.items()}
         for variant, mode in modes.items():
             t0 = time.perf_counter()
-            f = forecast_variant(pred, past, pts, names, h, max_s, steps, seed, mode, sdfs,
+            f = forecast_variant(pred, context, pts, names, h, max_s, steps, seed, mode, sdfs,
                                  sampler)
             secs = time.perf_counter() - t0
             per = metrics.window_metrics(metrics.Forecast(f, max_s), fut, pts, body,

@@ -31,7 +31,13 @@ from model.hoi import (
     to_canonical,
 )
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
-from model.predictor import SHAPE_POINTS, Normalizer, Predictor, subsample_points
+from model.predictor import (
+    SHAPE_POINTS,
+    Normalizer,
+    Predictor,
+    history_condition,
+    subsample_points,
+)
 from model.training.data import TrainingData
 from model.training.trainer import ResumableTrainer
 
@@ -77,6 +83,10 @@ class TrainConfig:
     rollout_windows: int = 2
     rollout_batch: int = 32
     rollout_lr: float = 1e-4
+    # For a network with a history (``DenoiserConfig.history``): the share of training
+    # windows whose history is hidden (every flag 0), as for a caller who sends only the
+    # H frames the model needs.
+    history_drop: float = 0.25
     eval_every: int = 500
     eval_windows: int = 128
     eval_steps: int = 20
@@ -118,13 +128,15 @@ class DiffusionTrainer(ResumableTrainer):
         torch.manual_seed(cfg.seed)
         if cfg.rollout_weight and not 0 < cfg.rollout_from < cfg.steps:
             raise ValueError(f"rollout_from must be in (0, steps), got {cfg.rollout_from}")
+        self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
+        c = self.net_config
         self.data = TrainingData(data_root, split, cfg.seed, cfg.mirror_prob,
                                  (cfg.speed_low, cfg.speed_high), cfg.past_noise,
-                                 cfg.rollout_windows if cfg.rollout_weight else 0)
+                                 cfg.rollout_windows if cfg.rollout_weight else 0,
+                                 c.context_frames - c.past)
         feats = canonical_features(self.data.train_windows())
         self.normalizer = Normalizer.fit(feats)
         self.target = Target.fit(cfg.target, feats, PAST, cfg.damping, cfg.object_damping)
-        self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
         self.config_name = config_name
         self.net = InteractionDenoiser(self.net_config)
         self.schedule = cosine(self.net_config.num_train_timesteps)
@@ -137,14 +149,24 @@ class DiffusionTrainer(ResumableTrainer):
 
     def batch(self) -> tuple[torch.Tensor, Condition]:
         """(y0 (B, T, D) diffused target, its condition)."""
+        c = self.net_config
         m, pts = self.data.world_batch(self.cfg.batch)
+        lead = c.context_frames - c.past
+        context, m = m.frame_slice(0, lead + PAST), m.frame_slice(lead)
         x = canonical_features(m)
         y0 = self.target.encode(x, x[:, :PAST])
         past = self.normalizer.normalize(self.noisy_condition(x[:, :PAST]))
         pts = subsample_points(pts, SHAPE_POINTS, self.data.gen)
         contact = hand_object_distance(m.frame_slice(0, PAST), pts) \
-            if self.net_config.contact_inputs else None
-        return y0, Condition(past, pts, contact)
+            if c.contact_inputs else None
+        history = None
+        if c.history:
+            frame = canonical_frame(m.frame_slice(0, PAST))
+            history = history_condition(context, frame, self.normalizer, c.history,
+                                        c.history_stride)
+            hide = torch.rand(len(history), generator=self.data.gen) < self.cfg.history_drop
+            history = torch.where(hide[:, None, None], torch.zeros_like(history), history)
+        return y0, Condition(past, pts, contact, history=history)
 
     def noisy_condition(self, past: torch.Tensor) -> torch.Tensor:
         """The past features (B, H, D) the encoder sees: with ``condition_noise``, Gaussian
@@ -237,11 +259,12 @@ class DiffusionTrainer(ResumableTrainer):
         idx = torch.linspace(0, len(val) - 1, n).long()
         w = val.subset(idx)
         pts = self.data.points_of(val, idx)
-        r = self.predictor().predict_window(w.motion.frame_slice(0, PAST), pts,
+        lead = self.data.lead  # the val windows' frames before their past
+        r = self.predictor().predict_window(w.motion.frame_slice(0, lead + PAST), pts,
                                             steps=self.cfg.eval_steps, ddim=True,
                                             generator=torch.Generator().manual_seed(0))
-        m = metrics.window_metrics(metrics.Forecast(r.future, 1), w.motion.frame_slice(PAST),
-                                   pts, CapsuleBody())
+        m = metrics.window_metrics(metrics.Forecast(r.future, 1),
+                                   w.motion.frame_slice(lead + PAST), pts, CapsuleBody())
         return {k: float(m[k].mean()) for k in ("mpjpe_h", "trans_err", "rot_err")}
 
     def extra_state(self) -> dict:
