@@ -117,12 +117,13 @@ def default_steps(s: Settings, sampler: str, temperature: float) -> int:
 
 @dataclass(frozen=True)
 class ValidRequest:
-    """A checked request: the last H past frames, every default filled in."""
+    """A checked request: the last past frames the model reads (H, or up to
+    ``Engine.context_frames`` for a model with a longer past), every default filled in."""
 
     object_id: str
-    joints: np.ndarray  # (H, 22, 3)
-    object_rotation: np.ndarray  # (H, 4), unit quaternions
-    object_translation: np.ndarray  # (H, 3)
+    joints: np.ndarray  # (H', 22, 3)
+    object_rotation: np.ndarray  # (H', 4), unit quaternions
+    object_translation: np.ndarray  # (H', 3)
     horizon: int
     samples: int
     steps: int
@@ -308,6 +309,7 @@ class Engine:
             "limits": {"max_horizon": self.settings.max_horizon,
                        "max_samples": self.settings.max_samples,
                        "max_steps": self.settings.max_steps, "past_frames": PAST,
+                       "context_frames": self.context_frames(),
                        "window_frames": FUTURE},
             "defaults": {"horizon": self.settings.default_horizon,
                          "samples": self.settings.default_samples,
@@ -388,9 +390,15 @@ class Engine:
                 else float(p.pace))
         if not 0.0 < pace <= 1.0:  # NaN fails too
             raise InvalidArgument("pace", f"must be in (0, 1], got {pace}")
-        return ValidRequest(p.object_id, joints[-PAST:], rot[-PAST:] / norms[-PAST:, None],
-                             trans[-PAST:], horizon, samples, steps, correction, seed, sampler,
+        n = self.context_frames()  # the last H frames, and a longer past's before them
+        return ValidRequest(p.object_id, joints[-n:], rot[-n:] / norms[-n:, None],
+                             trans[-n:], horizon, samples, steps, correction, seed, sampler,
                              temperature, hold, pace)
+
+    def context_frames(self) -> int:
+        """The past frames the served model reads: H, or more for a model with a history
+        (``DenoiserConfig.history``)."""
+        return self.predictor.context_frames if self.predictor else PAST
 
     def _correction(self, value: bool | str | None) -> str:
         """A request's correction as one of CORRECTIONS (unset: the server's default)."""

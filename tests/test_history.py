@@ -156,3 +156,23 @@ def test_a_history_model_trains_and_evaluates_on_the_shared_data(data_root, tmp_
     # where the recording has them (a window that starts at a take's first frame has none).
     known = torch.cat(seen)
     assert int(known.max()) == LEAD + PAST and int(known.min()) == PAST
+
+
+def test_the_service_keeps_the_past_frames_a_history_model_reads(tmp_path):
+    import numpy as np
+
+    from service.engine import Engine, PredictParams
+    from service.settings import Settings
+
+    engine = Engine(Settings(redis_url=None, object_dir=tmp_path / "objects"))
+    try:
+        past = (np.random.default_rng(0).normal(size=(40, 22, 3)),
+                np.tile([0.0, 0, 0, 1], (40, 1)), np.zeros((40, 3)))
+        assert engine.validate(PredictParams("box", *past)).joints.shape[0] == PAST
+        engine.predictor = Predictor(InteractionDenoiser(CONFIG), _normalizer())
+        kept = engine.validate(PredictParams("box", *past)).joints
+        np.testing.assert_array_equal(kept, past[0][-(LEAD + PAST):])
+        short = engine.validate(PredictParams("box", *(a[-PAST - 2:] for a in past))).joints
+        assert short.shape[0] == PAST + 2  # all of a shorter past
+    finally:
+        engine.close()
