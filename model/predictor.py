@@ -114,19 +114,19 @@ def paced(past: Motion, future: Motion, pace: float) -> Motion:
 
 def history_condition(context: Motion, frame: CanonicalFrame, normalizer: Normalizer,
                       count: int, stride: int) -> torch.Tensor:
-    """A longer past's history tokens (B, K, D + 1), oldest first: of ``context`` (B, N >= H),
+    """A longer past's history tokens (B, E, D + 1), oldest first: of ``context`` (B, N >= H),
     whose last H frames are the past, the frames ``stride``, 2 ``stride``, ... ``count``
     ``stride`` before the past's first, in the past's canonical ``frame``, normalised, with a
     last feature 1 where the frame is known: 0 (and zero features) where the context does not
     reach back that far or the frame is not finite (NaN marks a frame before a recording's
     start)."""
     n = context.frames
-    idx = n - PAST - stride * torch.arange(count, 0, -1)  # (K,)
+    idx = n - PAST - stride * torch.arange(count, 0, -1)  # (E,)
     at = idx.clamp(min=0)
     m = Motion(context.joints[:, at], context.object_rotation[:, at],
                context.object_translation[:, at])
-    x = to_canonical(m, frame).to_features()  # (B, K, D)
-    known = (idx >= 0)[None] & torch.isfinite(x).all(-1)  # (B, K)
+    x = to_canonical(m, frame).to_features()  # (B, E, D)
+    known = (idx >= 0)[None] & torch.isfinite(x).all(-1)  # (B, E)
     x = torch.where(known[..., None], normalizer.normalize(torch.nan_to_num(x)), 0.0)
     return torch.cat([x, known[..., None].to(x.dtype)], -1)
 

@@ -15,9 +15,9 @@ from model.predictor import Normalizer, Predictor, history_condition
 from model.tasks.train import data_split
 from model.training.data import TrainingData
 
-K, STRIDE = 3, 4  # history tokens, frames between them
-CONFIG = dataclasses.replace(CONFIGS["tiny"], history=K, history_stride=STRIDE)
-LEAD = K * STRIDE
+TOKENS, STRIDE = 3, 4  # history tokens, frames between them
+CONFIG = dataclasses.replace(CONFIGS["tiny"], history=TOKENS, history_stride=STRIDE)
+LEAD = TOKENS * STRIDE
 
 
 def _motion(frames=PAST + LEAD + 30, rows=2):
@@ -34,23 +34,23 @@ def test_history_tokens_are_the_earlier_frames_in_the_past_frame_and_flag_the_un
     context = m.frame_slice(0, LEAD + PAST)
     past = context.frame_slice(LEAD)
     frame = canonical_frame(past)
-    h = history_condition(context, frame, _normalizer(), K, STRIDE)
-    assert h.shape == (2, K, FEATURE_DIMS + 1)
-    assert torch.equal(h[..., -1], torch.ones(2, K))
-    # Token k (oldest first) is frame LEAD - STRIDE * (K - k) of the context, framed by the
+    h = history_condition(context, frame, _normalizer(), TOKENS, STRIDE)
+    assert h.shape == (2, TOKENS, FEATURE_DIMS + 1)
+    assert torch.equal(h[..., -1], torch.ones(2, TOKENS))
+    # Token k (oldest first) is frame LEAD - STRIDE * (TOKENS - k) of the context, framed by the
     # past: its features over the normaliser's std of 2.
     want = to_canonical(context.frame_slice(0, LEAD), frame).to_features()[:, ::STRIDE] / 2
     torch.testing.assert_close(h[..., :-1], want)
     # A context that reaches back only 2 STRIDE frames: the oldest token is unknown, zero.
     short = context.frame_slice(LEAD - 2 * STRIDE)
-    hs = history_condition(short, frame, _normalizer(), K, STRIDE)
+    hs = history_condition(short, frame, _normalizer(), TOKENS, STRIDE)
     assert torch.equal(hs[:, 0], torch.zeros(2, FEATURE_DIMS + 1))
     torch.testing.assert_close(hs[:, 1:], h[:, 1:])
     # NaN frames (before a recording's start) are unknown as well, in the rows that have them.
     nan = Motion(context.joints.clone(), context.object_rotation.clone(),
                  context.object_translation.clone())
     nan.joints[1, :STRIDE + 1] = math.nan
-    hn = history_condition(nan, frame, _normalizer(), K, STRIDE)
+    hn = history_condition(nan, frame, _normalizer(), TOKENS, STRIDE)
     assert hn[..., -1].tolist() == [[1, 1, 1], [0, 0, 1]]
     assert torch.isfinite(hn).all() and torch.equal(hn[0], h[0])
 
@@ -134,9 +134,9 @@ def test_a_history_model_trains_and_evaluates_on_the_shared_data(data_root, tmp_
     main(["--data", str(data_root), "train", "diffusion", "--config", "tiny", "--run",
           str(tmp_path / "run"), "--ship", str(tmp_path / "ship.pt"), "--folds", "4", "--fold",
           "3", "steps=4", "eval_every=2", "batch=4", "eval_windows=4", "eval_steps=2",
-          f"history={K}", f"history_stride={STRIDE}"])
+          f"history={TOKENS}", f"history_stride={STRIDE}"])
     served = Predictor.load(tmp_path / "ship.pt")
-    assert served.network.config.history == K and served.context_frames == LEAD + PAST
+    assert served.network.config.history == TOKENS and served.context_frames == LEAD + PAST
     seen, window = [], Predictor.window
 
     def spy(self, past, points, **kw):

@@ -1,11 +1,11 @@
 """The interaction denoiser: predicts the clean window x0 from a noisy one x_t.
 
 Encoder: a transformer over the H past frames, the object's shape embedding (PointNet)
-added to each; optionally (``history``) also over K earlier frames, one every
+added to each; optionally (``history``) also over E earlier frames, one every
 ``history_stride``, each with a flag that says whether the caller's past reached back to
 it. Decoder: a transformer over the H + F noisy frames with a timestep embedding,
 cross-attending to the encoder's output. Shape letters: B batch, T frames (H+F), D features
-per frame, P points, W width.
+per frame, P points, W width, E history frames.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ class DenoiserConfig:
     # What the output layer predicts: "x0", or "v" (model/diffusion/preconditioning.py).
     output: str = "x0"
     # A longer past: this many earlier frames as extra encoder tokens, one every
-    # ``history_stride`` frames before the H past frames (frames -stride*K ... -stride of the
+    # ``history_stride`` frames before the H past frames (frames -stride*E ... -stride of the
     # past's first), each with a flag, 0 where the caller's past does not reach. 0: off.
     history: int = 0
     history_stride: int = 5
@@ -74,7 +74,7 @@ class Condition:
     """What a window is conditioned on: past (B, H, D) normalised features, points (B, P, 3)
     of the object, optionally contact (B, H, C) hand-object distances (m), the points'
     shape embedding (B, W) when it is known (``InteractionDenoiser.shape`` of each row's
-    points: an object's is the same in every window), and the history (B, K, D + 1): the
+    points: an object's is the same in every window), and the history (B, E, D + 1): the
     earlier frames' normalised features and their known flag (``model.predictor.
     history_condition``) for a model with ``history``."""
 
@@ -156,7 +156,7 @@ class InteractionDenoiser(nn.Module):
         self.out = nn.Linear(c.width, c.features)
 
     def encode(self, cond: Condition) -> torch.Tensor:
-        """Condition -> memory (B, K + H, W); depends on the past only, so once per window."""
+        """Condition -> memory (B, E + H, W); depends on the past only, so once per window."""
         return self.encode_past(self.past_inputs(cond), self.shape_of(cond),
                                 *self.history_inputs(cond))
 
@@ -187,7 +187,7 @@ class InteractionDenoiser(nn.Module):
     def encode_past(self, past: torch.Tensor, shape: torch.Tensor,
                     history: torch.Tensor | None = None) -> torch.Tensor:
         """``past_inputs`` (B, H, D + C), the shape embedding (B, W) and, for a model with a
-        history, the history (B, K, D + 1) -> memory (B, K + H, W)."""
+        history, the history (B, E, D + 1) -> memory (B, E + H, W)."""
         tokens = self.past_in(past) + self.past_pos + shape[:, None]
         if history is not None:
             earlier = self.history_in(history) + self.history_pos + shape[:, None]
