@@ -10,6 +10,7 @@ from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import Normalizer, Predictor, paced
 from model.training.diffusion import TrainConfig, canonical_features, diffusion_loss
+from tests.spies import record_window_pasts
 
 STEP_COUNTS = [1000, 250, 100, 50, 20, 7, 1]
 
@@ -150,14 +151,7 @@ def test_rollout_horizon_and_joins():
     pred = _predictor()
     m = _procedural_windows(2)
     pts = torch.randn(2, 64, 3)
-    pasts = []
-    window = pred.window
-
-    def spy(past, points, **kw):
-        pasts.append(past)
-        return window(past, points, **kw)
-
-    pred.window = spy
+    pasts = record_window_pasts(pred)
     windows = list(pred.rollout(m.frame_slice(0, PAST), pts, 60, samples=3, steps=5))
     assert [w.future.frames for w in windows] == [25, 25, 10]
     assert [w.first_frame for w in windows] == [0, 25, 50]

@@ -14,6 +14,7 @@ from model.nets.denoiser import CONFIGS, InteractionDenoiser
 from model.predictor import Normalizer, Predictor, history_condition
 from model.tasks.train import data_split
 from model.training.data import TrainingData
+from tests.spies import record_window_pasts
 
 TOKENS, STRIDE = 3, 4  # history tokens, frames between them
 CONFIG = dataclasses.replace(CONFIGS["tiny"], history=TOKENS, history_stride=STRIDE)
@@ -87,14 +88,7 @@ def test_a_history_model_reads_the_longer_past_in_every_window_of_a_rollout():
     assert pred.context_frames == LEAD + PAST
     m = _motion()
     pts = torch.randn(2, 64, 3) * 0.2
-    pasts = []
-    window = pred.window
-
-    def spy(past, points, **kw):
-        pasts.append(past)
-        return window(past, points, **kw)
-
-    pred.window = spy
+    pasts = record_window_pasts(pred)
     long_past = m.frame_slice(0, LEAD + PAST)
     futures = [w.future for w in pred.rollout(long_past, pts, 50, steps=2, ddim=True,
                                               temperature=0)]
