@@ -503,7 +503,7 @@ class Engine:
 
 
 def _past_of(p: ValidRequest, points: np.ndarray) -> tuple[Motion, torch.Tensor]:
-    """A checked request's past (1, H) and its object's points (1, P, 3) as tensors."""
+    """A checked request's past (1, H') and its object's points (1, P, 3) as tensors."""
     as_t = lambda a: torch.tensor(a, dtype=torch.float32)[None]  # noqa: E731
     return (Motion(as_t(p.joints), quat_to_matrix(as_t(p.object_rotation)),
                    as_t(p.object_translation)), torch.from_numpy(points)[None])
