@@ -151,9 +151,10 @@ class DiffusionTrainer(ResumableTrainer):
         """(y0 (B, T, D) diffused target, its condition)."""
         c = self.net_config
         m, pts = self.data.world_batch(self.cfg.batch)
-        lead = c.context_frames - c.past
+        lead = self.data.lead  # the frames before the past, for the history
         context, m = m.frame_slice(0, lead + PAST), m.frame_slice(lead)
-        x = canonical_features(m)
+        frame = canonical_frame(m.frame_slice(0, PAST))
+        x = to_canonical(m, frame).to_features()  # canonical_features(m), its frame kept
         y0 = self.target.encode(x, x[:, :PAST])
         past = self.normalizer.normalize(self.noisy_condition(x[:, :PAST]))
         pts = subsample_points(pts, SHAPE_POINTS, self.data.gen)
@@ -161,7 +162,6 @@ class DiffusionTrainer(ResumableTrainer):
             if c.contact_inputs else None
         history = None
         if c.history:
-            frame = canonical_frame(m.frame_slice(0, PAST))
             history = history_condition(context, frame, self.normalizer, c.history,
                                         c.history_stride)
             hide = torch.rand(len(history), generator=self.data.gen) < self.cfg.history_drop
