@@ -9,6 +9,7 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py hold --runs runs/crossval/long6k  # the point forecast held, 4 folds
     python bench/diagnose.py ground             # the floor and foot skating on the ground truth
     python bench/diagnose.py mirror --runs runs/crossval/w192 --folds 0 1  # mirror averaging
+    python bench/diagnose.py seeds --seeds runs/crossval/w192 runs/crossval/w192s1 --folds 0
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
 Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -223,56 +225,109 @@ def folds(args) -> None:
 POINT_FORECAST = Sampler(ddim=True, temperature=0.0, hold=0.2)
 
 
-def mirror_averaged(pred: Predictor, past: Motion, pts: torch.Tensor, horizon: int) -> Motion:
-    """The served point forecast (one DDIM step at temperature 0, the hold at 20 cm, no
-    correction) rolled out to ``horizon`` frames, every window the mean of the forecast and
-    the mirror image of the forecast from the mirrored past (left and right swapped, y
-    reflected: ``model.data.windows.mirror``, the training's augmentation), the object's
-    rotation the one nearest the mean."""
-    import roma
-
+def window_of(pred: Predictor, pts: torch.Tensor):
+    """One window of the served point forecast of ``pred`` from a past (one DDIM step at
+    temperature 0, the hold at 20 cm, no correction)."""
     s = POINT_FORECAST
     kw = dict(steps=1, ddim=s.ddim, temperature=s.temperature, hold=s.hold)
+    return lambda history: pred.predict_window(history, pts, **kw).future
+
+
+def mirrored_window_of(pred: Predictor, pts: torch.Tensor):
+    """The mirror image of the point forecast from the mirrored past (left and right
+    swapped, y reflected: ``model.data.windows.mirror``, the training's augmentation)."""
+    def window(history: Motion) -> Motion:
+        mp, mpts = mirror(history, pts)
+        return mirror(window_of(pred, mpts)(mp), mpts)[0]
+    return window
+
+
+def averaged_rollout(windows, past: Motion, horizon: int) -> Motion:
+    """A rollout to ``horizon`` frames whose every window is the mean of the windows that
+    ``windows`` (past -> future) forecast from the same past, the object's rotation the one
+    nearest the mean; each next window reads the last H frames of the averaged forecast."""
+    import roma
+
     history, parts, made = past, [], 0
     while made < horizon:
-        f = pred.predict_window(history, pts, **kw).future
-        mp, mpts = mirror(history, pts)
-        g = mirror(pred.predict_window(mp, mpts, **kw).future, mpts)[0]
-        f = Motion((f.joints + g.joints) / 2,
-                   roma.special_procrustes((f.object_rotation + g.object_rotation) / 2),
-                   (f.object_translation + g.object_translation) / 2)
+        fs = [w(history) for w in windows]
+        n = len(fs)
+        f = Motion(sum(g.joints for g in fs) / n,
+                   roma.special_procrustes(sum(g.object_rotation for g in fs) / n),
+                   sum(g.object_translation for g in fs) / n)
         parts.append(f)
         history = history.cat(f).frame_slice(-PAST)
         made += f.frames
     return Motion.concat(parts, 1).frame_slice(0, horizon)
 
 
+def probe_windows(args, k: int, horizon: int, stride: int):
+    """Fold ``k``'s held-out windows as the crossval table cuts them at ``horizon``: past,
+    future and each window's object points."""
+    seqs = omomo.load_all(args.data / "omomo")
+    points = omomo.load_all_object_points(args.data / "omomo")
+    names = data_split(args.data, 4, k)["val"]
+    w = make_windows([s for s in seqs if s.name in names], stride=stride, length=PAST + horizon)
+    pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
+    return w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST), pts
+
+
+def in_chunks(makers, past: Motion, pts: torch.Tensor, horizon: int, size: int = 64) -> Motion:
+    """``averaged_rollout`` of the windows that ``makers`` (object points -> window) make,
+    ``size`` forecast windows at a time."""
+    def rows(s: int) -> Motion:
+        part = slice(s, s + size)
+        return Motion(past.joints[part], past.object_rotation[part],
+                      past.object_translation[part])
+    return Motion.concat([averaged_rollout([m(pts[s:s + size]) for m in makers], rows(s),
+                                           horizon) for s in range(0, len(pts), size)], 0)
+
+
+def errors_mm(m: Motion, fut: Motion) -> tuple[float, float]:
+    """MPJPE-H and Trans. Err. (mm) of a forecast against the recorded future."""
+    return (float(mm(m.joints, fut.joints, (1, 2)).mean()),
+            float(mm(m.object_translation, fut.object_translation, (1,)).mean()))
+
+
 def mirror_probe(args) -> None:
     """Test-time mirror averaging of the point forecast against the plain one, at 25 frames
     (windows every 10) and 100 (every 30), as the crossval table cuts them; MPJPE-H and
     Trans. Err. in mm, the same windows for both."""
-    seqs = omomo.load_all(args.data / "omomo")
-    points = omomo.load_all_object_points(args.data / "omomo")
     for k in args.folds:
         pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
-        names = data_split(args.data, 4, k)["val"]
-        chosen = [s for s in seqs if s.name in names]
         for horizon, stride in ((25, 10), (100, 30)):
-            w = make_windows(chosen, stride=stride, length=PAST + horizon)
-            past, fut = w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST)
-            pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
+            past, fut, pts = probe_windows(args, k, horizon, stride)
             plain = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0,
                                        sampler=POINT_FORECAST)
-            averaged = Motion.concat([mirror_averaged(
-                pred, Motion(past.joints[s:s + 64], past.object_rotation[s:s + 64],
-                             past.object_translation[s:s + 64]), pts[s:s + 64], horizon)
-                for s in range(0, len(w), 64)], 0)
-            (j0, t0), (j1, t1) = ((float(mm(m.joints, fut.joints, (1, 2)).mean()),
-                                   float(mm(m.object_translation, fut.object_translation,
-                                            (1,)).mean())) for m in (plain, averaged))
-            print(f"fold {k}, {horizon} frames, {len(w)} windows: plain {j0:.1f} / {t0:.1f}, "
+            averaged = in_chunks([partial(window_of, pred), partial(mirrored_window_of, pred)],
+                                 past, pts, horizon)
+            (j0, t0), (j1, t1) = errors_mm(plain, fut), errors_mm(averaged, fut)
+            print(f"fold {k}, {horizon} frames, {len(pts)} windows: plain {j0:.1f} / {t0:.1f}, "
                   f"mirror-averaged {j1:.1f} / {t1:.1f} ({j1 / j0 - 1:+.1%} / "
                   f"{t1 / t0 - 1:+.1%})", flush=True)
+
+
+def seeds_probe(args) -> None:
+    """The point forecast of each run in ``--seeds`` (fold models of one recipe trained
+    with other seeds), their spread, and the forecast of their mean (every window the mean
+    of the models' windows) at 25 and 100 frames, as the crossval table cuts them; MPJPE-H
+    and Trans. Err. in mm, the same windows for all."""
+    for k in args.folds:
+        preds = [Predictor.load(r / f"fold{k}" / "diffusion.pt") for r in args.seeds]
+        for horizon, stride in ((25, 10), (100, 30)):
+            past, fut, pts = probe_windows(args, k, horizon, stride)
+            each = [errors_mm(forecast_diffusion(p, past, pts, horizon, 1, 1, 0,
+                                                 sampler=POINT_FORECAST), fut) for p in preds]
+            mean = errors_mm(in_chunks([partial(window_of, p) for p in preds],
+                                       past, pts, horizon), fut)
+            js, ts = [e[0] for e in each], [e[1] for e in each]
+            print(f"fold {k}, {horizon} frames, {len(pts)} windows: "
+                  + ", ".join(f"{r.name} {j:.1f} / {t:.1f}" for r, (j, t) in
+                              zip(args.seeds, each, strict=True))
+                  + f"; spread (max - min) {max(js) - min(js):.1f} / {max(ts) - min(ts):.1f}"
+                  + (f", std {statistics.stdev(js):.1f} / {statistics.stdev(ts):.1f}"
+                     if len(js) > 1 else "")
+                  + f"; the models' mean {mean[0]:.1f} / {mean[1]:.1f}", flush=True)
 
 
 def ground(args) -> None:
@@ -300,15 +355,18 @@ def ground(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
-                                     "hold", "ground", "mirror"])
+                                     "hold", "ground", "mirror", "seeds"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
-                   help="the folds the hold and mirror probes read")
+                   help="the folds the hold, mirror and seeds probes read")
+    p.add_argument("--seeds", type=Path, nargs="+", default=[],
+                   help="the seeds probe's runs: one recipe's fold models, other seeds")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
-     "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe}[args.probe](args)
+     "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe,
+     "seeds": seeds_probe}[args.probe](args)
 
 
 if __name__ == "__main__":
