@@ -36,7 +36,8 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         model_config = ConfigDict(extra="forbid", strict=True)
         joints: list[Pose] = Field(
             description=f"H x {NUM_JOINTS} x 3 joint positions (SMPL body-joint order), "
-            f"metres, z up; {PAST} <= H <= {s.max_past_frames}, the last {PAST} are used",
+            f"metres, z up; {PAST} <= H <= {s.max_past_frames}; the model reads the last "
+            "limits.context_frames (model info; 10 for the shipped model)",
             min_length=h_min, max_length=h_max)
         object_rotation: list[Quaternion] = Field(
             description="H x 4 object rotations as quaternions x y z w (normalised here)",
@@ -52,7 +53,9 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
                      "object_translation": [[0.4, 0.0, 0.8]] * PAST},
             "horizon": 25, "samples": 1}]})
         object_id: str = OBJECT_ID
-        past: Past = Field(description=f"at least {PAST} past frames; the last {PAST} are used")
+        past: Past = Field(description=(
+            f"at least {PAST} past frames; the model reads the last limits.context_frames "
+            "(GET /v2/models/interdiff; 10 for the shipped model)"))
         horizon: int | None = Field(None, ge=1, le=s.max_horizon, description=(
             f"future frames (default {s.default_horizon})"))
         samples: int | None = Field(None, ge=1, le=s.max_samples, description=(

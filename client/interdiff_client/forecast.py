@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 FPS = 30
-PAST_FRAMES = 10  # the service reads the last 10 frames of a past
+PAST_FRAMES = 10  # the shipped model reads the last 10 frames of a past (limits.context_frames)
 JOINT_NAMES = ("pelvis", "l_hip", "r_hip", "spine1", "l_knee", "r_knee", "spine2", "l_ankle",
                "r_ankle", "spine3", "l_foot", "r_foot", "neck", "l_collar", "r_collar", "head",
                "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist")
@@ -34,7 +34,7 @@ class PastError(ValueError):
 
 @dataclass(frozen=True)
 class Past:
-    """H >= 10 observed frames (the service uses the last 10).
+    """H >= 10 observed frames (the shipped model reads the last 10).
 
     Attributes:
         joints: (H, 22, 3) joint positions, metres, z up.

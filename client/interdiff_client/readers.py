@@ -2,7 +2,7 @@
 
 All return metres, z up, the 22 SMPL body joints (``forecast.JOINT_NAMES``), the object's
 rotation as a quaternion x y z w and its translation, at 30 fps. ``start`` is the first frame
-taken and ``frames`` how many (the service reads the last 10 of what it is sent). A file
+taken and ``frames`` how many (the shipped model reads the last 10 of what it is sent). A file
 that is not what its reader expects raises ``PastError`` saying what is wrong.
 
 - ``read_npz``: an ``.npz`` holding ``joints`` (H, 22, 3), ``object_rotation`` (H, 4) and
