@@ -261,11 +261,16 @@ def averaged_rollout(windows, past: Motion, horizon: int) -> Motion:
     return Motion.concat(parts, 1).frame_slice(0, horizon)
 
 
-def probe_windows(args, k: int, horizon: int, stride: int):
-    """Fold ``k``'s held-out windows as the crossval table cuts them at ``horizon``: past,
-    future and each window's object points."""
-    seqs = omomo.load_all(args.data / "omomo")
-    points = omomo.load_all_object_points(args.data / "omomo")
+def load_takes(args) -> tuple[list, dict[str, torch.Tensor]]:
+    """All shared OMOMO sequences and each object's points, read once per probe."""
+    return (omomo.load_all(args.data / "omomo"),
+            omomo.load_all_object_points(args.data / "omomo"))
+
+
+def probe_windows(args, takes, k: int, horizon: int, stride: int):
+    """Fold ``k``'s held-out windows of ``takes`` (``load_takes``) as the crossval table cuts
+    them at ``horizon``: past, future and each window's object points."""
+    seqs, points = takes
     names = data_split(args.data, 4, k)["val"]
     w = make_windows([s for s in seqs if s.name in names], stride=stride, length=PAST + horizon)
     pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
@@ -293,10 +298,11 @@ def mirror_probe(args) -> None:
     """Test-time mirror averaging of the point forecast against the plain one, at 25 frames
     (windows every 10) and 100 (every 30), as the crossval table cuts them; MPJPE-H and
     Trans. Err. in mm, the same windows for both."""
+    takes = load_takes(args)
     for k in args.folds:
         pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
         for horizon, stride in ((25, 10), (100, 30)):
-            past, fut, pts = probe_windows(args, k, horizon, stride)
+            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
             plain = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0,
                                        sampler=POINT_FORECAST)
             averaged = in_chunks([partial(window_of, pred), partial(mirrored_window_of, pred)],
@@ -312,10 +318,11 @@ def seeds_probe(args) -> None:
     with other seeds), their spread, and the forecast of their mean (every window the mean
     of the models' windows) at 25 and 100 frames, as the crossval table cuts them; MPJPE-H
     and Trans. Err. in mm, the same windows for all."""
+    takes = load_takes(args)
     for k in args.folds:
         preds = [Predictor.load(r / f"fold{k}" / "diffusion.pt") for r in args.seeds]
         for horizon, stride in ((25, 10), (100, 30)):
-            past, fut, pts = probe_windows(args, k, horizon, stride)
+            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
             each = [errors_mm(forecast_diffusion(p, past, pts, horizon, 1, 1, 0,
                                                  sampler=POINT_FORECAST), fut) for p in preds]
             mean = errors_mm(in_chunks([partial(window_of, p) for p in preds],

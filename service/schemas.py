@@ -28,6 +28,11 @@ OBJECT_ID = Field(pattern=OBJECT_ID_PATTERN, max_length=28,
                   examples=["obj_0123456789abcdef01234567"])
 
 
+# How many of a past's frames the model reads: model info says (a longer past reads more).
+READ_FRAMES = ("the model reads the last limits.context_frames of them "
+               f"(GET /v2/models/interdiff; {PAST} for the shipped model)")
+
+
 def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
     """(PredictBody, PointsBody) with this server's limits in their schema."""
     h_min, h_max = PAST, s.max_past_frames
@@ -36,8 +41,7 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         model_config = ConfigDict(extra="forbid", strict=True)
         joints: list[Pose] = Field(
             description=f"H x {NUM_JOINTS} x 3 joint positions (SMPL body-joint order), "
-            f"metres, z up; {PAST} <= H <= {s.max_past_frames}; the model reads the last "
-            "limits.context_frames (model info; 10 for the shipped model)",
+            f"metres, z up; {PAST} <= H <= {s.max_past_frames}; {READ_FRAMES}",
             min_length=h_min, max_length=h_max)
         object_rotation: list[Quaternion] = Field(
             description="H x 4 object rotations as quaternions x y z w (normalised here)",
@@ -53,9 +57,7 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
                      "object_translation": [[0.4, 0.0, 0.8]] * PAST},
             "horizon": 25, "samples": 1}]})
         object_id: str = OBJECT_ID
-        past: Past = Field(description=(
-            f"at least {PAST} past frames; the model reads the last limits.context_frames "
-            "(GET /v2/models/interdiff; 10 for the shipped model)"))
+        past: Past = Field(description=f"at least {PAST} past frames; {READ_FRAMES}")
         horizon: int | None = Field(None, ge=1, le=s.max_horizon, description=(
             f"future frames (default {s.default_horizon})"))
         samples: int | None = Field(None, ge=1, le=s.max_samples, description=(
