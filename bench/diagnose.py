@@ -10,6 +10,9 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py ground             # the floor and foot skating on the ground truth
     python bench/diagnose.py mirror --runs runs/crossval/w192 --folds 0 1  # mirror averaging
     python bench/diagnose.py seeds --seeds runs/crossval/w192 runs/crossval/w192s1 --folds 0
+    python bench/diagnose.py hedge --runs runs/crossval/w192 --folds 0 1  # toward the last frame
+    python bench/diagnose.py hedge --model checkpoints/diffusion.pt  # on its own training windows
+    python bench/diagnose.py horizon --runs runs/crossval/w192 --folds 0 1  # a direct 100 frames
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
 Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
@@ -41,7 +44,7 @@ from model.geometry import (  # noqa: E402
     marker_object_distance,
     object_points_world,
 )
-from model.hoi import JOINT, PAST, Motion, canonical_window  # noqa: E402
+from model.hoi import FUTURE, JOINT, PAST, Motion, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
 from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
 from model.tasks.evaluate import Sampler, forecast_diffusion  # noqa: E402
@@ -337,6 +340,92 @@ def seeds_probe(args) -> None:
                   + f"; the models' mean {mean[0]:.1f} / {mean[1]:.1f}", flush=True)
 
 
+def toward(anchor: Motion, f: Motion, lam: torch.Tensor) -> Motion:
+    """``anchor`` (B, 1 or T) + ``lam`` (T,) x (``f`` - ``anchor``), frame by frame; the
+    object's rotation the one nearest the blended matrix."""
+    import roma
+
+    l4, l3 = lam[None, :, None, None], lam[None, :, None]
+    return Motion(anchor.joints + l4 * (f.joints - anchor.joints),
+                  roma.special_procrustes(anchor.object_rotation
+                                          + l4 * (f.object_rotation - anchor.object_rotation)),
+                  anchor.object_translation + l3 * (f.object_translation
+                                                    - anchor.object_translation))
+
+
+def hedges(past: Motion, f: Motion) -> dict[str, Motion]:
+    """The forecast ``f`` (B, T) drawn toward the past's last frame (zero velocity) in three
+    ways: by one factor on every frame, by a factor falling linearly from 1 at the past to
+    ``end`` at frame 100, and (T > 25) the first window as forecast with the later frames'
+    motion after its last frame scaled."""
+    t = torch.arange(1, f.frames + 1, dtype=torch.float32)
+    zv = baselines.zero_velocity(past, f.frames)
+    out = {"as forecast": f}
+    out |= {f"every frame x {lam:g}": toward(zv, f, torch.full_like(t, lam))
+            for lam in (0.9, 0.8, 0.7)}
+    out |= {f"ramp to {end:g} at 100": toward(zv, f, 1 - (1 - end) * t / 100)
+            for end in (0.8, 0.6, 0.4)}
+    if f.frames > FUTURE:
+        later = t > FUTURE
+        for lam in (0.8, 0.6, 0.4):
+            g = toward(f.frame_slice(FUTURE - 1, FUTURE), f, torch.where(later, lam, 1.0))
+            out[f"after frame 25 x {lam:g}"] = Motion.concat(
+                [f.frame_slice(0, FUTURE), g.frame_slice(FUTURE)], 1)
+    return out
+
+
+def hedge_probe(args) -> None:
+    """The served point forecast (no correction) of each fold model in ``--runs`` drawn
+    toward the past's last frame (``hedges``), at 25 frames (windows every 10) and 100
+    (every 30), as the crossval table cuts them; MPJPE-H and Trans. Err. in mm, the ratio
+    to the better of zero and constant velocity at 100 frames, to constant velocity at 25."""
+    takes = load_takes(args)
+    for k in args.folds:
+        pred = Predictor.load(args.model or args.runs / f"fold{k}" / "diffusion.pt")
+        for horizon, stride in ((25, 10), (100, 30)):
+            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
+            base = [errors_mm(b(past, horizon), fut)[0] for b in
+                    ((baselines.constant_velocity, baselines.zero_velocity) if horizon > FUTURE
+                     else (baselines.constant_velocity,))]
+            f = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0, sampler=POINT_FORECAST)
+            cells = []
+            for name, m in hedges(past, f).items():
+                j, t = errors_mm(m, fut)
+                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / min(base):.3f})")
+            print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
+                  flush=True)
+
+
+def horizon_probe(args) -> None:
+    """The direct 100-frame forecaster (``model.nets.horizon``) trained on each fold's train
+    sequences (about a minute), against the fold model's served point forecast (no
+    correction) in ``--runs`` and their blend (``ramp_blend``: the rollout's weight falling
+    from 1 to 0 over the 100 frames), at 25 frames (windows every 10) and 100 (every 30), as
+    the crossval table cuts them; MPJPE-H / Trans. Err. in mm, the ratio to the better of
+    zero and constant velocity at 100 frames, to constant velocity at 25."""
+    from model.nets.horizon import ramp_blend
+    from model.training.horizon import train_horizon
+
+    takes = load_takes(args)
+    for k in args.folds:
+        pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
+        direct = train_horizon(args.data, data_split(args.data, 4, k))
+        for horizon, stride in ((25, 10), (100, 30)):
+            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
+            base = [errors_mm(b(past, horizon), fut)[0] for b in
+                    ((baselines.constant_velocity, baselines.zero_velocity) if horizon > FUTURE
+                     else (baselines.constant_velocity,))]
+            rollout = forecast_diffusion(pred, past, pts, 100, 1, 1, 0, sampler=POINT_FORECAST)
+            whole = direct.forecast(past, 100)
+            rows = {"rollout": rollout, "direct": whole, "ramp blend": ramp_blend(rollout, whole)}
+            cells = []
+            for name, m in rows.items():
+                j, t = errors_mm(m.frame_slice(0, horizon), fut)
+                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / min(base):.3f})")
+            print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
+                  flush=True)
+
+
 def ground(args) -> None:
     """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high
     the capsule body's lowest point stands above z = 0, and how often its feet skate."""
@@ -362,18 +451,21 @@ def ground(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
-                                     "hold", "ground", "mirror", "seeds"])
+                                     "hold", "ground", "mirror", "seeds", "hedge", "horizon"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
-                   help="the folds the hold, mirror and seeds probes read")
+                   help="the folds the hold, mirror, seeds, hedge and horizon probes read")
     p.add_argument("--seeds", type=Path, nargs="+", default=[],
                    help="the seeds probe's runs: one recipe's fold models, other seeds")
+    p.add_argument("--model", type=Path, default=None,
+                   help="the hedge probe's one checkpoint for every fold (default: --runs')")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
      "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe,
-     "seeds": seeds_probe}[args.probe](args)
+     "seeds": seeds_probe, "hedge": hedge_probe,
+     "horizon": horizon_probe}[args.probe](args)
 
 
 if __name__ == "__main__":

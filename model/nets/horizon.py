@@ -1,0 +1,97 @@
+"""A direct long-horizon forecaster: the whole future in one pass, no rollout.
+
+The diffusion model forecasts 25 frames at a time and rolls out, each window reading the last
+forecast frames as its past; at 100 frames that compounds (``docs/generalisation.md``, "A
+direct 100-frame forecast"). This network maps the canonical past (H frames, the features of
+``model.hoi.Motion.to_features``) to ``frames`` future frames at once, as a residual over the
+last past frame (zero velocity) in a truncated DCT basis over time (the smooth-trajectory
+trick of Mao et al., ICCV 2019, and siMLPe, Guo et al., WACV 2023, whose MLP this follows).
+Its output layer starts at zero, so an untrained network forecasts zero velocity exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import roma
+import torch
+from torch import nn
+
+from model.hoi import FEATURE_DIMS, PAST, Motion, canonical_frame, from_canonical, to_canonical
+from model.nets.dct import dct_matrix
+
+
+@dataclass(frozen=True)
+class HorizonConfig:
+    frames: int = 100  # the future it forecasts
+    width: int = 256
+    blocks: int = 3
+    coefficients: int = 10  # DCT coefficients over the future's frames
+    dropout: float = 0.3
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, width: int, dropout: float) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.ff = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Dropout(dropout),
+                                nn.Linear(2 * width, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.ff(self.norm(x))
+
+
+class HorizonRegressor(nn.Module):
+    """(B, H, D) canonical past features -> (B, frames, D) canonical future features."""
+
+    # The past's motion relative to its last frame is centimetres; this brings it to ~1.
+    MOTION_SCALE = 10.0
+
+    def __init__(self, config: HorizonConfig | None = None) -> None:
+        super().__init__()
+        c = self.config = config or HorizonConfig()
+        self.inp = nn.Linear(PAST * FEATURE_DIMS + FEATURE_DIMS, c.width)
+        self.blocks = nn.Sequential(*[ResidualBlock(c.width, c.dropout) for _ in range(c.blocks)])
+        self.out = nn.Sequential(nn.LayerNorm(c.width), nn.Linear(c.width,
+                                                                  c.coefficients * FEATURE_DIMS))
+        nn.init.zeros_(self.out[1].weight)
+        nn.init.zeros_(self.out[1].bias)
+        self.register_buffer("basis", dct_matrix(c.frames)[:c.coefficients].T.clone(),
+                             persistent=False)  # (frames, K): the inverse DCT
+
+    def forward(self, past: torch.Tensor) -> torch.Tensor:
+        assert past.shape[1:] == (PAST, FEATURE_DIMS), past.shape
+        last = past[:, -1:]
+        x = torch.cat([(past - last).flatten(1) * self.MOTION_SCALE, last.flatten(1)], 1)
+        coef = self.out(self.blocks(self.inp(x))).view(-1, self.config.coefficients,
+                                                        FEATURE_DIMS)
+        return last + self.basis @ coef
+
+    @torch.no_grad()
+    def forecast(self, past: Motion, frames: int | None = None) -> Motion:
+        """(B, >= H) world past -> (B, frames) world future (its last H frames read)."""
+        frames = frames or self.config.frames
+        assert frames <= self.config.frames, (frames, self.config.frames)
+        past = past.frame_slice(past.frames - PAST)
+        frame = canonical_frame(past)
+        y = self(to_canonical(past, frame).to_features())[:, :frames]
+        return from_canonical(Motion.from_features(y), frame)
+
+
+def ramp_blend(rollout: Motion, direct: Motion) -> Motion:
+    """Frame t (1-based) of a forecast T frames long: (1 - t / T) of ``rollout`` and t / T of
+    ``direct`` (joints and the object's translation; the object's rotation the one nearest
+    the blended matrix), so the first frames are the rollout's and the last the direct one's."""
+    t = rollout.frames
+    assert direct.frames == t and direct.joints.shape == rollout.joints.shape
+    w = torch.arange(1, t + 1, dtype=rollout.joints.dtype) / t  # the direct forecast's weight
+    w4, w3 = w[None, :, None, None], w[None, :, None]
+    return Motion(rollout.joints + w4 * (direct.joints - rollout.joints),
+                  roma.special_procrustes(rollout.object_rotation
+                                          + w4 * (direct.object_rotation
+                                                  - rollout.object_rotation)),
+                  rollout.object_translation + w3 * (direct.object_translation
+                                                     - rollout.object_translation))

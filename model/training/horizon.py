@@ -1,0 +1,84 @@
+"""Training of the direct long-horizon forecaster (``model.nets.horizon``).
+
+A minute on one CPU thread (1,000 steps of 128 windows), so no resume: the loss is the
+forecast's own error (MPJPE of the joints and the object's translation error, in metres, and
+the object's 6D rotation), on windows of the past and ``frames`` future frames cut from the
+split's train sequences with the diffusion recipe's augmentation (speed 0.8x to 1.25x,
+rotation about z, mirroring). The weights kept are an exponential moving average started at
+the initial weights, without the warm-up of ``model.training.trainer.ema_model``: at 1,000
+steps of decay 0.999 a third of the average is still the initial, zero-output network, a
+shrinkage towards zero velocity that the folds preferred (``docs/generalisation.md``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from model.hoi import HUMAN_DIMS, PAST, ROTATION_FEATURES, TRANSLATION_FEATURES, canonical_window
+from model.nets.horizon import HorizonConfig, HorizonRegressor
+from model.training.data import TrainingData
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HorizonTrainConfig:
+    steps: int = 1000
+    batch: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: int = 200
+    ema_decay: float = 0.999
+    rotation_weight: float = 0.1
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def horizon_loss(pred: torch.Tensor, future: torch.Tensor, rotation_weight: float
+                 ) -> torch.Tensor:
+    """Mean joint distance + mean object-translation distance (m) + ``rotation_weight`` x the
+    mean absolute error of the object's 6D rotation; features as ``Motion.to_features``."""
+    joints = (pred[..., :HUMAN_DIMS] - future[..., :HUMAN_DIMS]).unflatten(-1, (-1, 3))
+    trans = pred[..., TRANSLATION_FEATURES] - future[..., TRANSLATION_FEATURES]
+    rot = pred[..., ROTATION_FEATURES] - future[..., ROTATION_FEATURES]
+    return joints.norm(dim=-1).mean() + trans.norm(dim=-1).mean() \
+        + rotation_weight * rot.abs().mean()
+
+
+def train_horizon(data_root: Path, split: dict[str, list[str]],
+                  net_config: HorizonConfig | None = None,
+                  cfg: HorizonTrainConfig | None = None) -> HorizonRegressor:
+    """The EMA network after ``cfg.steps`` steps on ``split["train"]``, in eval mode."""
+    net_config, cfg = net_config or HorizonConfig(), cfg or HorizonTrainConfig()
+    assert net_config.frames % 25 == 0, "windows are cut in futures of 25 frames"
+    torch.manual_seed(cfg.seed)
+    data = TrainingData(data_root, {"train": split["train"], "val": []}, cfg.seed,
+                        speed=(0.8, 1.25), rollout_windows=net_config.frames // 25)
+    net = HorizonRegressor(net_config)
+    ema = copy.deepcopy(net).eval()
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / cfg.warmup)
+                                              * 0.5 * (1 + math.cos(math.pi * i / cfg.steps)))
+    long = net_config.frames > 25  # longer than one window: the long windows
+    for i in range(cfg.steps):
+        m, _ = data.world_batch(cfg.batch, long=long)
+        x = canonical_window(m).to_features()
+        loss = horizon_loss(net(x[:, :PAST]), x[:, PAST:], cfg.rotation_weight)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            for e, p in zip(ema.parameters(), net.parameters(), strict=True):
+                e.lerp_(p, 1 - cfg.ema_decay)
+        if i % 250 == 0 or i == cfg.steps - 1:
+            log.info("horizon step %d loss %.4f", i, loss.item())
+    return ema

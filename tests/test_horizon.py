@@ -1,0 +1,92 @@
+"""The direct long-horizon forecaster: an untrained one forecasts zero velocity, its forecast
+lives in the world the past came from, training lowers its error, and the blend with a
+rollout hands over from the rollout to it frame by frame."""
+
+import math
+
+import torch
+
+from model.data.windows import rotate_z
+from model.hoi import PAST, Motion
+from model.nets.horizon import HorizonConfig, HorizonRegressor, ramp_blend
+from model.rotations import rot_z
+from model.training.horizon import HorizonTrainConfig, horizon_loss, train_horizon
+
+
+def _motion(b=3, t=PAST, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    joints = torch.randn(b, t, 22, 3, generator=g).cumsum(1) * 0.02 + torch.tensor([0, 0, 1.0])
+    yaw = torch.rand(b, t, generator=g) * 2 * math.pi
+    trans = torch.randn(b, t, 3, generator=g).cumsum(1) * 0.02
+    return Motion(joints, rot_z(yaw.reshape(-1)).reshape(b, t, 3, 3), trans)
+
+
+def test_an_untrained_network_forecasts_zero_velocity_in_the_world_of_the_past():
+    past = _motion()
+    net = HorizonRegressor(HorizonConfig(frames=50)).eval()
+    f = net.forecast(past)
+    assert f.frames == 50
+    last = past.frame_slice(PAST - 1)
+    torch.testing.assert_close(f.joints, last.joints.expand_as(f.joints), atol=1e-5, rtol=0)
+    torch.testing.assert_close(f.object_translation,
+                               last.object_translation.expand_as(f.object_translation),
+                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(f.object_rotation,
+                               last.object_rotation.expand_as(f.object_rotation),
+                               atol=1e-5, rtol=0)
+
+
+def test_a_forecast_turns_with_its_past():
+    """Canonical in, canonical out: a past turned about z gives the same forecast turned."""
+    net = HorizonRegressor(HorizonConfig(frames=25))
+    torch.nn.init.normal_(net.out[1].weight, std=0.05)  # not zero velocity any more
+    net.eval()
+    past = _motion(b=2)
+    angle = torch.tensor([0.7, -2.1])
+    turned = net.forecast(rotate_z(past, angle))
+    expected = rotate_z(net.forecast(past), angle)
+    torch.testing.assert_close(turned.joints, expected.joints, atol=1e-4, rtol=0)
+    torch.testing.assert_close(turned.object_translation, expected.object_translation,
+                               atol=1e-4, rtol=0)
+
+
+def test_horizon_loss_is_the_mean_joint_distance_on_a_known_offset():
+    future = torch.zeros(2, 4, 75)
+    pred = future.clone()
+    pred[..., 0:66:3] += 0.03  # every joint 3 cm off along x
+    assert math.isclose(float(horizon_loss(pred, future, 0.1)), 0.03, rel_tol=1e-5)
+    pred[..., 72] += 0.04  # the object 4 cm off
+    assert math.isclose(float(horizon_loss(pred, future, 0.1)), 0.07, rel_tol=1e-5)
+
+
+def test_the_ramp_blend_hands_over_from_the_rollout_to_the_direct_forecast():
+    rollout, direct = _motion(b=2, t=4, seed=1), _motion(b=2, t=4, seed=2)
+    m = ramp_blend(rollout, direct)
+    for t, w in enumerate((0.25, 0.5, 0.75, 1.0)):  # the direct forecast's weight t / T
+        torch.testing.assert_close(m.joints[:, t], (1 - w) * rollout.joints[:, t]
+                                   + w * direct.joints[:, t])
+        torch.testing.assert_close(m.object_translation[:, t],
+                                   (1 - w) * rollout.object_translation[:, t]
+                                   + w * direct.object_translation[:, t])
+    torch.testing.assert_close(m.object_rotation[:, -1], direct.object_rotation[:, -1],
+                               atol=1e-5, rtol=0)
+    r = m.object_rotation
+    torch.testing.assert_close(r @ r.transpose(-1, -2), torch.eye(3).expand_as(r), atol=1e-5,
+                               rtol=0)
+
+
+def test_training_lowers_the_error_on_the_train_sequences(data_root):
+    from model.data import omomo
+    from model.data.windows import make_windows
+
+    names = sorted(p.stem for p in (data_root / "omomo" / "sequences").glob("*.pt"))[:2]
+    seqs = [s for s in omomo.load_all(data_root / "omomo") if s.name in names]
+    w = make_windows(seqs, stride=25, length=PAST + 25).motion
+    past, fut = w.frame_slice(0, PAST), w.frame_slice(PAST)
+    untrained = HorizonRegressor(HorizonConfig(frames=25)).eval()
+    net = train_horizon(data_root, {"train": names}, HorizonConfig(frames=25, width=64),
+                        HorizonTrainConfig(steps=150, batch=32, warmup=20, ema_decay=0.9))
+
+    def error(n):
+        return float((n.forecast(past).joints - fut.joints).norm(dim=-1).mean())
+    assert error(net) < 0.8 * error(untrained)
