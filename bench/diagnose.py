@@ -398,33 +398,56 @@ def hedge_probe(args) -> None:
 
 def horizon_probe(args) -> None:
     """The direct 100-frame forecaster (``model.nets.horizon``) trained on each fold's train
-    sequences (about a minute), against the fold model's served point forecast (no
-    correction) in ``--runs`` and their blend (``ramp_blend``: the rollout's weight falling
-    from 1 to 0 over the 100 frames), at 25 frames (windows every 10) and 100 (every 30), as
-    the crossval table cuts them; MPJPE-H / Trans. Err. in mm, the ratio to the better of
-    zero and constant velocity at 100 frames, to constant velocity at 25."""
+    sequences (about a minute), against the fold model's point forecast in ``--runs`` (no
+    correction, and as served: guidance with the object's SDF grid) and their blends
+    (``ramp_blend``: the rollout's weight falling from 1 to 0 over the 100 frames), at 25
+    frames (windows every 10) and 100 (every 30), as the crossval table cuts them. MPJPE-H /
+    Trans. Err. in mm (the ratio to the better of zero and constant velocity at 100 frames,
+    to constant velocity at 25), then the object in the body, contact floating and foot
+    skating (%) as ``model.metrics`` measures them."""
+    from model import metrics
     from model.nets.horizon import ramp_blend
-    from model.training.horizon import train_horizon
+    from model.tasks.evaluate import correction_modes, forecast_variant
+    from model.training.horizon import HorizonTrainConfig, train_horizon
 
     takes = load_takes(args)
+    sdfs = omomo.object_sdfs(args.data / "omomo", 64)
+    guidance = correction_modes(None, ["guidance"])["guidance"]
+    body = CapsuleBody()
     for k in args.folds:
         pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
-        direct = train_horizon(args.data, data_split(args.data, 4, k))
+        direct = train_horizon(args.data, data_split(args.data, 4, k),
+                               cfg=HorizonTrainConfig(seed=args.horizon_seed))
         for horizon, stride in ((25, 10), (100, 30)):
             past, fut, pts = probe_windows(args, takes, k, horizon, stride)
             base = [errors_mm(b(past, horizon), fut)[0] for b in
                     ((baselines.constant_velocity, baselines.zero_velocity) if horizon > FUTURE
                      else (baselines.constant_velocity,))]
-            rollout = forecast_diffusion(pred, past, pts, 100, 1, 1, 0, sampler=POINT_FORECAST)
+            held_out = data_split(args.data, 4, k)["val"]
+            w = make_windows([s for s in takes[0] if s.name in held_out], stride=stride,
+                             length=PAST + horizon)  # probe_windows' windows: their objects
+            objects = [w.object_names[i] for i in w.object_index]
+            plain = forecast_diffusion(pred, past, pts, 100, 1, 1, 0, sampler=POINT_FORECAST)
+            guided = forecast_variant(pred, past, pts, objects, 100, 1, 1, 0, guidance, sdfs,
+                                      POINT_FORECAST)
             whole = direct.forecast(past, 100)
-            rows = {"rollout": rollout, "direct": whole, "ramp blend": ramp_blend(rollout, whole)}
+            rows = {"rollout": plain, "direct": whole, "ramp blend": ramp_blend(plain, whole),
+                    "rollout, guidance (served)": guided,
+                    "ramp blend, guidance": ramp_blend(guided, whole)}
             cells = []
             for name, m in rows.items():
-                j, t = errors_mm(m.frame_slice(0, horizon), fut)
-                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / min(base):.3f})")
+                m = m.frame_slice(0, horizon)
+                j, t = errors_mm(m, fut)
+                per = metrics.window_metrics(metrics.Forecast(m, 1), fut, pts, body)
+                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / min(base):.3f}), "
+                             + " / ".join(f"{float(per[n].mean()):.2f}" for n in
+                                          ("pene", "contact_floating", "foot_skating")))
+            truth = metrics.window_metrics(metrics.Forecast(fut, 1), fut, pts, body)
+            cells.append("ground truth " + " / ".join(
+                f"{float(truth[n].mean()):.2f}" for n in
+                ("pene", "contact_floating", "foot_skating")))
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
-
 
 def ground(args) -> None:
     """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high
@@ -460,6 +483,8 @@ def main() -> None:
                    help="the seeds probe's runs: one recipe's fold models, other seeds")
     p.add_argument("--model", type=Path, default=None,
                    help="the hedge probe's one checkpoint for every fold (default: --runs')")
+    p.add_argument("--horizon-seed", type=int, default=0,
+                   help="the horizon probe's training seed for the direct forecaster")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
