@@ -374,6 +374,14 @@ def hedges(past: Motion, f: Motion) -> dict[str, Motion]:
     return out
 
 
+def baseline_mm(past: Motion, fut: Motion) -> float:
+    """The MPJPE-H (mm) that issue 8's ratios divide by: constant velocity's at 25 frames,
+    the better of zero and constant velocity's beyond one window."""
+    both = (baselines.constant_velocity, baselines.zero_velocity)
+    return min(errors_mm(b(past, fut.frames), fut)[0]
+               for b in (both if fut.frames > FUTURE else both[:1]))
+
+
 def hedge_probe(args) -> None:
     """The served point forecast (no correction) of each fold model in ``--runs`` drawn
     toward the past's last frame (``hedges``), at 25 frames (windows every 10) and 100
@@ -384,14 +392,12 @@ def hedge_probe(args) -> None:
         pred = Predictor.load(args.model or args.runs / f"fold{k}" / "diffusion.pt")
         for horizon, stride in ((25, 10), (100, 30)):
             past, fut, pts = probe_windows(args, takes, k, horizon, stride)
-            base = [errors_mm(b(past, horizon), fut)[0] for b in
-                    ((baselines.constant_velocity, baselines.zero_velocity) if horizon > FUTURE
-                     else (baselines.constant_velocity,))]
+            base = baseline_mm(past, fut)
             f = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0, sampler=POINT_FORECAST)
             cells = []
             for name, m in hedges(past, f).items():
                 j, t = errors_mm(m, fut)
-                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / min(base):.3f})")
+                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / base:.3f})")
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
 
@@ -420,9 +426,7 @@ def horizon_probe(args) -> None:
                                cfg=HorizonTrainConfig(seed=args.horizon_seed))
         for horizon, stride in ((25, 10), (100, 30)):
             past, fut, pts = probe_windows(args, takes, k, horizon, stride)
-            base = [errors_mm(b(past, horizon), fut)[0] for b in
-                    ((baselines.constant_velocity, baselines.zero_velocity) if horizon > FUTURE
-                     else (baselines.constant_velocity,))]
+            base = baseline_mm(past, fut)
             held_out = data_split(args.data, 4, k)["val"]
             w = make_windows([s for s in takes[0] if s.name in held_out], stride=stride,
                              length=PAST + horizon)  # probe_windows' windows: their objects
@@ -439,7 +443,7 @@ def horizon_probe(args) -> None:
                 m = m.frame_slice(0, horizon)
                 j, t = errors_mm(m, fut)
                 per = metrics.window_metrics(metrics.Forecast(m, 1), fut, pts, body)
-                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / min(base):.3f}), "
+                cells.append(f"{name} {j:.1f} / {t:.1f} ({j / base:.3f}), "
                              + " / ".join(f"{float(per[n].mean()):.2f}" for n in
                                           ("pene", "contact_floating", "foot_skating")))
             truth = metrics.window_metrics(metrics.Forecast(fut, 1), fut, pts, body)
