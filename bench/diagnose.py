@@ -412,6 +412,7 @@ def horizon_probe(args) -> None:
     to constant velocity at 25), then the object in the body, contact floating and foot
     skating (%) as ``model.metrics`` measures them."""
     from model import metrics
+    from model.guidance import GuidanceConfig, carry_hands, push_out
     from model.nets.horizon import ramp_blend
     from model.tasks.evaluate import correction_modes, forecast_variant
     from model.training.horizon import HorizonTrainConfig, train_horizon
@@ -419,6 +420,7 @@ def horizon_probe(args) -> None:
     takes = load_takes(args)
     sdfs = omomo.object_sdfs(args.data / "omomo", 64)
     guidance = correction_modes(None, ["guidance"])["guidance"]
+    served = GuidanceConfig()
     body = CapsuleBody()
     for k in args.folds:
         pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
@@ -435,9 +437,13 @@ def horizon_probe(args) -> None:
             guided = forecast_variant(pred, past, pts, objects, 100, 1, 1, 0, guidance, sdfs,
                                       POINT_FORECAST)
             whole = direct.forecast(past, 100)
+            blend = ramp_blend(guided, whole)
             rows = {"rollout": plain, "direct": whole, "ramp blend": ramp_blend(plain, whole),
-                    "rollout, guidance (served)": guided,
-                    "ramp blend, guidance": ramp_blend(guided, whole)}
+                    "rollout, guidance (served)": guided, "ramp blend, guidance": blend,
+                    # guidance's last act (the object out of the body, the hands carried)
+                    # once more, on the blended frames
+                    "ramp blend, guidance, pushed after": carry_hands(
+                        body, blend, push_out(body, blend, pts, served.margin, served.push), pts)}
             cells = []
             for name, m in rows.items():
                 m = m.frame_slice(0, horizon)
