@@ -44,7 +44,7 @@ from model.geometry import (  # noqa: E402
     marker_object_distance,
     object_points_world,
 )
-from model.hoi import FUTURE, JOINT, PAST, Motion, canonical_window  # noqa: E402
+from model.hoi import FUTURE, JOINT, PAST, Motion, blend, canonical_window  # noqa: E402
 from model.nets.denoiser import Condition  # noqa: E402
 from model.predictor import SHAPE_POINTS, Predictor, subsample_points  # noqa: E402
 from model.tasks.evaluate import Sampler, forecast_diffusion  # noqa: E402
@@ -272,12 +272,13 @@ def load_takes(args) -> tuple[list, dict[str, torch.Tensor]]:
 
 def probe_windows(args, takes, k: int, horizon: int, stride: int):
     """Fold ``k``'s held-out windows of ``takes`` (``load_takes``) as the crossval table cuts
-    them at ``horizon``: past, future and each window's object points."""
+    them at ``horizon``: past, future, each window's object points and object name."""
     seqs, points = takes
     names = data_split(args.data, 4, k)["val"]
     w = make_windows([s for s in seqs if s.name in names], stride=stride, length=PAST + horizon)
-    pts = torch.stack([points[w.object_names[i]] for i in w.object_index])
-    return w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST), pts
+    objects = [w.object_names[i] for i in w.object_index]
+    pts = torch.stack([points[o] for o in objects])
+    return w.motion.frame_slice(0, PAST), w.motion.frame_slice(PAST), pts, objects
 
 
 def in_chunks(makers, past: Motion, pts: torch.Tensor, horizon: int, size: int = 64) -> Motion:
@@ -305,7 +306,7 @@ def mirror_probe(args) -> None:
     for k in args.folds:
         pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
         for horizon, stride in ((25, 10), (100, 30)):
-            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
+            past, fut, pts, _ = probe_windows(args, takes, k, horizon, stride)
             plain = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0,
                                        sampler=POINT_FORECAST)
             averaged = in_chunks([partial(window_of, pred), partial(mirrored_window_of, pred)],
@@ -325,7 +326,7 @@ def seeds_probe(args) -> None:
     for k in args.folds:
         preds = [Predictor.load(r / f"fold{k}" / "diffusion.pt") for r in args.seeds]
         for horizon, stride in ((25, 10), (100, 30)):
-            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
+            past, fut, pts, _ = probe_windows(args, takes, k, horizon, stride)
             each = [errors_mm(forecast_diffusion(p, past, pts, horizon, 1, 1, 0,
                                                  sampler=POINT_FORECAST), fut) for p in preds]
             mean = errors_mm(in_chunks([partial(window_of, p) for p in preds],
@@ -340,19 +341,6 @@ def seeds_probe(args) -> None:
                   + f"; the models' mean {mean[0]:.1f} / {mean[1]:.1f}", flush=True)
 
 
-def toward(anchor: Motion, f: Motion, lam: torch.Tensor) -> Motion:
-    """``anchor`` (B, 1 or T) + ``lam`` (T,) x (``f`` - ``anchor``), frame by frame; the
-    object's rotation the one nearest the blended matrix."""
-    import roma
-
-    l4, l3 = lam[None, :, None, None], lam[None, :, None]
-    return Motion(anchor.joints + l4 * (f.joints - anchor.joints),
-                  roma.special_procrustes(anchor.object_rotation
-                                          + l4 * (f.object_rotation - anchor.object_rotation)),
-                  anchor.object_translation + l3 * (f.object_translation
-                                                    - anchor.object_translation))
-
-
 def hedges(past: Motion, f: Motion) -> dict[str, Motion]:
     """The forecast ``f`` (B, T) drawn toward the past's last frame (zero velocity) in three
     ways: by one factor on every frame, by a factor falling linearly from 1 at the past to
@@ -361,14 +349,14 @@ def hedges(past: Motion, f: Motion) -> dict[str, Motion]:
     t = torch.arange(1, f.frames + 1, dtype=torch.float32)
     zv = baselines.zero_velocity(past, f.frames)
     out = {"as forecast": f}
-    out |= {f"every frame x {lam:g}": toward(zv, f, torch.full_like(t, lam))
+    out |= {f"every frame x {lam:g}": blend(zv, f, torch.full_like(t, lam))
             for lam in (0.9, 0.8, 0.7)}
-    out |= {f"ramp to {end:g} at 100": toward(zv, f, 1 - (1 - end) * t / 100)
+    out |= {f"ramp to {end:g} at 100": blend(zv, f, 1 - (1 - end) * t / 100)
             for end in (0.8, 0.6, 0.4)}
     if f.frames > FUTURE:
         later = t > FUTURE
         for lam in (0.8, 0.6, 0.4):
-            g = toward(f.frame_slice(FUTURE - 1, FUTURE), f, torch.where(later, lam, 1.0))
+            g = blend(f.frame_slice(FUTURE - 1, FUTURE), f, torch.where(later, lam, 1.0))
             out[f"after frame 25 x {lam:g}"] = Motion.concat(
                 [f.frame_slice(0, FUTURE), g.frame_slice(FUTURE)], 1)
     return out
@@ -391,7 +379,7 @@ def hedge_probe(args) -> None:
     for k in args.folds:
         pred = Predictor.load(args.model or args.runs / f"fold{k}" / "diffusion.pt")
         for horizon, stride in ((25, 10), (100, 30)):
-            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
+            past, fut, pts, _ = probe_windows(args, takes, k, horizon, stride)
             base = baseline_mm(past, fut)
             f = forecast_diffusion(pred, past, pts, horizon, 1, 1, 0, sampler=POINT_FORECAST)
             cells = []
@@ -400,6 +388,16 @@ def hedge_probe(args) -> None:
                 cells.append(f"{name} {j:.1f} / {t:.1f} ({j / base:.3f})")
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
+
+
+def shares(m: Motion, fut: Motion, pts: torch.Tensor, body: CapsuleBody) -> str:
+    """The object in the body, contact floating and foot skating (%, ``model.metrics``) of a
+    forecast ``m`` of the recorded future ``fut``."""
+    from model import metrics
+
+    per = metrics.window_metrics(metrics.Forecast(m, 1), fut, pts, body)
+    return " / ".join(f"{float(per[n].mean()):.2f}" for n in
+                      ("pene", "contact_floating", "foot_skating"))
 
 
 def horizon_probe(args) -> None:
@@ -411,7 +409,6 @@ def horizon_probe(args) -> None:
     Trans. Err. in mm (the ratio to the better of zero and constant velocity at 100 frames,
     to constant velocity at 25), then the object in the body, contact floating and foot
     skating (%) as ``model.metrics`` measures them."""
-    from model import metrics
     from model.guidance import GuidanceConfig, carry_hands, push_out
     from model.nets.horizon import ramp_blend
     from model.tasks.evaluate import correction_modes, forecast_variant
@@ -427,37 +424,30 @@ def horizon_probe(args) -> None:
         direct = train_horizon(args.data, data_split(args.data, 4, k),
                                cfg=HorizonTrainConfig(seed=args.horizon_seed))
         for horizon, stride in ((25, 10), (100, 30)):
-            past, fut, pts = probe_windows(args, takes, k, horizon, stride)
+            past, fut, pts, objects = probe_windows(args, takes, k, horizon, stride)
             base = baseline_mm(past, fut)
-            held_out = data_split(args.data, 4, k)["val"]
-            w = make_windows([s for s in takes[0] if s.name in held_out], stride=stride,
-                             length=PAST + horizon)  # probe_windows' windows: their objects
-            objects = [w.object_names[i] for i in w.object_index]
             plain = forecast_diffusion(pred, past, pts, 100, 1, 1, 0, sampler=POINT_FORECAST)
             guided = forecast_variant(pred, past, pts, objects, 100, 1, 1, 0, guidance, sdfs,
                                       POINT_FORECAST)
             whole = direct.forecast(past, 100)
-            blend = ramp_blend(guided, whole)
+            blended = ramp_blend(guided, whole)
             rows = {"rollout": plain, "direct": whole, "ramp blend": ramp_blend(plain, whole),
-                    "rollout, guidance (served)": guided, "ramp blend, guidance": blend,
+                    "rollout, guidance (served)": guided, "ramp blend, guidance": blended,
                     # guidance's last act (the object out of the body, the hands carried)
                     # once more, on the blended frames
                     "ramp blend, guidance, pushed after": carry_hands(
-                        body, blend, push_out(body, blend, pts, served.margin, served.push), pts)}
+                        body, blended, push_out(body, blended, pts, served.margin, served.push),
+                        pts)}
             cells = []
             for name, m in rows.items():
                 m = m.frame_slice(0, horizon)
                 j, t = errors_mm(m, fut)
-                per = metrics.window_metrics(metrics.Forecast(m, 1), fut, pts, body)
                 cells.append(f"{name} {j:.1f} / {t:.1f} ({j / base:.3f}), "
-                             + " / ".join(f"{float(per[n].mean()):.2f}" for n in
-                                          ("pene", "contact_floating", "foot_skating")))
-            truth = metrics.window_metrics(metrics.Forecast(fut, 1), fut, pts, body)
-            cells.append("ground truth " + " / ".join(
-                f"{float(truth[n].mean()):.2f}" for n in
-                ("pene", "contact_floating", "foot_skating")))
+                             + shares(m, fut, pts, body))
+            cells.append(f"ground truth {shares(fut, fut, pts, body)}")
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
+
 
 def ground(args) -> None:
     """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high

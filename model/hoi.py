@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import roma
 import torch
 
 from model import rotations
@@ -183,6 +184,16 @@ def resample(m: Motion, speed: torch.Tensor, frames: int) -> Motion:
     rot = rotations.sixd_to_matrix(rotations.matrix_to_6d(lerp(m.object_rotation)))
     return Motion(lerp(m.joints), rot, lerp(m.object_translation))
 
+
+def blend(a: Motion, b: Motion, weight: torch.Tensor) -> Motion:
+    """``a`` + ``weight`` (T,) x (``b`` - ``a``), frame by frame (``a`` may be one frame,
+    (B, 1), for every frame of ``b``): joints and the object's translation blended, the
+    object's rotation the one nearest the blended matrix."""
+    w4, w3 = weight[None, :, None, None], weight[None, :, None]
+    return Motion(a.joints + w4 * (b.joints - a.joints),
+                  roma.special_procrustes(a.object_rotation
+                                          + w4 * (b.object_rotation - a.object_rotation)),
+                  a.object_translation + w3 * (b.object_translation - a.object_translation))
 
 @dataclass(frozen=True)
 class CanonicalFrame:

@@ -11,13 +11,20 @@ Its output layer starts at zero, so an untrained network forecasts zero velocity
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-import roma
 import torch
 from torch import nn
 
-from model.hoi import FEATURE_DIMS, PAST, Motion, canonical_frame, from_canonical, to_canonical
+from model.hoi import (
+    FEATURE_DIMS,
+    PAST,
+    Motion,
+    blend,
+    canonical_frame,
+    from_canonical,
+    to_canonical,
+)
 from model.nets.dct import dct_matrix
 
 
@@ -28,9 +35,6 @@ class HorizonConfig:
     blocks: int = 3
     coefficients: int = 10  # DCT coefficients over the future's frames
     dropout: float = 0.3
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 class ResidualBlock(nn.Module):
@@ -83,15 +87,8 @@ class HorizonRegressor(nn.Module):
 
 def ramp_blend(rollout: Motion, direct: Motion) -> Motion:
     """Frame t (1-based) of a forecast T frames long: (1 - t / T) of ``rollout`` and t / T of
-    ``direct`` (joints and the object's translation; the object's rotation the one nearest
-    the blended matrix), so the first frames are the rollout's and the last the direct one's."""
+    ``direct`` (``model.hoi.blend``), so the first frames are the rollout's and the last the
+    direct one's."""
     t = rollout.frames
     assert direct.frames == t and direct.joints.shape == rollout.joints.shape
-    w = torch.arange(1, t + 1, dtype=rollout.joints.dtype) / t  # the direct forecast's weight
-    w4, w3 = w[None, :, None, None], w[None, :, None]
-    return Motion(rollout.joints + w4 * (direct.joints - rollout.joints),
-                  roma.special_procrustes(rollout.object_rotation
-                                          + w4 * (direct.object_rotation
-                                                  - rollout.object_rotation)),
-                  rollout.object_translation + w3 * (direct.object_translation
-                                                     - rollout.object_translation))
+    return blend(rollout, direct, torch.arange(1, t + 1, dtype=rollout.joints.dtype) / t)

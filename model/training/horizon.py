@@ -15,14 +15,22 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from model.hoi import HUMAN_DIMS, PAST, ROTATION_FEATURES, TRANSLATION_FEATURES, canonical_window
+from model.hoi import (
+    FUTURE,
+    HUMAN_DIMS,
+    PAST,
+    ROTATION_FEATURES,
+    TRANSLATION_FEATURES,
+    canonical_window,
+)
 from model.nets.horizon import HorizonConfig, HorizonRegressor
 from model.training.data import TrainingData
+from model.training.diffusion import TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -37,9 +45,6 @@ class HorizonTrainConfig:
     ema_decay: float = 0.999
     rotation_weight: float = 0.1
     seed: int = 0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def horizon_loss(pred: torch.Tensor, future: torch.Tensor, rotation_weight: float
@@ -58,16 +63,18 @@ def train_horizon(data_root: Path, split: dict[str, list[str]],
                   cfg: HorizonTrainConfig | None = None) -> HorizonRegressor:
     """The EMA network after ``cfg.steps`` steps on ``split["train"]``, in eval mode."""
     net_config, cfg = net_config or HorizonConfig(), cfg or HorizonTrainConfig()
-    assert net_config.frames % 25 == 0, "windows are cut in futures of 25 frames"
+    assert net_config.frames % FUTURE == 0, f"windows are cut in futures of {FUTURE} frames"
+    recipe = TrainConfig()  # the diffusion recipe's speed augmentation
     torch.manual_seed(cfg.seed)
     data = TrainingData(data_root, {"train": split["train"], "val": []}, cfg.seed,
-                        speed=(0.8, 1.25), rollout_windows=net_config.frames // 25)
+                        speed=(recipe.speed_low, recipe.speed_high),
+                        rollout_windows=net_config.frames // FUTURE)
     net = HorizonRegressor(net_config)
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / cfg.warmup)
                                               * 0.5 * (1 + math.cos(math.pi * i / cfg.steps)))
-    long = net_config.frames > 25  # longer than one window: the long windows
+    long = net_config.frames > FUTURE  # longer than one window: the long windows
     for i in range(cfg.steps):
         m, _ = data.world_batch(cfg.batch, long=long)
         x = canonical_window(m).to_features()
