@@ -449,6 +449,42 @@ def horizon_probe(args) -> None:
                   flush=True)
 
 
+def blend_probe(args) -> None:
+    """The served path of the blend (``Predictor.rollout`` with ``blend``; the point forecast
+    with guidance, the direct forecaster trained on fold F's train sequences as the horizon
+    probe trains it) under each ``--settle`` (guidance's push once more on the blended
+    windows from that frame on, ``GuidanceHook.settle``; 100: never), at 25 frames (windows
+    every 10; a 25-frame forecast is the first window of the 100-frame one) and 100 (every
+    30); figures as the horizon probe's."""
+    import dataclasses
+
+    from model.guidance import GuidanceConfig
+    from model.tasks.evaluate import correction_modes, forecast_variant
+    from model.training.horizon import HorizonTrainConfig, train_horizon
+
+    takes = load_takes(args)
+    sdfs = omomo.object_sdfs(args.data / "omomo", 64)
+    body = CapsuleBody()
+    sampler = dataclasses.replace(POINT_FORECAST, blend=True)
+    for k in args.folds:
+        pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
+        pred.direct = train_horizon(args.data, data_split(args.data, 4, k),
+                                    cfg=HorizonTrainConfig(seed=args.horizon_seed))
+        for horizon, stride in ((25, 10), (100, 30)):
+            past, fut, pts, objects = probe_windows(args, takes, k, horizon, stride)
+            base = baseline_mm(past, fut)
+            cells = []
+            for settle in (args.settle if horizon > FUTURE else args.settle[:1]):
+                mode = correction_modes(None, ["guidance"], GuidanceConfig(settle=settle))
+                m = forecast_variant(pred, past, pts, objects, horizon, 1, 1, 0,
+                                     mode["guidance"], sdfs, sampler)
+                j, t = errors_mm(m, fut)
+                cells.append(f"settle from {settle}: {j:.1f} / {t:.1f} ({j / base:.3f}), "
+                             + shares(m, fut, pts, body))
+            print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
+                  flush=True)
+
+
 def ground(args) -> None:
     """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high
     the capsule body's lowest point stands above z = 0, and how often its feet skate."""
@@ -474,7 +510,8 @@ def ground(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
-                                     "hold", "ground", "mirror", "seeds", "hedge", "horizon"])
+                                     "hold", "ground", "mirror", "seeds", "hedge", "horizon",
+                                     "blend"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
@@ -484,13 +521,17 @@ def main() -> None:
     p.add_argument("--model", type=Path, default=None,
                    help="the hedge probe's one checkpoint for every fold (default: --runs')")
     p.add_argument("--horizon-seed", type=int, default=0,
-                   help="the horizon probe's training seed for the direct forecaster")
+                   help="the horizon and blend probes' training seed for the direct "
+                   "forecaster")
+    p.add_argument("--settle", type=int, nargs="+", default=[100, 0, 25],
+                   help="the blend probe's settle settings (the first one's alone at 25 "
+                   "frames: a later push leaves the first window as it is)")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
      "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe,
      "seeds": seeds_probe, "hedge": hedge_probe,
-     "horizon": horizon_probe}[args.probe](args)
+     "horizon": horizon_probe, "blend": blend_probe}[args.probe](args)
 
 
 if __name__ == "__main__":

@@ -329,6 +329,11 @@ class GuidanceConfig:
     whole_body: int = 0  # 1: every capsule kept out of the object, not only the arms
     push: int = 3  # at the last guided step, this many ``push_out`` iterations (0: none)
     carry: int = 1  # 1: the push moves the wrists of the hands that touch the object with it
+    # A blended forecast's windows from this frame on (0-based, of the forecast) get the push
+    # (and the carry) once more after the blend (``GuidanceHook.settle``); 0: every window;
+    # 100: none of the shipped direct forecaster's 100 frames, the blend the four folds
+    # measured (docs/generalisation.md, session 25; the others are not measured yet).
+    settle: int = 100
 
     def __post_init__(self) -> None:
         bad = [f"{k}={getattr(self, k)}" for k, ok in (
@@ -336,6 +341,7 @@ class GuidanceConfig:
             ("floor", self.floor in (0, 1, 2, 3)), ("points", self.points >= 1),
             ("whole_body", self.whole_body in (0, 1)), ("push", self.push >= 0),
             ("carry", self.carry in (0, 1)),
+            ("settle", self.settle >= 0),
             ("gap", self.gap >= 0),
             ("margin", self.margin >= 0), ("reach", self.reach >= 0), ("rate", self.rate > 0))
             if not ok]
@@ -346,7 +352,7 @@ class GuidanceConfig:
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
         (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``points``,
-        ``whole_body`` (0 or 1), ``push``, ``carry`` (0 or 1), ``gap``, ``margin`` and
+        ``whole_body`` (0 or 1), ``push``, ``carry`` (0 or 1), ``settle``, ``gap``, ``margin`` and
         ``reach`` (m), ``rate``;
         values out of range are refused."""
         words = spec.split() if isinstance(spec, str) else list(spec)
@@ -452,6 +458,20 @@ class GuidanceHook:
 
     def reference_name(self) -> str | None:
         return None
+
+    def settle(self, m: Motion, first_frame: int) -> Motion:
+        """A window's frames (B, F) in the world after the sampler (the blend toward the
+        direct forecast, ``model.predictor.Predictor.rollout``), frames ``first_frame`` + 1
+        ... of the forecast: the object pushed out of the body once more and the hands that
+        touch it carried (guidance's last act, ``push_out`` and ``carry_hands``) from frame
+        ``config.settle`` on; ``m`` itself before it or where nothing is inside."""
+        c = self.config
+        if not c.push or first_frame < c.settle:
+            return m
+        pushed = push_out(self.body, m, self.points, c.margin, c.push)
+        if pushed is not m and c.carry:
+            pushed = carry_hands(self.body, m, pushed, self.points)
+        return pushed
 
 
 def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
@@ -592,6 +612,9 @@ class BothHook:
 
     def reference_name(self) -> str | None:
         return self.correction.reference_name()
+
+    def settle(self, m: Motion, first_frame: int) -> Motion:
+        return self.guidance.settle(m, first_frame)
 
 
 @dataclass(frozen=True)

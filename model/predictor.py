@@ -31,7 +31,9 @@ from model.hoi import (
     resample,
     to_canonical,
 )
+from model.hoi import blend as blend_frames
 from model.nets.denoiser import Condition, DenoiserConfig, InteractionDenoiser, TracedDenoiser
+from model.nets.horizon import HorizonRegressor, ramp_weights
 from model.timing import section
 
 SHAPE_POINTS = 256  # points the shape encoder sees per window (a fixed subset)
@@ -76,6 +78,18 @@ class WindowResult:
     reference: str | None = None
     next_past: Motion | None = None
     next_points: torch.Tensor | None = None
+    direct: Motion | None = None  # the direct forecast the window was blended toward (Lead)
+
+
+@dataclass(frozen=True)
+class Lead:
+    """What a window of a blended forecast (``Predictor.rollout``'s ``blend``) is drawn
+    toward: the direct forecast of the request's past, (B*S, N) in the world (None: the
+    window is the first and makes it, ``Predictor.direct``), and the window's first frame in
+    the forecast (< N)."""
+
+    direct: Motion | None
+    first_frame: int
 
 
 class Correction(Protocol):
@@ -146,13 +160,15 @@ class Predictor:
 
     def __init__(self, net: InteractionDenoiser, normalizer: Normalizer,
                  meta: dict | None = None, target: Target | None = None, *,
-                 traced: bool = False) -> None:
+                 traced: bool = False, direct: HorizonRegressor | None = None) -> None:
         self.base_schedule = cosine(net.config.num_train_timesteps)
         self.network = net.eval()  # the module; ``net`` is it as the sampler calls it
         self.net = denoiser(TracedDenoiser(net) if traced else net, self.base_schedule)
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
+        # The direct long-horizon forecaster a blended rollout draws toward (None: none).
+        self.direct = direct.eval() if direct is not None else None
         # The past frames a window reads (the last H, and a history's span before them).
         self.context_frames = net.config.context_frames
         self._shapes: OrderedDict[tuple, torch.Tensor] = OrderedDict()
@@ -181,9 +197,12 @@ class Predictor:
         return torch.stack(rows)
 
     @staticmethod
-    def load(path: str | Path, *, traced: bool = False) -> Predictor:
+    def load(path: str | Path, *, traced: bool = False,
+             direct: str | Path | None = None) -> Predictor:
         """A checkpoint's predictor; ``traced``: its decoder and encoder run as TorchScript
-        graphs (``model.nets.denoiser.TracedDenoiser``), as the service serves it."""
+        graphs (``model.nets.denoiser.TracedDenoiser``), as the service serves it;
+        ``direct``: the direct forecaster's checkpoint (``HorizonRegressor.save``) that
+        blended rollouts draw toward."""
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         net = InteractionDenoiser(DenoiserConfig(**ckpt["config"]))
         net.load_state_dict(ckpt["model"])
@@ -191,7 +210,8 @@ class Predictor:
         target = Target.from_dict(ckpt["target"]) if "target" in ckpt else None
         meta = {k: v for k, v in ckpt.items()
                 if k not in ("model", "optimizer", "normalizer", "target", "ema")}
-        return Predictor(net, norm, meta, target, traced=traced)
+        return Predictor(net, norm, meta, target, traced=traced,
+                         direct=HorizonRegressor.load(direct) if direct else None)
 
     def window(
         self,
@@ -206,6 +226,7 @@ class Predictor:
         temperature: float = 1.0,
         hold: float = 0.0,
         pace: float = 1.0,
+        lead: Lead | None = None,
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
@@ -231,6 +252,11 @@ class Predictor:
             hook = correction.hook(target, past_s, pts, schedule) if correction else None
             contact = hand_object_distance(past_s, pts) if self.net.config.contact_inputs \
                 else None
+            direct = None
+            if lead is not None:
+                assert self.direct is not None, "a blended window needs the direct forecaster"
+                direct = lead.direct if lead.direct is not None else \
+                    self.direct.forecast(past).repeat(samples)
             shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
             job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb,
                                                                      history),
@@ -248,10 +274,32 @@ class Predictor:
                 future = paced(pasts, future, pace)
             known = context.repeat(samples) if self.context_frames > PAST else pasts
             next_past = known.cat(future).frame_slice(-self.context_frames)
+            if lead is not None and direct is not None:
+                future, ended = self._blend(future, direct, lead.first_frame, hook)
+                if ended:  # the later windows continue the blended forecast
+                    next_past = known.cat(future).frame_slice(-self.context_frames)
             next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
         return WindowResult(future, 0, 0, out.hook_steps,
                             reference=hook.reference_name() if hook else None,
-                            next_past=next_past, next_points=next_points)
+                            next_past=next_past, next_points=next_points, direct=direct)
+
+    @staticmethod
+    def _blend(future: Motion, direct: Motion, first_frame: int, hook: Any
+               ) -> tuple[Motion, bool]:
+        """A window's frames (B*S, F), frames ``first_frame`` + 1 ... of the forecast,
+        blended toward the direct forecast (B*S, N) with its ramp's weights
+        (``model.nets.horizon.ramp_weights``), then settled by the window's hook where it
+        has a ``settle`` (guidance's push out of the body, on the frames the blend moved);
+        and whether the blend ends in it (its last frame the direct forecast's)."""
+        n = direct.frames
+        assert first_frame + future.frames <= n, (first_frame, future.frames, n)
+        w = ramp_weights(first_frame, future.frames, n).to(future.joints.dtype)
+        blended = blend_frames(future, direct.frame_slice(first_frame, first_frame + future.frames),
+                        w)
+        settle = getattr(hook, "settle", None)
+        if settle is not None:
+            blended = settle(blended, first_frame)
+        return blended, bool(w[-1] == 1)
 
     def run_here(self, window: Window) -> WindowResult:
         """Drive a window on the calling thread (the runner when none is given)."""
@@ -274,6 +322,7 @@ class Predictor:
         temperature: float = 1.0,
         hold: float = 0.0,
         pace: float = 1.0,
+        lead: Lead | None = None,
         run: Runner | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
@@ -289,6 +338,7 @@ class Predictor:
                 its last pose (``model.geometry.hold_until_touched``; 0: off).
             pace: the future played at this fraction of its forecast speed (``paced``; 1:
                 as forecast).
+            lead: the window blended toward the direct forecast (``Lead``; None: not).
             run: drives the window (``run_here`` when None; a batcher's runner shares the
                 network with other requests).
         Returns:
@@ -296,7 +346,7 @@ class Predictor:
         """
         return (run or self.run_here)(self.window(
             past, points, samples=samples, steps=steps, generator=generator, ddim=ddim,
-            correction=correction, temperature=temperature, hold=hold, pace=pace))
+            correction=correction, temperature=temperature, hold=hold, pace=pace, lead=lead))
 
     def rollout(
         self,
@@ -312,6 +362,7 @@ class Predictor:
         temperature: float = 1.0,
         hold: float = 0.0,
         pace: float = 1.0,
+        blend: bool = False,
         run: Runner | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
@@ -320,21 +371,32 @@ class Predictor:
         its own trajectory. ``pace`` < 1: every window after the first is played at that
         fraction of the speed it was forecast at (``paced``), the slowed frames becoming
         the next past, so the motion slows window by window (the point forecast's hedge
-        against a future it cannot see: ``docs/generalisation.md``). Every tensor operation
-        runs inside ``run`` (see ``predict_window``), none on the iterating thread.
+        against a future it cannot see: ``docs/generalisation.md``). ``blend``: the first N
+        frames (the direct forecaster's, ``self.direct``) drawn toward its forecast of the
+        past, frame t by t / N (``Lead``): each window as sampled, its next past the
+        rollout's own frames, until the blend's last window, whose blended frames (the last
+        the direct forecast's) the later windows continue. Every tensor operation runs
+        inside ``run`` (see ``predict_window``), none on the iterating thread.
         """
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
         if not 0 < pace <= 1:
             raise ValueError(f"pace must be in (0, 1], got {pace}")
+        if blend and self.direct is None:
+            raise ValueError("blend needs the direct forecaster (Predictor.direct)")
+        span = self.direct.config.frames if blend and self.direct is not None else 0
         g = torch.Generator().manual_seed(seed)
         history, pts = past, points
         produced, index, per_past = 0, 0, samples
+        direct: Motion | None = None
         while produced < horizon:
             start = time.perf_counter()
+            lead = Lead(direct, produced) if produced < span else None
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
                                     ddim=ddim, correction=correction, temperature=temperature,
-                                    hold=hold, pace=pace if index > 0 else 1.0, run=run)
+                                    hold=hold, pace=pace if index > 0 else 1.0, lead=lead,
+                                    run=run)
+            direct = r.direct
             take = min(FUTURE, horizon - produced)
             fut = r.future if take == FUTURE else r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,

@@ -361,14 +361,14 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 16
+    assert len(GuidanceConfig().spec(full=True).split()) == 17
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
     for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4", "push=-1",
-                  "carry=2"):
+                  "carry=2", "settle=-1"):
         with pytest.raises(ValueError, match=wrong.split("=")[0]):
             GuidanceConfig.parse(wrong)
     m, norm, _ = _window(penetrating=True)
@@ -657,3 +657,20 @@ def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     torch.testing.assert_close(shift[:, :, JOINT["l_wrist"]], step, atol=1e-5, rtol=0)
     rest = [k for k in range(len(JOINT)) if k != JOINT["l_wrist"]]
     assert float(shift[:, :, rest].abs().max()) < 1e-6
+
+
+def test_settle_pushes_a_blended_window_out_of_the_body_only_from_its_frame_on(cube):
+    """``GuidanceHook.settle``: the push out of the body once more on frames the sampler did
+    not see (a blend toward the direct forecast), from ``settle``'s frame of the forecast on;
+    before it, or with no push, the window itself."""
+    m, norm, _ = _window(penetrating=True)
+    fut = m.frame_slice(PAST)
+    hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0}),
+                        _settings(margin=0.01, push=3, settle=25), body=BODY)
+    assert hook.settle(fut, 0) is fut  # the first window: left as it is
+    out = hook.settle(fut, 25)
+    depth = lambda x: BODY.signed_distance(x.joints, object_points_world(  # noqa: E731
+        x, _cube_points())).amin(-1)
+    assert (depth(fut) < -0.06).all() and (depth(out) > 0).all()  # 7 cm in, then out
+    no_push = dataclasses.replace(hook, config=dataclasses.replace(hook.config, push=0))
+    assert no_push.settle(fut, 25) is fut

@@ -90,3 +90,59 @@ def test_training_lowers_the_error_on_the_train_sequences(data_root):
     def error(n):
         return float((n.forecast(past).joints - fut.joints).norm(dim=-1).mean())
     assert error(net) < 0.8 * error(untrained)
+
+
+def _blending_predictor(frames=50):
+    from model.nets.denoiser import CONFIGS, InteractionDenoiser
+    from model.predictor import Normalizer, Predictor
+
+    torch.manual_seed(0)
+    net = InteractionDenoiser(CONFIGS["tiny"])
+    d = net.config.features
+    direct = HorizonRegressor(HorizonConfig(frames=frames))
+    torch.nn.init.normal_(direct.out[1].weight, std=0.05)  # a forecast that moves
+    return Predictor(net, Normalizer(torch.zeros(d), torch.ones(d)), direct=direct)
+
+
+def test_a_blended_rollout_is_the_ramp_blend_of_the_rollout_and_the_direct_forecast():
+    """Over the direct forecaster's N frames a blended rollout is the plain one blended frame
+    by frame (t / N), each window sampled from the rollout's own past; the window that ends
+    the blend hands its blended frames on as the next past (frame N is the direct forecast's)."""
+    from tests.spies import record_window_pasts
+
+    pred = _blending_predictor(frames=50)
+    past, pts = _motion(b=2, seed=3), torch.randn(2, 64, 3)
+    kw = dict(samples=1, steps=2, ddim=True, temperature=0.0)
+    plain = Motion.concat([w.future for w in pred.rollout(past, pts, 75, **kw)], 1)
+    pasts = record_window_pasts(pred)
+    windows = list(pred.rollout(past, pts, 75, blend=True, **kw))
+    blended = Motion.concat([w.future for w in windows], 1)
+    expected = ramp_blend(plain.frame_slice(0, 50), pred.direct.forecast(past, 50))
+    torch.testing.assert_close(blended.frame_slice(0, 50).joints, expected.joints)
+    torch.testing.assert_close(blended.frame_slice(0, 50).object_translation,
+                               expected.object_translation)
+    torch.testing.assert_close(blended.joints[:, 49], pred.direct.forecast(past, 50).joints[:, -1])
+    # Window 1 read the rollout's own frames; window 2 (after the blend) the blended ones.
+    torch.testing.assert_close(pasts[1].joints, plain.joints[:, 15:25])
+    torch.testing.assert_close(pasts[2].joints, blended.joints[:, 40:50])
+    assert not torch.allclose(blended.joints[:, 50:], plain.joints[:, 50:])
+
+
+def test_a_blend_needs_the_direct_forecaster():
+    import pytest
+
+    pred = _blending_predictor()
+    pred.direct = None
+    with pytest.raises(ValueError, match="direct forecaster"):
+        next(pred.rollout(_motion(b=1), torch.randn(1, 64, 3), 25, blend=True))
+
+
+def test_a_saved_forecaster_loads_with_the_same_forecast_and_its_record(tmp_path):
+    net = HorizonRegressor(HorizonConfig(frames=25, width=32, blocks=1))
+    torch.nn.init.normal_(net.out[1].weight, std=0.05)
+    net.eval()
+    net.save(tmp_path / "h.pt", seed=7, split={"train": ["a"]})
+    back = HorizonRegressor.load(tmp_path / "h.pt")
+    assert back.config == net.config and back.meta == {"seed": 7, "split": {"train": ["a"]}}
+    past = _motion(b=2)
+    torch.testing.assert_close(back.forecast(past).joints, net.forecast(past).joints)

@@ -11,7 +11,8 @@ Its output layer starts at zero, so an untrained network forecasts zero velocity
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -66,6 +67,8 @@ class HorizonRegressor(nn.Module):
         self.register_buffer("basis", dct_matrix(c.frames)[:c.coefficients].T.clone(),
                              persistent=False)  # (frames, K): the inverse DCT
 
+        self.meta: dict = {}  # a loaded checkpoint's training record (``load``)
+
     def forward(self, past: torch.Tensor) -> torch.Tensor:
         assert past.shape[1:] == (PAST, FEATURE_DIMS), past.shape
         last = past[:, -1:]
@@ -85,10 +88,35 @@ class HorizonRegressor(nn.Module):
         return from_canonical(Motion.from_features(y), frame)
 
 
+    def save(self, path: str | Path, **meta) -> None:
+        """Its config and weights, and ``meta`` (what trained it: data, seed, commit,
+        figures), which ``load`` puts back in ``meta``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"config": asdict(self.config), "model": self.state_dict(), **meta}, path)
+
+    @staticmethod
+    def load(path: str | Path) -> HorizonRegressor:
+        """A saved forecaster (``save``), in eval mode, its record in ``meta``."""
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        net = HorizonRegressor(HorizonConfig(**ck["config"]))
+        net.load_state_dict(ck["model"])
+        net.meta = {k: v for k, v in ck.items() if k not in ("config", "model")}
+        return net.eval()
+
+
+def ramp_weights(first_frame: int, frames: int, span: int) -> torch.Tensor:
+    """The direct forecast's share (frames,) in frames ``first_frame`` + 1 ...
+    ``first_frame`` + ``frames`` (1-based) of a forecast: t / ``span``, 1 from frame
+    ``span`` on."""
+    t = torch.arange(first_frame + 1, first_frame + frames + 1, dtype=torch.float32)
+    return (t / span).clamp(max=1.0)
+
+
 def ramp_blend(rollout: Motion, direct: Motion) -> Motion:
     """Frame t (1-based) of a forecast T frames long: (1 - t / T) of ``rollout`` and t / T of
     ``direct`` (``model.hoi.blend``), so the first frames are the rollout's and the last the
     direct one's."""
     t = rollout.frames
     assert direct.frames == t and direct.joints.shape == rollout.joints.shape
-    return blend(rollout, direct, torch.arange(1, t + 1, dtype=rollout.joints.dtype) / t)
+    return blend(rollout, direct, ramp_weights(0, t, t).to(rollout.joints.dtype))

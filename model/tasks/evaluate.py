@@ -53,7 +53,7 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
         windows = pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
                                steps=steps, seed=seed + s, correction=correction,
                                ddim=sampler.ddim, temperature=sampler.temperature,
-                               hold=sampler.hold, pace=sampler.pace)
+                               hold=sampler.hold, pace=sampler.pace, blend=sampler.blend)
         outs.append(Motion.concat([w.future for w in windows], 1))
     return Motion.concat(outs, 0)
 
@@ -72,12 +72,14 @@ class Sampler:
     (``model.diffusion.sampling.reverse_process``); ``hold``: the radius (m) within which a
     forecast wrist must come before the object may move (``model.geometry.
     hold_until_touched``; 0: off); ``pace``: every window after the first played at this
-    fraction of its forecast speed (``Predictor.rollout``; 1: off)."""
+    fraction of its forecast speed (``Predictor.rollout``; 1: off); ``blend``: the first
+    frames drawn toward the predictor's direct forecast (``Predictor.rollout``)."""
 
     ddim: bool = False
     temperature: float = 1.0
     hold: float = 0.0
     pace: float = 1.0
+    blend: bool = False
 
     @staticmethod
     def parse(name: str, temperature: float, hold: float = 0.0, pace: float = 1.0) -> Sampler:
@@ -92,8 +94,9 @@ class Sampler:
             return ""
         hold = f", hold {self.hold * 100:g} cm" if self.hold else ""
         pace = f", pace {self.pace:g}" if self.pace != 1 else ""
+        blend = ", blended with the direct forecast" if self.blend else ""
         return (f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}{hold}"
-                + pace)
+                + pace + blend)
 
     def argv(self) -> str:
         """The command-line arguments that give this sampler ('' for the default)."""
@@ -101,8 +104,9 @@ class Sampler:
             return ""
         hold = f" --hold {self.hold:g}" if self.hold else ""
         pace = f" --pace {self.pace:g}" if self.pace != 1 else ""
+        blend = " --blend" if self.blend else ""
         return f"--sampler {'ddim' if self.ddim else 'ddpm'} --temperature {self.temperature:g}" \
-            + hold + pace
+            + hold + pace + blend
 
     def tag(self) -> str:
         """The sampler in a cached evaluation's file name ('' for the default), e.g.
@@ -111,7 +115,8 @@ class Sampler:
             return ""
         hold = f"-hold{self.hold:g}" if self.hold else ""
         pace = f"-pace{self.pace:g}" if self.pace != 1 else ""
-        return f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}{pace}"
+        blend = "-blend" if self.blend else ""
+        return f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}{pace}{blend}"
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
