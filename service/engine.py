@@ -61,6 +61,7 @@ class PredictParams:
     temperature: float | None = None
     hold: float | None = None  # m; 0: off
     pace: float | None = None  # (0, 1]; 1: the windows as forecast
+    blend: bool | None = None  # drawn toward the direct forecast (Predictor.rollout)
 
 
 def resolve_sampler(sampler: str | None, temperature: float | None, samples: int,
@@ -133,6 +134,7 @@ class ValidRequest:
     temperature: float = 1.0
     hold: float = 0.0  # m (model.geometry.hold_until_touched; 0: off)
     pace: float = 1.0  # the later windows' speed (model.predictor.Predictor.rollout; 1: off)
+    blend: bool = False  # the first frames drawn toward the direct forecast (the same)
 
 
 @dataclass
@@ -163,6 +165,7 @@ class RolloutSummary:
     correction_mode: str = "none"  # one of CORRECTIONS
     hold: float = 0.0  # m: the object held still until a forecast wrist came this near
     pace: float = 1.0  # each window after the first played at this fraction of its speed
+    blend: bool = False  # the first frames drawn toward the direct forecaster's forecast
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -230,7 +233,14 @@ class Engine:
             if s.torch_threads:
                 torch.set_num_threads(s.torch_threads)
             t0 = time.perf_counter()
-            self.predictor = Predictor.load(s.diffusion_checkpoint, traced=s.torchscript)
+            direct = s.horizon_checkpoint if s.horizon_checkpoint is not None and \
+                s.horizon_checkpoint.exists() else None
+            self.predictor = Predictor.load(s.diffusion_checkpoint, traced=s.torchscript,
+                                            direct=direct)
+            if direct is None:
+                log.warning("no direct forecaster at %s: blending is off", s.horizon_checkpoint)
+            else:
+                log.info("direct forecaster %s loaded", direct)
             if s.corrector_checkpoint is not None and s.corrector_checkpoint.exists():
                 self.corrector = Corrector.load(s.corrector_checkpoint, traced=s.torchscript)
                 log.info("corrector %s loaded", s.corrector_checkpoint)
@@ -275,7 +285,8 @@ class Engine:
             past, pts, s.default_horizon, samples=s.default_samples, run=self.batcher.runner(),
             steps=default_steps(s, sampler, temperature),
             correction=mode, ddim=sampler == "ddim", temperature=temperature,
-            hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace)))
+            hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace),
+            blend=self._blend(None, sampler, temperature)))
 
     def close(self) -> None:
         if self.batcher is not None:
@@ -300,6 +311,7 @@ class Engine:
                           "train_config": meta.get("train_config"),
                           "train_command": meta.get("train_command"),
                           "crossval": meta.get("crossval")},
+            "direct": self._direct_metadata(),
             "corrector": None if self.corrector is None else {
                 "checkpoint": str(self.settings.corrector_checkpoint),
                 "config": self.corrector.meta.get("config"),
@@ -316,8 +328,21 @@ class Engine:
                          "steps": self.settings.default_steps,
                          "point_steps": self.settings.point_steps,
                          "sample_steps": self.settings.sample_steps,
-                         "point_pace": self.settings.point_pace},
+                         "point_pace": self.settings.point_pace,
+                         "point_blend": self.settings.point_blend},
         }
+
+    def _direct_metadata(self) -> dict | None:
+        """The direct forecaster's record (``python -m model train horizon``), if loaded."""
+        direct = self.predictor.direct if self.predictor else None
+        if direct is None:
+            return None
+        m = direct.meta
+        return {"checkpoint": str(self.settings.horizon_checkpoint),
+                "config": dataclasses.asdict(direct.config), "git_commit": m.get("git_commit"),
+                "seed": m.get("seed"), "train_config": m.get("train_config"),
+                "train_command": m.get("train_command"), "split": m.get("split"),
+                "data": m.get("data"), "figures": m.get("figures")}
 
     # Objects.
 
@@ -390,10 +415,24 @@ class Engine:
                 else float(p.pace))
         if not 0.0 < pace <= 1.0:  # NaN fails too
             raise InvalidArgument("pace", f"must be in (0, 1], got {pace}")
+        blend = self._blend(p.blend, sampler, temperature)
         n = self.context_frames()  # the last H frames, and a longer past's before them
         return ValidRequest(p.object_id, joints[-n:], rot[-n:] / norms[-n:, None],
                              trans[-n:], horizon, samples, steps, correction, seed, sampler,
-                             temperature, hold, pace)
+                             temperature, hold, pace, blend)
+
+    def _blend(self, value: bool | None, sampler: str, temperature: float) -> bool:
+        """A request's blend: as given (true needs the direct forecaster), or unset the
+        server's ``point_blend`` for a deterministic forecast when the forecaster is loaded,
+        and off for sampled ones (their samples would all be drawn toward one forecast)."""
+        loaded = self.predictor is not None and self.predictor.direct is not None
+        if value is None:
+            return loaded and self.settings.point_blend and deterministic(sampler, temperature)
+        if not isinstance(value, bool):
+            raise InvalidArgument("blend", f"true or false, got {value!r}")
+        if value and not loaded:
+            raise InvalidArgument("blend", "no direct forecaster is loaded")
+        return value
 
     def context_frames(self) -> int:
         """The past frames the served model reads: H, or more for a model with a history
@@ -464,7 +503,7 @@ class Engine:
             summary = RolloutSummary(p.object_id, p.horizon, p.samples, p.steps,
                                      p.correction != "none", p.seed, sampler=p.sampler,
                                      temperature=p.temperature, correction_mode=p.correction,
-                                     hold=p.hold, pace=p.pace)
+                                     hold=p.hold, pace=p.pace, blend=p.blend)
             mode = self._mode(p.correction, geo.sdf)
             t0 = time.perf_counter()
             parts: list[Motion] = []
@@ -477,7 +516,7 @@ class Engine:
                                        seed=p.seed, run=run,
                                        correction=mode, ddim=p.sampler == "ddim",
                                        temperature=p.temperature, hold=p.hold,
-                                       pace=p.pace):
+                                       pace=p.pace, blend=p.blend):
                 out = batcher.call_many(windows_out, (w.future, diag_points, geo.sdf,
                                                       self.body))
                 if out is None:

@@ -75,7 +75,8 @@ def _params(req: pb.PredictRequest) -> PredictParams:
         req.seed if req.HasField("seed") else None, req.sampler or None,
         req.temperature if req.HasField("temperature") else None,
         req.hold if req.HasField("hold") else None,
-        req.pace if req.HasField("pace") else None)
+        req.pace if req.HasField("pace") else None,
+        req.blend if req.HasField("blend") else None)
 
 
 class InterDiffServicer(pb_grpc.InterDiffServicer):

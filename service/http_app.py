@@ -225,9 +225,10 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         """The forecast by the open inference protocol (KServe v2): inputs ``joints`` FP32
         [H, 22, 3], ``object_rotation`` FP32 [H, 4], ``object_translation`` FP32 [H, 3],
         ``object_id`` BYTES [1]; parameters ``horizon``, ``samples``, ``steps``,
-        ``correction``, ``seed``, ``sampler``, ``temperature``, ``hold``, ``pace``; outputs
-        ``joints`` [S, F, 22, 3], ``object_rotation`` [S, F, 4], ``object_translation`` [S, F, 3],
-        ``consensus_sample``, ``seed``. Tensors as JSON or by the binary extension."""
+        ``correction``, ``seed``, ``sampler``, ``temperature``, ``hold``, ``pace``,
+        ``blend``; outputs ``joints`` [S, F, 22, 3], ``object_rotation`` [S, F, 4],
+        ``object_translation`` [S, F, 3], ``consensus_sample``, ``seed``. Tensors as JSON or
+        by the binary extension."""
         try:
             body, blob = inference_protocol.parse_request(
                 await request.body(), request.headers.get(inference_protocol.HEADER_LENGTH))
@@ -313,7 +314,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         return PredictParams(body.object_id, body.past.joints, body.past.object_rotation,
                              body.past.object_translation, body.horizon, body.samples,
                              body.steps, body.correction, body.seed, body.sampler,
-                             body.temperature, body.hold, body.pace)
+                             body.temperature, body.hold, body.pace, body.blend)
 
     def forecast(engine: Engine, params: PredictParams, request: Request
                  ) -> tuple[AsyncIterator, threading.Event]:

@@ -41,7 +41,7 @@ OUTPUTS: dict[str, tuple[str, list[int], str]] = {
 PARAMETERS: dict[str, tuple[type, ...]] = {
     "horizon": (int,), "samples": (int,), "steps": (int,), "seed": (int,),
     "correction": (str, bool), "sampler": (str,), "temperature": (float, int),
-    "hold": (float, int), "pace": (float, int)}
+    "hold": (float, int), "pace": (float, int), "blend": (bool,)}
 NUMPY = {"FP32": np.float32, "INT32": np.int32, "INT64": np.int64}
 _TENSOR = {"type": "object", "required": ["name", "datatype", "shape"], "properties": {
     "name": {"type": "string"}, "datatype": {"type": "string"},
@@ -58,7 +58,7 @@ REQUEST_SCHEMA = {"type": "object", "required": ["inputs"], "properties": {
         "steps": {"type": "integer"}, "seed": {"type": "integer"},
         "correction": {"type": ["string", "boolean"]}, "sampler": {"type": "string"},
         "temperature": {"type": "number"}, "hold": {"type": "number"},
-        "pace": {"type": "number"},
+        "pace": {"type": "number"}, "blend": {"type": "boolean"},
         "binary_data_output": {"type": "boolean"}}}}}
 RESPONSE_SCHEMA = {"type": "object", "required": ["model_name", "outputs"], "properties": {
     "model_name": {"type": "string"}, "model_version": {"type": "string"},

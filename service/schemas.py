@@ -89,6 +89,12 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
             "each window after the first played at this fraction of the speed it was "
             f"forecast at; 1: off (default {s.point_pace:g} for a deterministic forecast, DDIM "
             "at temperature 0, and 1 for sampled ones)"))
+        blend: bool | None = Field(None, description=(
+            "the first 100 frames drawn toward the direct long-horizon forecaster's forecast "
+            "of the past (frame t by t / 100); true needs the forecaster loaded (GET "
+            "/v2/models/interdiff: direct); default "
+            f"{'true' if s.point_blend else 'false'} for a deterministic forecast, DDIM at "
+            "temperature 0, and false for sampled ones"))
 
     class PointsBody(BaseModel):
         model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{

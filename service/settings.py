@@ -46,6 +46,10 @@ class Settings(BaseSettings):
     corrector_checkpoint: Path | None = Field(
         ROOT / "checkpoints" / "corrector.pt",
         description="the interaction corrector's weights; a missing file turns correction off")
+    horizon_checkpoint: Path | None = Field(
+        ROOT / "checkpoints" / "horizon.pt",
+        description="the direct long-horizon forecaster's weights that blended forecasts draw "
+        "toward (python -m model train horizon); a missing file turns blending off")
     redis_url: str | None = Field(None, description="Redis for objects and derived geometry; "
                                   "unset: a local directory store")
     object_dir: Path = Field(Path("var/objects"), description="the local store's directory")
@@ -72,6 +76,13 @@ class Settings(BaseSettings):
                               "forecast at (model.predictor.Predictor.rollout); a sampled one "
                               "at 1; 1: off (1: by four folds 0.6 is no closer at 100 frames, "
                               "only slower and less in the object; docs/generalisation.md)")
+    point_blend: bool = Field(False, description="a deterministic forecast (DDIM at "
+                              "temperature 0) whose request does not say is blended toward "
+                              "the direct forecaster's (its first 100 frames, frame t by "
+                              "t / 100; model.predictor.Predictor.rollout); sampled ones are "
+                              "not (false: by four folds it is 5 % closer at 100 frames but "
+                              "puts more of the object in the body, 1.22 % against 0.85, over "
+                              "issue 11's bar; docs/generalisation.md)")
     max_steps: int = Field(1000, description="most steps a request may ask for")
     default_horizon: int = Field(25, description="future frames when not given")
     max_horizon: int = Field(300, description="most future frames a request may ask for")

@@ -16,6 +16,7 @@ import torch
 
 from model.diffusion.target import Target
 from model.nets.denoiser import CONFIGS, InteractionDenoiser
+from model.nets.horizon import HorizonConfig, HorizonRegressor
 from model.nets.stgnn import CorrectorConfig, InteractionPredictor
 from model.predictor import Normalizer
 
@@ -51,10 +52,21 @@ def tiny_corrector(path: Path) -> Path:
     return path
 
 
+def tiny_direct(path: Path) -> Path:
+    """A tiny direct forecaster checkpoint in the shipped format, its output layer random
+    (an untrained one forecasts zero velocity, which a blend could hide behind)."""
+    torch.manual_seed(0)
+    net = HorizonRegressor(HorizonConfig(width=16, blocks=1))
+    torch.nn.init.normal_(net.out[1].weight, std=0.05)
+    net.save(path, git_commit="test", seed=0)
+    return path
+
+
 # The service's shipped model and geometry settings (Service's defaults are the tests' tiny
 # model); benchmarks add INTERDIFF_TORCH_THREADS="0" for the service's own thread default.
 SHIPPED_ENV = {"INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "diffusion.pt"),
                "INTERDIFF_CORRECTOR_CHECKPOINT": str(ROOT / "checkpoints" / "corrector.pt"),
+               "INTERDIFF_HORIZON_CHECKPOINT": str(ROOT / "checkpoints" / "horizon.pt"),
                "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048"}
 
 
@@ -69,6 +81,7 @@ class Service:
                     "INTERDIFF_TORCH_THREADS": "1",
                     "INTERDIFF_DIFFUSION_CHECKPOINT": str(tiny_checkpoint(tmp / "tiny.pt")),
                     "INTERDIFF_CORRECTOR_CHECKPOINT": str(tiny_corrector(tmp / "corr.pt")),
+                    "INTERDIFF_HORIZON_CHECKPOINT": str(tiny_direct(tmp / "direct.pt")),
                     "INTERDIFF_SDF_RESOLUTION": "24", "INTERDIFF_SURFACE_POINTS": "512",
                     **env}
         self.log = open(tmp / f"service-{self.http_port}.log", "w")  # noqa: SIM115

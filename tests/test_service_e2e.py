@@ -225,6 +225,46 @@ def test_pace_plays_the_later_windows_slower(service):
     np.testing.assert_allclose(got, b, atol=1e-5)
 
 
+def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
+    """``blend`` over HTTP and gRPC: the first 100 frames are the plain forecast blended frame
+    t by t / 100 toward the loaded direct forecaster's forecast of the past (computed here
+    from its checkpoint), frame 100 is the direct forecast's; off unless asked (the server's
+    default)."""
+    from model.nets.horizon import HorizonRegressor
+    from model.rotations import quat_to_matrix
+
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    past = _past()
+    body = {"object_id": oid, "past": past, "horizon": 110, "seed": 2, "correction": "none"}
+    default = c.post("/v1/predict", json=body).json()
+    plain = c.post("/v1/predict", json={**body, "blend": False}).json()
+    blended = c.post("/v1/predict", json={**body, "blend": True}).json()
+    assert default["summary"]["blend"] is False and blended["summary"]["blend"] is True
+    joints = lambda r: np.array([f["joints"] for f in r["frames"][0]])  # noqa: E731
+    np.testing.assert_array_equal(joints(default), joints(plain))
+    t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
+    m = Motion(t(past["joints"]), quat_to_matrix(t(past["object_rotation"])),
+               t(past["object_translation"]))
+    direct = HorizonRegressor.load(service.env["INTERDIFF_HORIZON_CHECKPOINT"]).forecast(m)
+    d = direct.joints[0].numpy()
+    w = (np.arange(1, 101) / 100)[:, None, None]
+    a, b = joints(plain), joints(blended)
+    np.testing.assert_allclose(b[:25], (1 - w[:25]) * a[:25] + w[:25] * d[:25], atol=1e-4)
+    np.testing.assert_allclose(b[99], d[99], atol=1e-4)
+    assert np.abs(b[:100] - a[:100]).max() > 1e-3  # the direct forecast moved them
+    stub = pb_grpc.InterDiffStub(grpc.insecure_channel(service.grpc_target))
+    resp = stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(past), horizon=110,
+                                          seed=2, correction_mode="none", blend=True))
+    assert resp.summary.blend is True
+    got = np.array([f.joints for f in resp.samples[0].frames]).reshape(b.shape)
+    np.testing.assert_allclose(got, b, atol=1e-5)
+    r = c.post("/v1/predict", json={**body, "blend": "yes"})
+    assert r.status_code == 422 and r.json()["field"] == "blend", r.text
+    meta = c.get("/v2/models/interdiff").json()
+    assert meta["direct"]["config"]["frames"] == 100 and meta["defaults"]["point_blend"] is False
+
+
 def test_correction_modes(service):
     """correction: true / false as before, or none / corrector / guidance / both, over HTTP
     and gRPC; guidance changes the forecast at its late steps only."""

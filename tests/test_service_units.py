@@ -334,6 +334,40 @@ def test_unset_pace_is_the_point_pace_for_a_deterministic_forecast_only(tmp_path
         engine.close()
 
 
+def test_unset_blend_is_the_point_blend_for_a_deterministic_forecast_only(tmp_path):
+    """A request without blend gets INTERDIFF_POINT_BLEND when its forecast is deterministic
+    and the direct forecaster is loaded, and no blend when it samples; a given blend is kept,
+    true refused without the forecaster."""
+    from model.nets.denoiser import CONFIGS, InteractionDenoiser
+    from model.nets.horizon import HorizonRegressor
+    from model.predictor import Normalizer, Predictor
+    from service.engine import Engine, PredictParams
+    from service.errors import InvalidArgument
+    from service.settings import Settings
+
+    past = np.zeros((10, 22, 3)), np.tile([0.0, 0, 0, 1], (10, 1)), np.zeros((10, 3))
+    engine = Engine(Settings(point_blend=True, redis_url=None, object_dir=tmp_path / "objects"))
+    try:
+        def blend(**kw) -> bool:
+            return engine.validate(PredictParams("box", *past, **kw)).blend
+
+        assert blend() is False  # nothing loaded: no forecaster to blend toward
+        with pytest.raises(InvalidArgument, match="no direct forecaster"):
+            blend(blend=True)
+        net = InteractionDenoiser(CONFIGS["tiny"])
+        d = net.config.features
+        engine.predictor = Predictor(net, Normalizer(torch.zeros(d), torch.ones(d)),
+                                     direct=HorizonRegressor())
+        assert blend() is True  # one sample: the point forecast
+        assert blend(samples=5) is False and blend(sampler="ddpm") is False  # sampled
+        assert blend(samples=5, temperature=0.0) is True  # deterministic, though several
+        assert blend(blend=False) is False and blend(samples=5, blend=True) is True
+        with pytest.raises(InvalidArgument, match="true or false"):
+            blend(blend="yes")
+    finally:
+        engine.close()
+
+
 def test_unset_sampler_follows_the_servers_policy():
     """auto: DDIM, one sample at temperature 0 (the point forecast), several at temperature
     1; a named policy or a request's own choice is kept."""

@@ -87,7 +87,7 @@ def cmd_predict(c: Client, args) -> int:
     options = {k: v for k, v in (("steps", args.steps), ("correction", args.correction),
                                  ("seed", args.seed), ("sampler", args.sampler),
                                  ("temperature", args.temperature), ("hold", args.hold),
-                                 ("pace", args.pace))
+                                 ("pace", args.pace), ("blend", args.blend))
                if v is not None}
     progress = Progress(args.horizon, sys.stderr.isatty() and not args.quiet)
     stream = c.stream(past, args.object, args.horizon, args.samples, **options)
@@ -160,6 +160,9 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--pace", type=float, metavar="FRACTION",
                    help="play each window after the first at this fraction of its forecast "
                         "speed (1: off; default: the server's)")
+    f.add_argument("--blend", action=argparse.BooleanOptionalAction, default=None,
+                   help="draw the first 100 frames toward the server's direct long-horizon "
+                        "forecast (default: the server's)")
     f.add_argument("--out", type=Path, default=Path("forecast.npz"))
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     e = sub.add_parser("export", help="a saved forecast to .glb, .gif or .mp4")

@@ -155,7 +155,8 @@ class Client:
                 bool), ``seed``, ``sampler`` ("ddpm", "ddim"), ``temperature``, ``hold``
                 (metres: the object held still until a forecast wrist comes this near; 0:
                 off), ``pace`` (each window after the first played at this fraction of its
-                forecast speed; 1: off).
+                forecast speed; 1: off), ``blend`` (bool: the first 100 frames drawn toward
+                the server's direct long-horizon forecast).
         Returns:
             The ``Forecast``: (S, F, ...) arrays, each window's diagnostics, the summary
             (its ``consensus_sample`` is ``Forecast.consensus``).
@@ -307,7 +308,8 @@ def points_source(points, name: str) -> ObjectSource:
 
 def request_body(past: Past, object_id: str, horizon: int | None, samples: int | None,
                  options: dict[str, Any]) -> dict[str, Any]:
-    allowed = {"steps", "correction", "seed", "sampler", "temperature", "hold", "pace"}
+    allowed = {"steps", "correction", "seed", "sampler", "temperature", "hold", "pace",
+               "blend"}
     unknown = set(options) - allowed
     if unknown:
         raise TypeError(f"unknown option(s) {sorted(unknown)}; expected {sorted(allowed)}")

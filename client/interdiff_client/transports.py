@@ -173,7 +173,8 @@ def _request_pb(r: dict[str, Any]) -> pb.PredictRequest:
         sampler=r.get("sampler") or "",
         **({"temperature": r["temperature"]} if r.get("temperature") is not None else {}),
         **({"hold": r["hold"]} if r.get("hold") is not None else {}),
-        **({"pace": r["pace"]} if r.get("pace") is not None else {}))
+        **({"pace": r["pace"]} if r.get("pace") is not None else {}),
+        **({"blend": r["blend"]} if r.get("blend") is not None else {}))
 
 
 class GRPCTransport:

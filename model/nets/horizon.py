@@ -60,10 +60,10 @@ class HorizonRegressor(nn.Module):
         c = self.config = config or HorizonConfig()
         self.inp = nn.Linear(PAST * FEATURE_DIMS + FEATURE_DIMS, c.width)
         self.blocks = nn.Sequential(*[ResidualBlock(c.width, c.dropout) for _ in range(c.blocks)])
-        self.out = nn.Sequential(nn.LayerNorm(c.width), nn.Linear(c.width,
-                                                                  c.coefficients * FEATURE_DIMS))
-        nn.init.zeros_(self.out[1].weight)
-        nn.init.zeros_(self.out[1].bias)
+        head = nn.Linear(c.width, c.coefficients * FEATURE_DIMS)
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
+        self.out = nn.Sequential(nn.LayerNorm(c.width), head)
         self.register_buffer("basis", dct_matrix(c.frames)[:c.coefficients].T.clone(),
                              persistent=False)  # (frames, K): the inverse DCT
 

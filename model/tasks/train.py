@@ -1,4 +1,4 @@
-"""``python -m model train {diffusion,corrector} [--folds K --fold I] [KEY=VALUE ...]``.
+"""``python -m model train {diffusion,corrector,horizon} [--folds K --fold I] [KEY=VALUE ...]``.
 
 Without ``--fold`` the model trains on every shared OMOMO sequence (how the shipped weights
 are made, for the step count that cross-validation chose); with it, on all folds but fold I
@@ -54,6 +54,9 @@ def split_overrides(items: list[str], net_cls, train_cls) -> tuple[dict, dict]:
 
 def run_training(args) -> None:
     split = data_split(args.data, args.folds, args.fold)
+    if args.what == "horizon":
+        train_direct(args, split)
+        return
     if args.what == "corrector":
         from model.nets.stgnn import CorrectorConfig
         from model.training.corrector import CorrectorTrainConfig, CorrectorTrainer
@@ -76,6 +79,33 @@ def run_training(args) -> None:
                                TrainConfig(**train_over), run_dir, ship)
     trainer.annotations = annotations(args)
     trainer.run()
+
+
+def train_direct(args, split: dict[str, list[str]]) -> None:
+    """``python -m model train horizon``: the direct long-horizon forecaster
+    (``model.training.horizon``, about a minute on one CPU thread, no resume), saved with its
+    config, training config, data list, seed, commit and time (and, with ``--crossval``, the
+    figures of a crossval table) to ``--ship`` (default ``checkpoints/horizon.pt``)."""
+    import platform
+    import time
+
+    import torch
+
+    from model.nets.horizon import HorizonConfig
+    from model.training.horizon import HorizonTrainConfig, train_horizon
+    from model.training.trainer import DATA_LICENCE, git_commit
+
+    net_over, train_over = split_overrides(args.overrides, HorizonConfig, HorizonTrainConfig)
+    net_config, cfg = HorizonConfig(**net_over), HorizonTrainConfig(**train_over)
+    start = time.perf_counter()
+    net = train_horizon(args.data, split, net_config, cfg)
+    ship = args.ship or Path("checkpoints/horizon.pt")
+    net.save(ship, train_config=dataclasses.asdict(cfg), split=split, seed=cfg.seed,
+             git_commit=git_commit(), train_seconds=time.perf_counter() - start,
+             machine=f"{platform.machine()} {torch.get_num_threads()} threads CPU",
+             data=DATA_LICENCE, **annotations(args),
+             **({"figures": json.loads(args.figures.read_text())} if args.figures else {}))
+    print(f"{ship}: the direct forecaster, {len(split['train'])} training sequences")
 
 
 def annotate(args) -> None:
@@ -114,7 +144,9 @@ def annotations(args) -> dict:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("what", choices=["diffusion", "corrector"])
+    p.add_argument("what", choices=["diffusion", "corrector", "horizon"],
+                   help="horizon: the direct long-horizon forecaster that blended forecasts "
+                   "draw toward")
     p.add_argument("--config", default="default", help="named network config")
     p.add_argument("--run", type=Path, default=None, help="run folder (resumes if present)")
     p.add_argument("--ship", type=Path, default=None,
@@ -123,4 +155,7 @@ def add_arguments(p) -> None:
     p.add_argument("--fold", type=int, default=None, help="hold out this fold (0-based)")
     p.add_argument("--crossval", type=Path, default=None,
                    help="a crossval .json whose figures go into the checkpoint")
+    p.add_argument("--figures", type=Path, default=None,
+                   help="horizon: a .json of the forecaster's measured figures (e.g. "
+                   "docs/crossval/horizon.json) stored in the checkpoint")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE for the network or training config")

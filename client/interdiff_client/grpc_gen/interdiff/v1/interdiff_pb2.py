@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1cinterdiff/v1/interdiff.proto\x12\x0cinterdiff.v1\"L\n\x05\x46rame\x12\x0e\n\x06joints\x18\x01 \x03(\x02\x12\x17\n\x0fobject_rotation\x18\x02 \x03(\x02\x12\x1a\n\x12object_translation\x18\x03 \x03(\x02\"\xc7\x02\n\x0ePredictRequest\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12!\n\x04past\x18\x02 \x03(\x0b\x32\x13.interdiff.v1.Frame\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\x0f\n\x07samples\x18\x04 \x01(\r\x12\r\n\x05steps\x18\x05 \x01(\r\x12\x17\n\ncorrection\x18\x06 \x01(\x08H\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x07 \x01(\x04H\x01\x88\x01\x01\x12\x0f\n\x07sampler\x18\x08 \x01(\t\x12\x18\n\x0btemperature\x18\t \x01(\x02H\x02\x88\x01\x01\x12\x17\n\x0f\x63orrection_mode\x18\n \x01(\t\x12\x11\n\x04hold\x18\x0b \x01(\x02H\x03\x88\x01\x01\x12\x11\n\x04pace\x18\x0c \x01(\x02H\x04\x88\x01\x01\x42\r\n\x0b_correctionB\x07\n\x05_seedB\x0e\n\x0c_temperatureB\x07\n\x05_holdB\x07\n\x05_pace\"-\n\x06Sample\x12#\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x13.interdiff.v1.Frame\"\xf5\x01\n\x12SamplePlausibility\x12\x1b\n\x13\x62ody_into_object_mm\x18\x01 \x01(\x01\x12\x1e\n\x16hand_inside_object_pct\x18\x02 \x01(\x01\x12\x1b\n\x13object_into_body_mm\x18\x03 \x01(\x01\x12\x1e\n\x16object_inside_body_pct\x18\x04 \x01(\x01\x12\x1d\n\x15ground_penetration_mm\x18\x05 \x01(\x01\x12\x14\n\x0chand_contact\x18\x06 \x01(\x08\x12\x16\n\x0e\x63ontact_marker\x18\x07 \x01(\t\x12\x18\n\x10\x66oot_skating_pct\x18\x08 \x01(\x01\"\xc4\x01\n\x11WindowDiagnostics\x12\r\n\x05index\x18\x01 \x01(\r\x12\x13\n\x0b\x66irst_frame\x18\x02 \x01(\r\x12\x0e\n\x06\x66rames\x18\x03 \x01(\r\x12\x17\n\x0f\x63orrected_steps\x18\x04 \x03(\r\x12\x11\n\treference\x18\x05 \x01(\t\x12\x17\n\x0f\x63ompute_seconds\x18\x06 \x01(\x01\x12\x36\n\x0cplausibility\x18\x07 \x03(\x0b\x32 .interdiff.v1.SamplePlausibility\"e\n\x06Window\x12\x34\n\x0b\x64iagnostics\x18\x01 \x01(\x0b\x32\x1f.interdiff.v1.WindowDiagnostics\x12%\n\x07samples\x18\x02 \x03(\x0b\x32\x14.interdiff.v1.Sample\"\x9d\x02\n\x07Summary\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0f\n\x07horizon\x18\x02 \x01(\r\x12\x0f\n\x07samples\x18\x03 \x01(\r\x12\r\n\x05steps\x18\x04 \x01(\r\x12\x12\n\ncorrection\x18\x05 \x01(\x08\x12\x0c\n\x04seed\x18\x06 \x01(\x04\x12\x0f\n\x07windows\x18\x07 \x01(\r\x12\x17\n\x0f\x63ompute_seconds\x18\x08 \x01(\x01\x12\r\n\x05model\x18\t \x01(\t\x12\x18\n\x10\x63onsensus_sample\x18\n \x01(\r\x12\x0f\n\x07sampler\x18\x0b \x01(\t\x12\x13\n\x0btemperature\x18\x0c \x01(\x02\x12\x17\n\x0f\x63orrection_mode\x18\r \x01(\t\x12\x0c\n\x04hold\x18\x0e \x01(\x02\x12\x0c\n\x04pace\x18\x0f \x01(\x02\"\x92\x01\n\x0fPredictResponse\x12%\n\x07samples\x18\x01 \x03(\x0b\x32\x14.interdiff.v1.Sample\x12\x30\n\x07windows\x18\x02 \x03(\x0b\x32\x1f.interdiff.v1.WindowDiagnostics\x12&\n\x07summary\x18\x03 \x01(\x0b\x32\x15.interdiff.v1.Summary\"t\n\x15PredictStreamResponse\x12&\n\x06window\x18\x01 \x01(\x0b\x32\x14.interdiff.v1.WindowH\x00\x12(\n\x07summary\x18\x02 \x01(\x0b\x32\x15.interdiff.v1.SummaryH\x00\x42\t\n\x07message\"(\n\x08MeshFile\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\x0e\n\x06\x66ormat\x18\x02 \x01(\t\"\x19\n\nPointCloud\x12\x0b\n\x03xyz\x18\x01 \x03(\x02\"\x83\x01\n\x15RegisterObjectRequest\x12&\n\x04mesh\x18\x01 \x01(\x0b\x32\x16.interdiff.v1.MeshFileH\x00\x12*\n\x06points\x18\x02 \x01(\x0b\x32\x18.interdiff.v1.PointCloudH\x00\x12\x0c\n\x04name\x18\x03 \x01(\tB\x08\n\x06source\"%\n\x10GetObjectRequest\x12\x11\n\tobject_id\x18\x01 \x01(\t\"\xd3\x01\n\rObjectSummary\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x0c\n\x04kind\x18\x03 \x01(\t\x12\x10\n\x08vertices\x18\x04 \x01(\r\x12\r\n\x05\x66\x61\x63\x65s\x18\x05 \x01(\r\x12\x16\n\x0esurface_points\x18\x06 \x01(\r\x12\x12\n\nbounds_min\x18\x07 \x03(\x02\x12\x12\n\nbounds_max\x18\x08 \x03(\x02\x12\x16\n\x0esdf_resolution\x18\t \x01(\r\x12\x1a\n\x12\x64\x65rivation_version\x18\n \x01(\r2\xc7\x02\n\tInterDiff\x12\x46\n\x07Predict\x12\x1c.interdiff.v1.PredictRequest\x1a\x1d.interdiff.v1.PredictResponse\x12T\n\rPredictStream\x12\x1c.interdiff.v1.PredictRequest\x1a#.interdiff.v1.PredictStreamResponse0\x01\x12R\n\x0eRegisterObject\x12#.interdiff.v1.RegisterObjectRequest\x1a\x1b.interdiff.v1.ObjectSummary\x12H\n\tGetObject\x12\x1e.interdiff.v1.GetObjectRequest\x1a\x1b.interdiff.v1.ObjectSummaryb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1cinterdiff/v1/interdiff.proto\x12\x0cinterdiff.v1\"L\n\x05\x46rame\x12\x0e\n\x06joints\x18\x01 \x03(\x02\x12\x17\n\x0fobject_rotation\x18\x02 \x03(\x02\x12\x1a\n\x12object_translation\x18\x03 \x03(\x02\"\xe5\x02\n\x0ePredictRequest\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12!\n\x04past\x18\x02 \x03(\x0b\x32\x13.interdiff.v1.Frame\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\x0f\n\x07samples\x18\x04 \x01(\r\x12\r\n\x05steps\x18\x05 \x01(\r\x12\x17\n\ncorrection\x18\x06 \x01(\x08H\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x07 \x01(\x04H\x01\x88\x01\x01\x12\x0f\n\x07sampler\x18\x08 \x01(\t\x12\x18\n\x0btemperature\x18\t \x01(\x02H\x02\x88\x01\x01\x12\x17\n\x0f\x63orrection_mode\x18\n \x01(\t\x12\x11\n\x04hold\x18\x0b \x01(\x02H\x03\x88\x01\x01\x12\x11\n\x04pace\x18\x0c \x01(\x02H\x04\x88\x01\x01\x12\x12\n\x05\x62lend\x18\r \x01(\x08H\x05\x88\x01\x01\x42\r\n\x0b_correctionB\x07\n\x05_seedB\x0e\n\x0c_temperatureB\x07\n\x05_holdB\x07\n\x05_paceB\x08\n\x06_blend\"-\n\x06Sample\x12#\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x13.interdiff.v1.Frame\"\xf5\x01\n\x12SamplePlausibility\x12\x1b\n\x13\x62ody_into_object_mm\x18\x01 \x01(\x01\x12\x1e\n\x16hand_inside_object_pct\x18\x02 \x01(\x01\x12\x1b\n\x13object_into_body_mm\x18\x03 \x01(\x01\x12\x1e\n\x16object_inside_body_pct\x18\x04 \x01(\x01\x12\x1d\n\x15ground_penetration_mm\x18\x05 \x01(\x01\x12\x14\n\x0chand_contact\x18\x06 \x01(\x08\x12\x16\n\x0e\x63ontact_marker\x18\x07 \x01(\t\x12\x18\n\x10\x66oot_skating_pct\x18\x08 \x01(\x01\"\xc4\x01\n\x11WindowDiagnostics\x12\r\n\x05index\x18\x01 \x01(\r\x12\x13\n\x0b\x66irst_frame\x18\x02 \x01(\r\x12\x0e\n\x06\x66rames\x18\x03 \x01(\r\x12\x17\n\x0f\x63orrected_steps\x18\x04 \x03(\r\x12\x11\n\treference\x18\x05 \x01(\t\x12\x17\n\x0f\x63ompute_seconds\x18\x06 \x01(\x01\x12\x36\n\x0cplausibility\x18\x07 \x03(\x0b\x32 .interdiff.v1.SamplePlausibility\"e\n\x06Window\x12\x34\n\x0b\x64iagnostics\x18\x01 \x01(\x0b\x32\x1f.interdiff.v1.WindowDiagnostics\x12%\n\x07samples\x18\x02 \x03(\x0b\x32\x14.interdiff.v1.Sample\"\xac\x02\n\x07Summary\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0f\n\x07horizon\x18\x02 \x01(\r\x12\x0f\n\x07samples\x18\x03 \x01(\r\x12\r\n\x05steps\x18\x04 \x01(\r\x12\x12\n\ncorrection\x18\x05 \x01(\x08\x12\x0c\n\x04seed\x18\x06 \x01(\x04\x12\x0f\n\x07windows\x18\x07 \x01(\r\x12\x17\n\x0f\x63ompute_seconds\x18\x08 \x01(\x01\x12\r\n\x05model\x18\t \x01(\t\x12\x18\n\x10\x63onsensus_sample\x18\n \x01(\r\x12\x0f\n\x07sampler\x18\x0b \x01(\t\x12\x13\n\x0btemperature\x18\x0c \x01(\x02\x12\x17\n\x0f\x63orrection_mode\x18\r \x01(\t\x12\x0c\n\x04hold\x18\x0e \x01(\x02\x12\x0c\n\x04pace\x18\x0f \x01(\x02\x12\r\n\x05\x62lend\x18\x10 \x01(\x08\"\x92\x01\n\x0fPredictResponse\x12%\n\x07samples\x18\x01 \x03(\x0b\x32\x14.interdiff.v1.Sample\x12\x30\n\x07windows\x18\x02 \x03(\x0b\x32\x1f.interdiff.v1.WindowDiagnostics\x12&\n\x07summary\x18\x03 \x01(\x0b\x32\x15.interdiff.v1.Summary\"t\n\x15PredictStreamResponse\x12&\n\x06window\x18\x01 \x01(\x0b\x32\x14.interdiff.v1.WindowH\x00\x12(\n\x07summary\x18\x02 \x01(\x0b\x32\x15.interdiff.v1.SummaryH\x00\x42\t\n\x07message\"(\n\x08MeshFile\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\x0e\n\x06\x66ormat\x18\x02 \x01(\t\"\x19\n\nPointCloud\x12\x0b\n\x03xyz\x18\x01 \x03(\x02\"\x83\x01\n\x15RegisterObjectRequest\x12&\n\x04mesh\x18\x01 \x01(\x0b\x32\x16.interdiff.v1.MeshFileH\x00\x12*\n\x06points\x18\x02 \x01(\x0b\x32\x18.interdiff.v1.PointCloudH\x00\x12\x0c\n\x04name\x18\x03 \x01(\tB\x08\n\x06source\"%\n\x10GetObjectRequest\x12\x11\n\tobject_id\x18\x01 \x01(\t\"\xd3\x01\n\rObjectSummary\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x0c\n\x04kind\x18\x03 \x01(\t\x12\x10\n\x08vertices\x18\x04 \x01(\r\x12\r\n\x05\x66\x61\x63\x65s\x18\x05 \x01(\r\x12\x16\n\x0esurface_points\x18\x06 \x01(\r\x12\x12\n\nbounds_min\x18\x07 \x03(\x02\x12\x12\n\nbounds_max\x18\x08 \x03(\x02\x12\x16\n\x0esdf_resolution\x18\t \x01(\r\x12\x1a\n\x12\x64\x65rivation_version\x18\n \x01(\r2\xc7\x02\n\tInterDiff\x12\x46\n\x07Predict\x12\x1c.interdiff.v1.PredictRequest\x1a\x1d.interdiff.v1.PredictResponse\x12T\n\rPredictStream\x12\x1c.interdiff.v1.PredictRequest\x1a#.interdiff.v1.PredictStreamResponse0\x01\x12R\n\x0eRegisterObject\x12#.interdiff.v1.RegisterObjectRequest\x1a\x1b.interdiff.v1.ObjectSummary\x12H\n\tGetObject\x12\x1e.interdiff.v1.GetObjectRequest\x1a\x1b.interdiff.v1.ObjectSummaryb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -34,31 +34,31 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_FRAME']._serialized_start=46
   _globals['_FRAME']._serialized_end=122
   _globals['_PREDICTREQUEST']._serialized_start=125
-  _globals['_PREDICTREQUEST']._serialized_end=452
-  _globals['_SAMPLE']._serialized_start=454
-  _globals['_SAMPLE']._serialized_end=499
-  _globals['_SAMPLEPLAUSIBILITY']._serialized_start=502
-  _globals['_SAMPLEPLAUSIBILITY']._serialized_end=747
-  _globals['_WINDOWDIAGNOSTICS']._serialized_start=750
-  _globals['_WINDOWDIAGNOSTICS']._serialized_end=946
-  _globals['_WINDOW']._serialized_start=948
-  _globals['_WINDOW']._serialized_end=1049
-  _globals['_SUMMARY']._serialized_start=1052
-  _globals['_SUMMARY']._serialized_end=1337
-  _globals['_PREDICTRESPONSE']._serialized_start=1340
-  _globals['_PREDICTRESPONSE']._serialized_end=1486
-  _globals['_PREDICTSTREAMRESPONSE']._serialized_start=1488
-  _globals['_PREDICTSTREAMRESPONSE']._serialized_end=1604
-  _globals['_MESHFILE']._serialized_start=1606
-  _globals['_MESHFILE']._serialized_end=1646
-  _globals['_POINTCLOUD']._serialized_start=1648
-  _globals['_POINTCLOUD']._serialized_end=1673
-  _globals['_REGISTEROBJECTREQUEST']._serialized_start=1676
-  _globals['_REGISTEROBJECTREQUEST']._serialized_end=1807
-  _globals['_GETOBJECTREQUEST']._serialized_start=1809
-  _globals['_GETOBJECTREQUEST']._serialized_end=1846
-  _globals['_OBJECTSUMMARY']._serialized_start=1849
-  _globals['_OBJECTSUMMARY']._serialized_end=2060
-  _globals['_INTERDIFF']._serialized_start=2063
-  _globals['_INTERDIFF']._serialized_end=2390
+  _globals['_PREDICTREQUEST']._serialized_end=482
+  _globals['_SAMPLE']._serialized_start=484
+  _globals['_SAMPLE']._serialized_end=529
+  _globals['_SAMPLEPLAUSIBILITY']._serialized_start=532
+  _globals['_SAMPLEPLAUSIBILITY']._serialized_end=777
+  _globals['_WINDOWDIAGNOSTICS']._serialized_start=780
+  _globals['_WINDOWDIAGNOSTICS']._serialized_end=976
+  _globals['_WINDOW']._serialized_start=978
+  _globals['_WINDOW']._serialized_end=1079
+  _globals['_SUMMARY']._serialized_start=1082
+  _globals['_SUMMARY']._serialized_end=1382
+  _globals['_PREDICTRESPONSE']._serialized_start=1385
+  _globals['_PREDICTRESPONSE']._serialized_end=1531
+  _globals['_PREDICTSTREAMRESPONSE']._serialized_start=1533
+  _globals['_PREDICTSTREAMRESPONSE']._serialized_end=1649
+  _globals['_MESHFILE']._serialized_start=1651
+  _globals['_MESHFILE']._serialized_end=1691
+  _globals['_POINTCLOUD']._serialized_start=1693
+  _globals['_POINTCLOUD']._serialized_end=1718
+  _globals['_REGISTEROBJECTREQUEST']._serialized_start=1721
+  _globals['_REGISTEROBJECTREQUEST']._serialized_end=1852
+  _globals['_GETOBJECTREQUEST']._serialized_start=1854
+  _globals['_GETOBJECTREQUEST']._serialized_end=1891
+  _globals['_OBJECTSUMMARY']._serialized_start=1894
+  _globals['_OBJECTSUMMARY']._serialized_end=2105
+  _globals['_INTERDIFF']._serialized_start=2108
+  _globals['_INTERDIFF']._serialized_end=2435
 # @@protoc_insertion_point(module_scope)

@@ -17,7 +17,7 @@ class Frame(_message.Message):
     def __init__(self, joints: _Optional[_Iterable[float]] = ..., object_rotation: _Optional[_Iterable[float]] = ..., object_translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("object_id", "past", "horizon", "samples", "steps", "correction", "seed", "sampler", "temperature", "correction_mode", "hold", "pace")
+    __slots__ = ("object_id", "past", "horizon", "samples", "steps", "correction", "seed", "sampler", "temperature", "correction_mode", "hold", "pace", "blend")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     PAST_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
@@ -30,6 +30,7 @@ class PredictRequest(_message.Message):
     CORRECTION_MODE_FIELD_NUMBER: _ClassVar[int]
     HOLD_FIELD_NUMBER: _ClassVar[int]
     PACE_FIELD_NUMBER: _ClassVar[int]
+    BLEND_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     past: _containers.RepeatedCompositeFieldContainer[Frame]
     horizon: int
@@ -42,7 +43,8 @@ class PredictRequest(_message.Message):
     correction_mode: str
     hold: float
     pace: float
-    def __init__(self, object_id: _Optional[str] = ..., past: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ..., correction_mode: _Optional[str] = ..., hold: _Optional[float] = ..., pace: _Optional[float] = ...) -> None: ...
+    blend: bool
+    def __init__(self, object_id: _Optional[str] = ..., past: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ..., correction_mode: _Optional[str] = ..., hold: _Optional[float] = ..., pace: _Optional[float] = ..., blend: _Optional[bool] = ...) -> None: ...
 
 class Sample(_message.Message):
     __slots__ = ("frames",)
@@ -97,7 +99,7 @@ class Window(_message.Message):
     def __init__(self, diagnostics: _Optional[_Union[WindowDiagnostics, _Mapping]] = ..., samples: _Optional[_Iterable[_Union[Sample, _Mapping]]] = ...) -> None: ...
 
 class Summary(_message.Message):
-    __slots__ = ("object_id", "horizon", "samples", "steps", "correction", "seed", "windows", "compute_seconds", "model", "consensus_sample", "sampler", "temperature", "correction_mode", "hold", "pace")
+    __slots__ = ("object_id", "horizon", "samples", "steps", "correction", "seed", "windows", "compute_seconds", "model", "consensus_sample", "sampler", "temperature", "correction_mode", "hold", "pace", "blend")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_FIELD_NUMBER: _ClassVar[int]
@@ -113,6 +115,7 @@ class Summary(_message.Message):
     CORRECTION_MODE_FIELD_NUMBER: _ClassVar[int]
     HOLD_FIELD_NUMBER: _ClassVar[int]
     PACE_FIELD_NUMBER: _ClassVar[int]
+    BLEND_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     horizon: int
     samples: int
@@ -128,7 +131,8 @@ class Summary(_message.Message):
     correction_mode: str
     hold: float
     pace: float
-    def __init__(self, object_id: _Optional[str] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., windows: _Optional[int] = ..., compute_seconds: _Optional[float] = ..., model: _Optional[str] = ..., consensus_sample: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ..., correction_mode: _Optional[str] = ..., hold: _Optional[float] = ..., pace: _Optional[float] = ...) -> None: ...
+    blend: bool
+    def __init__(self, object_id: _Optional[str] = ..., horizon: _Optional[int] = ..., samples: _Optional[int] = ..., steps: _Optional[int] = ..., correction: _Optional[bool] = ..., seed: _Optional[int] = ..., windows: _Optional[int] = ..., compute_seconds: _Optional[float] = ..., model: _Optional[str] = ..., consensus_sample: _Optional[int] = ..., sampler: _Optional[str] = ..., temperature: _Optional[float] = ..., correction_mode: _Optional[str] = ..., hold: _Optional[float] = ..., pace: _Optional[float] = ..., blend: _Optional[bool] = ...) -> None: ...
 
 class PredictResponse(_message.Message):
     __slots__ = ("samples", "windows", "summary")
