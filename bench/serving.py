@@ -17,7 +17,9 @@ machine.
 4. the first streamed window's arrival / the whole 100 frames (one client);
 5. the published procedure (the paper-size transformer, 1000 steps, the encoder run at every
    step, 4 windows; in this process, untrained weights: the cost does not depend on them)
-   / this service's 100 frames with correction, on the same CPU in the same run.
+   / this service's 100 frames with correction, on the same CPU in the same run;
+6. the point forecast blended toward the direct forecast / not (``blend``), held and not
+   held, the default correction.
 """
 
 from __future__ import annotations
@@ -45,7 +47,9 @@ from tests.servers import ROOT, SHIPPED_ENV, Service
 
 GOALS = {"correction": "at most 1.3x", "samples": "at most 2.0x, aim 1.5x",
          "clients": "at least 3.5x", "first": "at most 0.3", "paper": "at least 60x",
-         "guidance": "at most 1.3x (issue 11)"}
+         "guidance": "at most 1.3x (issue 11)", "blend": "none set (one MLP pass per request)"}
+# The groups of rows, in their order (``--only`` picks some).
+GROUPS = ("correction", "samples", "clients", "first", "paper", "blend")
 
 
 def encoder_every_step(pred: Predictor):
@@ -99,6 +103,29 @@ def throughput(url: str, clients: int, each: int, request: Callable[[httpx.Clien
     return clients * each / (time.perf_counter() - t0)
 
 
+def published_row(data: Path, service_call: Callable[[], None], repeats: int
+                  ) -> tuple[str, str, str, str]:
+    """The published procedure, in this process, on the same CPU, against ``service_call``
+    (this service's 100 frames with correction), alternated."""
+    shipped = Predictor.load(ROOT / "checkpoints" / "diffusion.pt")
+    torch.manual_seed(0)
+    paper = Predictor(InteractionDenoiser(CONFIGS["paper"]).eval(), shipped.normalizer,
+                      {}, shipped.target)
+    past_m, pts = examples.in_process(data)["held"]
+
+    def published() -> None:
+        list(paper.rollout(past_m, pts, 100, steps=1000, run=encoder_every_step(paper)))
+
+    pub_t, svc_t = [], []
+    service_call()
+    for _ in range(max(1, repeats // 2)):
+        pub_t.append(timed(published))
+        svc_t.append(timed(service_call))
+    pub, svc = statistics.median(pub_t), statistics.median(svc_t)
+    return ("published procedure / this service's 100 frames with correction",
+            f"{pub / svc:.0f}x", f"{pub:.1f} s / {svc:.2f} s", GOALS["paper"])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -106,7 +133,10 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=None,
                     help="diffusion steps each request asks for (default: the service's)")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--only", nargs="+", choices=GROUPS, default=list(GROUPS),
+                    help="only these groups of rows")
     args = ap.parse_args()
+    want = set(args.only)
     data = args.data
     tmp = Path(tempfile.mkdtemp(prefix="bench-serving-"))
     s = Service(tmp, **SHIPPED_ENV, INTERDIFF_TORCH_THREADS="0").wait_ready(180)
@@ -132,17 +162,23 @@ def main() -> int:
                 r.raise_for_status()
             return call
 
-        for name, past in ps.items():
+        for name, past in ps.items() if "correction" in want else ():
             on, off = alternate(predict(past, correction=True), predict(past, correction=False),
                                 args.repeats)
             rows.append((f"100 frames with correction / without ({name})", f"{on / off:.2f}x",
                          f"{on:.2f} s / {off:.2f} s", GOALS["correction"]))
-        for mode in ("guidance", "both"):
+        for mode in ("guidance", "both") if "correction" in want else ():
             on, off = alternate(predict(ps["held"], correction=mode),
                                 predict(ps["held"], correction="none"), args.repeats)
             rows.append((f"100 frames with {mode} / without (held)", f"{on / off:.2f}x",
                          f"{on:.2f} s / {off:.2f} s", GOALS["guidance"]))
-        for name, past in ps.items():
+        for name, past in ps.items() if "blend" in want else ():
+            on, off = alternate(predict(past, blend=True), predict(past, blend=False),
+                                args.repeats)
+            rows.append((f"100 frames blended toward the direct forecast / not ({default}, "
+                         f"{name})", f"{on / off:.2f}x", f"{on:.2f} s / {off:.2f} s",
+                         GOALS["blend"]))
+        for name, past in ps.items() if "samples" in want else ():
             five, one = alternate(predict(past, samples=5), predict(past, samples=1),
                                   args.repeats)
             rows.append((f"5 samples / 1 sample, default correction ({default}, {name})",
@@ -163,44 +199,32 @@ def main() -> int:
                         raise RuntimeError(line)
             return first or 0.0, time.perf_counter() - t0
 
-        one_t, many_t = [], []
-        throughput(s.url, 1, 1, stream_once)
-        for _ in range(2):
-            one_t.append(throughput(s.url, 1, 6, stream_once))
-            many_t.append(throughput(s.url, 16, 2, stream_once))
-        one, many = statistics.median(one_t), statistics.median(many_t)
-        rows.append((f"16 clients' throughput / one client's (default correction, {default})",
-                     f"{many / one:.2f}x",
-                     f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))
-        firsts, wholes = zip(*(stream_once(c) for _ in range(args.repeats + 1)), strict=True)
-        f, w = statistics.median(firsts[1:]), statistics.median(wholes[1:])
-        rows.append(("first streamed window / whole 100 frames", f"{f / w:.2f}",
-                     f"{f:.2f} s / {w:.2f} s", GOALS["first"]))
+        if "clients" in want:
+            one_t, many_t = [], []
+            throughput(s.url, 1, 1, stream_once)
+            for _ in range(2):
+                one_t.append(throughput(s.url, 1, 6, stream_once))
+                many_t.append(throughput(s.url, 16, 2, stream_once))
+            one, many = statistics.median(one_t), statistics.median(many_t)
+            rows.append((f"16 clients' throughput / one client's (default correction, "
+                         f"{default})", f"{many / one:.2f}x",
+                         f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))
+        if "first" in want:
+            firsts, wholes = zip(*(stream_once(c) for _ in range(args.repeats + 1)),
+                                 strict=True)
+            f, w = statistics.median(firsts[1:]), statistics.median(wholes[1:])
+            rows.append(("first streamed window / whole 100 frames", f"{f / w:.2f}",
+                         f"{f:.2f} s / {w:.2f} s", GOALS["first"]))
 
-        # The published procedure, in this process, on the same CPU.
-        shipped = Predictor.load(ROOT / "checkpoints" / "diffusion.pt")
-        torch.manual_seed(0)
-        paper = Predictor(InteractionDenoiser(CONFIGS["paper"]).eval(), shipped.normalizer,
-                          {}, shipped.target)
-        past_m, pts = examples.in_process(data)["held"]
-        def published() -> None:
-            list(paper.rollout(past_m, pts, 100, steps=1000, run=encoder_every_step(paper)))
-
-        reps = max(1, args.repeats // 2)
-        pub_t, svc_t = [], []
-        predict(held, correction=True)()
-        for _ in range(reps):
-            pub_t.append(timed(published))
-            svc_t.append(timed(predict(held, correction=True)))
-        pub, svc = statistics.median(pub_t), statistics.median(svc_t)
-        rows.append(("published procedure / this service's 100 frames with correction",
-                     f"{pub / svc:.0f}x", f"{pub:.1f} s / {svc:.2f} s", GOALS["paper"]))
+        if "paper" in want:
+            rows.append(published_row(data, predict(held, correction=True), args.repeats))
     finally:
         s.stop()
     header = (f"Serving benchmark, {stamp()}, torch "
               f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, {steps}; "
               f"`python -m bench.serving --repeats {args.repeats}"
-              f"{f' --steps {args.steps}' if args.steps else ''}`")
+              f"{f' --steps {args.steps}' if args.steps else ''}"
+              f"{' --only ' + ' '.join(args.only) if want != set(GROUPS) else ''}`")
     lines = [header, "", "| figure | ratio | medians | goal |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {m} | {g} |" for a, b, m, g in rows]
     emit("\n".join(lines) + "\n", args.out)

@@ -135,8 +135,10 @@ def crossval_entry(paths: Path | list[Path]) -> dict:
 def annotations(args) -> dict:
     """What goes into the checkpoint beside the weights: the command that trained it and,
     with ``--crossval``, the cross-validated figures of its recipe."""
-    out: dict = {"train_command": "python -m model train " + args.what + " --config "
-                 + getattr(args, "config", "default") + " " + " ".join(args.overrides)}
+    config = "" if args.what == "horizon" else " --config " + getattr(args, "config", "default")
+    figures = f" --figures {args.figures}" if getattr(args, "figures", None) else ""
+    out: dict = {"train_command": f"python -m model train {args.what}{config}{figures} "
+                 + " ".join(args.overrides)}
     path = getattr(args, "crossval", None)
     if path is not None:
         out["crossval"] = crossval_entry(path)
