@@ -167,7 +167,11 @@ class Predictor:
         self.normalizer = normalizer
         self.target = target or Target("absolute", normalizer.mean, normalizer.std)
         self.meta = meta or {}
-        # The direct long-horizon forecaster a blended rollout draws toward (None: none).
+        # The direct long-horizon forecaster a blended rollout draws toward (None: none),
+        # its frames whole windows (each window's frames are blended with one slice of it).
+        if direct is not None and direct.config.frames % FUTURE:
+            raise ValueError(f"a direct forecaster of {direct.config.frames} frames: blending "
+                             f"needs a multiple of the window's {FUTURE}")
         self.direct = direct.eval() if direct is not None else None
         # The past frames a window reads (the last H, and a history's span before them).
         self.context_frames = net.config.context_frames
@@ -294,8 +298,8 @@ class Predictor:
         n = direct.frames
         assert first_frame + future.frames <= n, (first_frame, future.frames, n)
         w = ramp_weights(first_frame, future.frames, n).to(future.joints.dtype)
-        blended = blend_frames(future, direct.frame_slice(first_frame, first_frame + future.frames),
-                        w)
+        part = direct.frame_slice(first_frame, first_frame + future.frames)
+        blended = blend_frames(future, part, w)
         settle = getattr(hook, "settle", None)
         if settle is not None:
             blended = settle(blended, first_frame)

@@ -128,13 +128,16 @@ def test_a_blended_rollout_is_the_ramp_blend_of_the_rollout_and_the_direct_forec
     assert not torch.allclose(blended.joints[:, 50:], plain.joints[:, 50:])
 
 
-def test_a_blend_needs_the_direct_forecaster():
+def test_a_blend_needs_the_direct_forecaster_of_whole_windows():
     import pytest
 
     pred = _blending_predictor()
     pred.direct = None
     with pytest.raises(ValueError, match="direct forecaster"):
         next(pred.rollout(_motion(b=1), torch.randn(1, 64, 3), 25, blend=True))
+    with pytest.raises(ValueError, match="a multiple of the window"):
+        type(pred)(pred.network, pred.normalizer, direct=HorizonRegressor(HorizonConfig(
+            frames=60)))
 
 
 def test_a_saved_forecaster_loads_with_the_same_forecast_and_its_record(tmp_path):
