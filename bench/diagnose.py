@@ -485,6 +485,75 @@ def blend_probe(args) -> None:
                   flush=True)
 
 
+def joins(args) -> None:
+    """How smooth a 200-frame point forecast is across its window joins, blended and not: the
+    shipped checkpoints (``checkpoints/diffusion.pt`` and ``horizon.pt``), the README's real
+    pasts (held and not held), served settings without correction; the joints' mean speed
+    (mm a frame) from each join's last frame to the next, the median over all frames and the
+    largest step; without correction and with guidance (the box's SDF grid from its mesh, as
+    served). No recorded future: smoothness only, not accuracy."""
+    from model.data import examples
+    from model.guidance import GuidanceMode
+
+    pred = Predictor.load(ROOT / "checkpoints" / "diffusion.pt",
+                          direct=ROOT / "checkpoints" / "horizon.pt")
+    s = POINT_FORECAST
+    _, sdf = examples.box_geometry(args.data)
+    for name, (past, pts) in examples.in_process(args.data).items():
+        for mode in (None, GuidanceMode(sdf)):
+            for blended in (False, True):
+                ws = pred.rollout(past, pts, 200, steps=1, ddim=s.ddim,
+                                  temperature=s.temperature, hold=s.hold, blend=blended,
+                                  correction=mode)
+                f = torch.cat([past.joints[:, -1:]] + [w.future.joints for w in ws], 1)[0]
+                speed = (f[1:] - f[:-1]).norm(dim=-1).mean(-1) * 1000  # step k: k -> k + 1
+                at = ", ".join(f"{k}: {float(speed[k]):.1f}" for k in range(0, 200, FUTURE))
+                print(f"{name}, {'guidance' if mode else 'no correction'}, "
+                      f"{'blended' if blended else 'plain'}: median "
+                      f"{float(speed.median()):.1f} mm a frame; at the joins (past's last "
+                      f"frame = 0) {at}; largest {float(speed.max()):.1f} (step "
+                      f"{int(speed.argmax())})", flush=True)
+
+
+def long_joins(args) -> None:
+    """The same over many pasts: every shared sequence's windows every ``--stride-long``
+    frames (the shipped model has seen them all: smoothness, not generalisation), a 200-frame
+    point forecast with guidance as served, plain and blended; each join's mean step (mm a
+    frame: the joints' mean speed from a window's last frame to the next one's first), its
+    95th percentile, and the share of steps over the recordings' own 99.9th percentile of the
+    same speed."""
+    import dataclasses
+
+    from model.tasks.evaluate import correction_modes, forecast_variant
+
+    seqs, points = load_takes(args)
+    sdfs = omomo.object_sdfs(args.data / "omomo", 64)
+    rec = torch.cat([(s.joints[1:] - s.joints[:-1]).norm(dim=-1).mean(-1) for s in seqs]) * 1000
+    limit = float(rec.quantile(0.999))
+    w = make_windows(seqs, stride=args.stride_long, length=PAST)
+    objects = [w.object_names[i] for i in w.object_index]
+    pts = torch.stack([points[o] for o in objects])
+    pred = Predictor.load(ROOT / "checkpoints" / "diffusion.pt",
+                          direct=ROOT / "checkpoints" / "horizon.pt")
+    mode = correction_modes(None, ["guidance"])["guidance"]
+    print(f"{len(pts)} pasts; the recordings' 99.9th percentile step {limit:.1f} mm a frame",
+          flush=True)
+    for blended in (False, True):
+        sampler = dataclasses.replace(POINT_FORECAST, blend=blended)
+        f = forecast_variant(pred, w.motion, pts, objects, 200, 1, 1, 0, mode, sdfs, sampler)
+        j = torch.cat([w.motion.joints[:, -1:], f.joints], 1)
+        step = (j[:, 1:] - j[:, :-1]).norm(dim=-1).mean(-1) * 1000  # (B, 200)
+        cells = [f"{k}: {float(step[:, k].mean()):.1f} / {float(step[:, k].quantile(0.95)):.1f}"
+                 for k in range(FUTURE, 200, FUTURE)]
+        within = torch.ones(200, dtype=torch.bool)
+        within[FUTURE::FUTURE] = False
+        print(f"{'blended' if blended else 'plain'}: at the joins (mean / 95th pct) "
+              + ", ".join(cells) + f"; within windows {float(step[:, within].mean()):.1f}; "
+              f"steps over the limit: joins {float((step[:, ~within] > limit).float().mean()):.1%}"
+              f", within windows {float((step[:, within] > limit).float().mean()):.1%}",
+              flush=True)
+
+
 def ground(args) -> None:
     """The ground truth against ``docs/physics.md``'s thresholds, all 45 sequences: how high
     the capsule body's lowest point stands above z = 0, and how often its feet skate."""
@@ -511,7 +580,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
                                      "hold", "ground", "mirror", "seeds", "hedge", "horizon",
-                                     "blend"])
+                                     "blend", "joins", "long-joins"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
@@ -523,6 +592,8 @@ def main() -> None:
     p.add_argument("--horizon-seed", type=int, default=0,
                    help="the horizon and blend probes' training seed for the direct "
                    "forecaster")
+    p.add_argument("--stride-long", type=int, default=90,
+                   help="the long-joins probe's stride between pasts (frames)")
     p.add_argument("--settle", type=int, nargs="+", default=[100, 0, 25],
                    help="the blend probe's settle settings (the first one's alone at 25 "
                    "frames: a later push leaves the first window as it is)")
@@ -531,7 +602,8 @@ def main() -> None:
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
      "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe,
      "seeds": seeds_probe, "hedge": hedge_probe,
-     "horizon": horizon_probe, "blend": blend_probe}[args.probe](args)
+     "horizon": horizon_probe, "blend": blend_probe, "joins": joins,
+     "long-joins": long_joins}[args.probe](args)
 
 
 if __name__ == "__main__":
