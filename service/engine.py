@@ -286,7 +286,7 @@ class Engine:
             steps=default_steps(s, sampler, temperature),
             correction=mode, ddim=sampler == "ddim", temperature=temperature,
             hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace),
-            blend=self._blend(None, sampler, temperature)))
+            blend=self._blend(None, sampler, temperature, s.default_horizon)))
 
     def close(self) -> None:
         if self.batcher is not None:
@@ -415,19 +415,25 @@ class Engine:
                 else float(p.pace))
         if not 0.0 < pace <= 1.0:  # NaN fails too
             raise InvalidArgument("pace", f"must be in (0, 1], got {pace}")
-        blend = self._blend(p.blend, sampler, temperature)
+        blend = self._blend(p.blend, sampler, temperature, horizon)
         n = self.context_frames()  # the last H frames, and a longer past's before them
         return ValidRequest(p.object_id, joints[-n:], rot[-n:] / norms[-n:, None],
                              trans[-n:], horizon, samples, steps, correction, seed, sampler,
                              temperature, hold, pace, blend)
 
-    def _blend(self, value: bool | None, sampler: str, temperature: float) -> bool:
-        """A request's blend: as given (true needs the direct forecaster), or unset the
-        server's ``point_blend`` for a deterministic forecast when the forecaster is loaded,
-        and off for sampled ones (their samples would all be drawn toward one forecast)."""
-        loaded = self.predictor is not None and self.predictor.direct is not None
+    def _blend(self, value: bool | None, sampler: str, temperature: float, horizon: int
+               ) -> bool:
+        """A request's blend: as given (true needs the direct forecaster), or unset, when the
+        forecaster is loaded and the forecast is deterministic, the server's ``point_blend``
+        (``long``: a horizon past the forecaster's frames), and off for sampled ones (their
+        samples would all be drawn toward one forecast)."""
+        direct = self.predictor.direct if self.predictor is not None else None
+        loaded = direct is not None
         if value is None:
-            return loaded and self.settings.point_blend and deterministic(sampler, temperature)
+            policy = self.settings.point_blend
+            wanted = policy == "always" or (policy == "long" and direct is not None
+                                            and horizon > direct.config.frames)
+            return loaded and wanted and deterministic(sampler, temperature)
         if not isinstance(value, bool):
             raise InvalidArgument("blend", f"true or false, got {value!r}")
         if value and not loaded:

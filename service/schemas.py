@@ -92,9 +92,10 @@ def request_models(s: Settings) -> tuple[type[BaseModel], type[BaseModel]]:
         blend: bool | None = Field(None, description=(
             "the first 100 frames drawn toward the direct long-horizon forecaster's forecast "
             "of the past (frame t by t / 100); true needs the forecaster loaded (GET "
-            "/v2/models/interdiff: direct); default "
-            f"{'true' if s.point_blend else 'false'} for a deterministic forecast, DDIM at "
-            "temperature 0, and false for sampled ones"))
+            "/v2/models/interdiff: direct); default for a deterministic forecast, DDIM at "
+            + {"never": "temperature 0, false", "always": "temperature 0, true",
+               "long": "temperature 0, true when its horizon is over the forecaster's 100 "
+               "frames"}[s.point_blend] + "; false for sampled ones"))
 
     class PointsBody(BaseModel):
         model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{

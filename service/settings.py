@@ -28,6 +28,7 @@ def redacted(url: str) -> str:
 # (model/guidance.py), or the corrector then guidance.
 CorrectionName = Literal["none", "corrector", "guidance", "both"]
 SamplerPolicy = Literal["auto", "ddpm", "ddim"]
+BlendPolicy = Literal["never", "long", "always"]
 CORRECTIONS: tuple[str, ...] = get_args(CorrectionName)
 # The words that still mean a boolean ``correction``: true is the corrector, false is none.
 TRUE_WORDS, FALSE_WORDS = ("true", "1", "yes"), ("false", "0", "no")
@@ -76,13 +77,15 @@ class Settings(BaseSettings):
                               "forecast at (model.predictor.Predictor.rollout); a sampled one "
                               "at 1; 1: off (1: by four folds 0.6 is no closer at 100 frames, "
                               "only slower and less in the object; docs/generalisation.md)")
-    point_blend: bool = Field(False, description="a deterministic forecast (DDIM at "
-                              "temperature 0) whose request does not say is blended toward "
-                              "the direct forecaster's (its first 100 frames, frame t by "
-                              "t / 100; model.predictor.Predictor.rollout); sampled ones are "
-                              "not (false: by four folds it is 5 % closer at 100 frames but "
-                              "puts more of the object in the body, 1.22 % against 0.85, over "
-                              "issue 11's bar; docs/generalisation.md)")
+    point_blend: BlendPolicy = Field(
+        "long", description="which deterministic forecasts (DDIM at temperature 0) whose "
+        "request does not say are blended toward the direct forecaster's (its first 100 "
+        "frames, frame t by t / 100; model.predictor.Predictor.rollout): never, long (those "
+        "longer than its 100 frames) or always; sampled ones never (long: past frame 100 the "
+        "plain rollout's window joins jump and the blended ones do not; by four folds the "
+        "blend is 5 % closer at 100 frames and closer at 25, but leaves more of the object in "
+        "the body, 1.22 % against 0.85, over issue 11's bar 0.90, so forecasts of up to 100 "
+        "frames stay as they were; docs/generalisation.md)")
     max_steps: int = Field(1000, description="most steps a request may ask for")
     default_horizon: int = Field(25, description="future frames when not given")
     max_horizon: int = Field(300, description="most future frames a request may ask for")

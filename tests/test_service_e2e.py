@@ -228,8 +228,9 @@ def test_pace_plays_the_later_windows_slower(service):
 def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     """``blend`` over HTTP and gRPC: the first 100 frames are the plain forecast blended frame
     t by t / 100 toward the loaded direct forecaster's forecast of the past (computed here
-    from its checkpoint), frame 100 is the direct forecast's; off unless asked (the server's
-    default)."""
+    from its checkpoint), frame 100 is the direct forecast's; on for the point forecast
+    longer than the forecaster's 100 frames unless asked otherwise (the server's default,
+    ``long``), off for shorter ones and for samples."""
     from model.nets.horizon import HorizonRegressor
     from model.rotations import quat_to_matrix
 
@@ -240,9 +241,13 @@ def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     default = c.post("/v1/predict", json=body).json()
     plain = c.post("/v1/predict", json={**body, "blend": False}).json()
     blended = c.post("/v1/predict", json={**body, "blend": True}).json()
-    assert default["summary"]["blend"] is False and blended["summary"]["blend"] is True
+    assert default["summary"]["blend"] is True and plain["summary"]["blend"] is False
     joints = lambda r: np.array([f["joints"] for f in r["frames"][0]])  # noqa: E731
-    np.testing.assert_array_equal(joints(default), joints(plain))
+    np.testing.assert_array_equal(joints(default), joints(blended))
+    sampled = c.post("/v1/predict", json={**body, "samples": 2, "steps": 2}).json()
+    assert sampled["summary"]["blend"] is False
+    short = c.post("/v1/predict", json={**body, "horizon": 100}).json()
+    assert short["summary"]["blend"] is False
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
     m = Motion(t(past["joints"]), quat_to_matrix(t(past["object_rotation"])),
                t(past["object_translation"]))
@@ -262,7 +267,7 @@ def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     r = c.post("/v1/predict", json={**body, "blend": "yes"})
     assert r.status_code == 422 and r.json()["field"] == "blend", r.text
     meta = c.get("/v2/models/interdiff").json()
-    assert meta["direct"]["config"]["frames"] == 100 and meta["defaults"]["point_blend"] is False
+    assert meta["direct"]["config"]["frames"] == 100 and meta["defaults"]["point_blend"] == "long"
 
 
 def test_correction_modes(service):

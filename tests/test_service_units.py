@@ -336,8 +336,8 @@ def test_unset_pace_is_the_point_pace_for_a_deterministic_forecast_only(tmp_path
 
 def test_unset_blend_is_the_point_blend_for_a_deterministic_forecast_only(tmp_path):
     """A request without blend gets INTERDIFF_POINT_BLEND when its forecast is deterministic
-    and the direct forecaster is loaded, and no blend when it samples; a given blend is kept,
-    true refused without the forecaster."""
+    and the direct forecaster is loaded (``long``: a horizon past its 100 frames), and no
+    blend when it samples; a given blend is kept, true refused without the forecaster."""
     from model.nets.denoiser import CONFIGS, InteractionDenoiser
     from model.nets.horizon import HorizonRegressor
     from model.predictor import Normalizer, Predictor
@@ -346,7 +346,8 @@ def test_unset_blend_is_the_point_blend_for_a_deterministic_forecast_only(tmp_pa
     from service.settings import Settings
 
     past = np.zeros((10, 22, 3)), np.tile([0.0, 0, 0, 1], (10, 1)), np.zeros((10, 3))
-    engine = Engine(Settings(point_blend=True, redis_url=None, object_dir=tmp_path / "objects"))
+    engine = Engine(Settings(point_blend="always", redis_url=None,
+                             object_dir=tmp_path / "objects"))
     try:
         def blend(**kw) -> bool:
             return engine.validate(PredictParams("box", *past, **kw)).blend
@@ -364,6 +365,11 @@ def test_unset_blend_is_the_point_blend_for_a_deterministic_forecast_only(tmp_pa
         assert blend(blend=False) is False and blend(samples=5, blend=True) is True
         with pytest.raises(InvalidArgument, match="true or false"):
             blend(blend="yes")
+        for policy, short, long in (("long", False, True), ("never", False, False)):
+            engine.settings = Settings(point_blend=policy, redis_url=None,
+                                       object_dir=tmp_path / "objects")
+            assert blend(horizon=100) is short and blend(horizon=101) is long
+            assert blend(horizon=101, samples=5) is False
     finally:
         engine.close()
 
