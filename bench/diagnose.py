@@ -521,7 +521,8 @@ def long_joins(args) -> None:
     point forecast with guidance as served, plain and blended; each join's mean step (mm a
     frame: the joints' mean speed from a window's last frame to the next one's first), its
     95th percentile, and the share of steps over the recordings' own 99.9th percentile of the
-    same speed."""
+    same speed; and the same for 5 samples as served (DDIM at temperature 1, 3 steps), and
+    both with the windows from frame 100 on seamed (``model.predictor.seamed``)."""
     import dataclasses
 
     from model.tasks.evaluate import correction_modes, forecast_variant
@@ -538,16 +539,25 @@ def long_joins(args) -> None:
     mode = correction_modes(None, ["guidance"])["guidance"]
     print(f"{len(pts)} pasts; the recordings' 99.9th percentile step {limit:.1f} mm a frame",
           flush=True)
-    for blended in (False, True):
-        sampler = dataclasses.replace(POINT_FORECAST, blend=blended)
-        f = forecast_variant(pred, w.motion, pts, objects, 200, 1, 1, 0, mode, sdfs, sampler)
-        j = torch.cat([w.motion.joints[:, -1:], f.joints], 1)
+    runs = [("plain", 1, 1, POINT_FORECAST),
+            ("blended", 1, 1, dataclasses.replace(POINT_FORECAST, blend=True)),
+            # the served samples: DDIM at temperature 1 in 3 steps, never blended
+            ("5 samples", 5, 3, dataclasses.replace(POINT_FORECAST, temperature=1.0)),
+            # the windows from frame 100 on started where the motion was going (``seamed``)
+            ("plain, seams from frame 100", 1, 1,
+             dataclasses.replace(POINT_FORECAST, seam_from=100)),
+            ("5 samples, seams from frame 100", 5, 3,
+             dataclasses.replace(POINT_FORECAST, temperature=1.0, seam_from=100))]
+    for label, samples, steps, sampler in runs:
+        f = forecast_variant(pred, w.motion, pts, objects, 200, samples, steps, 0, mode, sdfs,
+                             sampler)
+        j = torch.cat([w.motion.joints[:, -1:].repeat_interleave(samples, 0), f.joints], 1)
         step = (j[:, 1:] - j[:, :-1]).norm(dim=-1).mean(-1) * 1000  # (B, 200)
         cells = [f"{k}: {float(step[:, k].mean()):.1f} / {float(step[:, k].quantile(0.95)):.1f}"
                  for k in range(FUTURE, 200, FUTURE)]
         within = torch.ones(200, dtype=torch.bool)
         within[FUTURE::FUTURE] = False
-        print(f"{'blended' if blended else 'plain'}: at the joins (mean / 95th pct) "
+        print(f"{label}: at the joins (mean / 95th pct) "
               + ", ".join(cells) + f"; within windows {float(step[:, within].mean()):.1f}; "
               f"steps over the limit: joins {float((step[:, ~within] > limit).float().mean()):.1%}"
               f", within windows {float((step[:, within] > limit).float().mean()):.1%}",

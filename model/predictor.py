@@ -126,6 +126,22 @@ def paced(past: Motion, future: Motion, pace: float) -> Motion:
     return resample(path, speed, future.frames + 1).frame_slice(1)
 
 
+def seamed(past: Motion, future: Motion) -> Motion:
+    """``future`` (B, F) made to start where ``past`` (B, >= 2) was going: the first frame's
+    offset from the past's constant-velocity step (last + (last - the one before), joints and
+    the object's translation; the rotation as it is) added to the window, fading linearly from
+    all of it at the first frame to nothing after the last, so the join is as smooth as the
+    past and the window ends where it was forecast."""
+    last, before = past.frame_slice(past.frames - 1), past.frame_slice(past.frames - 2,
+                                                                        past.frames - 1)
+    fade = 1 - torch.arange(future.frames, dtype=future.joints.dtype) / future.frames
+    dj = (2 * last.joints - before.joints) - future.joints[:, :1]  # (B, 1, J, 3)
+    dt = (2 * last.object_translation - before.object_translation) \
+        - future.object_translation[:, :1]  # (B, 1, 3)
+    return Motion(future.joints + fade[None, :, None, None] * dj, future.object_rotation,
+                  future.object_translation + fade[None, :, None] * dt)
+
+
 def history_condition(context: Motion, frame: CanonicalFrame, normalizer: Normalizer,
                       count: int, stride: int) -> torch.Tensor:
     """A longer past's history tokens (B, E, D + 1), oldest first: of ``context`` (B, N >= H),
@@ -231,6 +247,7 @@ class Predictor:
         hold: float = 0.0,
         pace: float = 1.0,
         lead: Lead | None = None,
+        seam: bool = False,
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
@@ -276,6 +293,8 @@ class Predictor:
             pasts = past.repeat(samples)
             if pace != 1:
                 future = paced(pasts, future, pace)
+            if seam:
+                future = seamed(pasts, future)
             known = context.repeat(samples) if self.context_frames > PAST else pasts
             next_past = known.cat(future).frame_slice(-self.context_frames)
             if lead is not None and direct is not None:
@@ -327,6 +346,7 @@ class Predictor:
         hold: float = 0.0,
         pace: float = 1.0,
         lead: Lead | None = None,
+        seam: bool = False,
         run: Runner | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
@@ -343,6 +363,7 @@ class Predictor:
             pace: the future played at this fraction of its forecast speed (``paced``; 1:
                 as forecast).
             lead: the window blended toward the direct forecast (``Lead``; None: not).
+            seam: the window made to start where its past was going (``seamed``).
             run: drives the window (``run_here`` when None; a batcher's runner shares the
                 network with other requests).
         Returns:
@@ -350,7 +371,8 @@ class Predictor:
         """
         return (run or self.run_here)(self.window(
             past, points, samples=samples, steps=steps, generator=generator, ddim=ddim,
-            correction=correction, temperature=temperature, hold=hold, pace=pace, lead=lead))
+            correction=correction, temperature=temperature, hold=hold, pace=pace, lead=lead,
+            seam=seam))
 
     def rollout(
         self,
@@ -367,6 +389,7 @@ class Predictor:
         hold: float = 0.0,
         pace: float = 1.0,
         blend: bool = False,
+        seam_from: int | None = None,
         run: Runner | None = None,
     ) -> Iterator[WindowResult]:
         """Yield each window of a ``horizon``-frame forecast as soon as it exists.
@@ -381,6 +404,9 @@ class Predictor:
         rollout's own frames, until the blend's last window, whose blended frames (the last
         the direct forecast's) the later windows continue. Every tensor operation runs
         inside ``run`` (see ``predict_window``), none on the iterating thread.
+        ``seam_from``: every window that starts at or after this frame of the forecast is made
+        to start where the motion was going (``seamed``; None: none): past frame 100 the
+        rollout's own pasts make its window joins jump (``docs/generalisation.md``).
         """
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
@@ -399,6 +425,7 @@ class Predictor:
             r = self.predict_window(history, pts, samples=per_past, steps=steps, generator=g,
                                     ddim=ddim, correction=correction, temperature=temperature,
                                     hold=hold, pace=pace if index > 0 else 1.0, lead=lead,
+                                    seam=seam_from is not None and produced >= seam_from,
                                     run=run)
             direct = r.direct
             take = min(FUTURE, horizon - produced)

@@ -286,7 +286,8 @@ class Engine:
             steps=default_steps(s, sampler, temperature),
             correction=mode, ddim=sampler == "ddim", temperature=temperature,
             hold=s.default_hold, pace=default_pace_of(sampler, temperature, s.point_pace),
-            blend=self._blend(None, sampler, temperature, s.default_horizon)))
+            blend=self._blend(None, sampler, temperature, s.default_horizon),
+            seam_from=s.seam_from))
 
     def close(self) -> None:
         if self.batcher is not None:
@@ -329,7 +330,8 @@ class Engine:
                          "point_steps": self.settings.point_steps,
                          "sample_steps": self.settings.sample_steps,
                          "point_pace": self.settings.point_pace,
-                         "point_blend": self.settings.point_blend},
+                         "point_blend": self.settings.point_blend,
+                         "seam_from": self.settings.seam_from},
         }
 
     def _direct_metadata(self) -> dict | None:
@@ -522,7 +524,8 @@ class Engine:
                                        seed=p.seed, run=run,
                                        correction=mode, ddim=p.sampler == "ddim",
                                        temperature=p.temperature, hold=p.hold,
-                                       pace=p.pace, blend=p.blend):
+                                       pace=p.pace, blend=p.blend,
+                                       seam_from=self.settings.seam_from):
                 out = batcher.call_many(windows_out, (w.future, diag_points, geo.sdf,
                                                       self.body))
                 if out is None:

@@ -86,6 +86,13 @@ class Settings(BaseSettings):
         "blend is 5 % closer at 100 frames and closer at 25, but leaves more of the object in "
         "the body, 1.22 % against 0.85, over issue 11's bar 0.90, so forecasts of up to 100 "
         "frames stay as they were; docs/generalisation.md)")
+    seam_from: int = Field(100, ge=0, description="every window of a forecast that starts at "
+                           "or after this frame is made to start where the motion was going "
+                           "(its first frame's offset from the constant-velocity step, fading "
+                           "over the window; model.predictor.seamed), sampled or not; a value "
+                           "of max_horizon or more: never (100: past frame 100 the rollout's "
+                           "joins jump, and every figure measured up to 100 frames holds; "
+                           "docs/generalisation.md)")
     max_steps: int = Field(1000, description="most steps a request may ask for")
     default_horizon: int = Field(25, description="future frames when not given")
     max_horizon: int = Field(300, description="most future frames a request may ask for")

@@ -8,7 +8,7 @@ from model.diffusion import sampling
 from model.diffusion.schedule import cosine, respace
 from model.hoi import FEATURE_DIMS, FUTURE, PAST, Motion
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
-from model.predictor import Normalizer, Predictor, paced
+from model.predictor import Normalizer, Predictor, paced, seamed
 from model.training.diffusion import TrainConfig, canonical_features, diffusion_loss
 from tests.spies import record_window_pasts
 
@@ -160,6 +160,48 @@ def test_rollout_horizon_and_joins():
     torch.testing.assert_close(pasts[0].joints, m.frame_slice(0, PAST).joints)
     torch.testing.assert_close(pasts[1].joints, windows[0].future.joints[:, -PAST:])
     torch.testing.assert_close(pasts[2].joints, windows[1].future.joints[:, -PAST:])
+
+
+def test_a_seamed_window_starts_where_its_past_was_going_and_ends_as_forecast():
+    """A past moving 1 cm a frame along x and a window that starts 10 cm off (then moves 2 cm
+    a frame): seamed, its first frame is the past's next constant-velocity step, the offset
+    fades linearly to a tenth of it at the last of 10 frames, and the rotation is untouched."""
+    b, f = 2, 10
+    k = torch.arange(PAST, dtype=torch.float32)[None, :, None]
+    step = torch.tensor([0.01, 0.0, 0.0])
+    past = Motion(torch.zeros(b, PAST, 22, 3) + (k * step)[:, :, None],
+                  torch.eye(3).expand(b, PAST, 3, 3), (k * step + 1.0).expand(b, -1, -1))
+    last = (PAST - 1) * 0.01
+    kf = torch.arange(f, dtype=torch.float32)[None, :, None]
+    jump = torch.tensor([last + 0.10, 0.0, 0.0]) + kf * torch.tensor([0.02, 0.0, 0.0])
+    rot = torch.linalg.matrix_exp(torch.tensor([[0.0, -0.3, 0], [0.3, 0, 0], [0, 0, 0]]))
+    future = Motion(torch.zeros(b, f, 22, 3) + jump[:, :, None], rot.expand(b, f, 3, 3),
+                    (jump + 1.0).expand(b, -1, -1))
+    out = seamed(past, future)
+    expected_first = last + 0.01  # the past's next step
+    torch.testing.assert_close(out.joints[:, 0, :, 0], torch.full((b, 22), expected_first))
+    torch.testing.assert_close(out.object_translation[:, 0, 0],
+                               torch.full((b,), 1.0 + expected_first))
+    offset = expected_first - (last + 0.10)  # -9 cm
+    for t in range(f):
+        torch.testing.assert_close(out.joints[:, t, :, 0],
+                                   future.joints[:, t, :, 0] + (1 - t / f) * offset)
+    torch.testing.assert_close(out.joints[..., 1:], future.joints[..., 1:])
+    assert out.object_rotation is future.object_rotation
+
+
+def test_rollout_seams_only_the_windows_from_their_frame_on():
+    pred = _predictor()
+    m = _procedural_windows(1)
+    pts = torch.randn(1, 64, 3)
+    kw = dict(samples=1, steps=2, ddim=True, temperature=0.0)
+    plain = [w.future for w in pred.rollout(m.frame_slice(0, PAST), pts, 75, **kw)]
+    seamed_ = [w.future for w in pred.rollout(m.frame_slice(0, PAST), pts, 75, seam_from=50,
+                                              **kw)]
+    for a, b in zip(plain[:2], seamed_[:2], strict=True):
+        torch.testing.assert_close(a.joints, b.joints)  # before frame 50: as forecast
+    j = seamed_[1].joints
+    torch.testing.assert_close(seamed_[2].joints[:, 0], 2 * j[:, -1] - j[:, -2])
 
 
 def test_paced_future_on_a_known_motion():

@@ -270,6 +270,24 @@ def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     assert meta["direct"]["config"]["frames"] == 100 and meta["defaults"]["point_blend"] == "long"
 
 
+def test_windows_past_frame_100_start_where_the_motion_was_going(service):
+    """INTERDIFF_SEAM_FROM (100): over HTTP, each sample's windows from frame 100 on start at
+    the constant-velocity step of the frames before them; the earlier joins are as
+    forecast."""
+    c = httpx.Client(base_url=service.url, timeout=60)
+    oid = _register_points(c)
+    out = c.post("/v1/predict", json={"object_id": oid, "past": _past(), "horizon": 150,
+                                      "samples": 2, "steps": 2, "seed": 4}).json()
+    assert c.get("/v2/models/interdiff").json()["defaults"]["seam_from"] == 100
+    for sample in out["frames"]:
+        j = np.array([f["joints"] for f in sample])
+        t = np.array([f["object_translation"] for f in sample])
+        for start in (100, 125):
+            np.testing.assert_allclose(j[start], 2 * j[start - 1] - j[start - 2], atol=1e-4)
+            np.testing.assert_allclose(t[start], 2 * t[start - 1] - t[start - 2], atol=1e-4)
+        assert np.abs(j[75] - (2 * j[74] - j[73])).max() > 1e-3  # before 100: as forecast
+
+
 def test_correction_modes(service):
     """correction: true / false as before, or none / corrector / guidance / both, over HTTP
     and gRPC; guidance changes the forecast at its late steps only."""

@@ -53,7 +53,8 @@ def forecast_diffusion(pred: Predictor, past: Motion, pts: torch.Tensor, horizon
         windows = pred.rollout(chunk, pts[s:s + batch], horizon, samples=samples,
                                steps=steps, seed=seed + s, correction=correction,
                                ddim=sampler.ddim, temperature=sampler.temperature,
-                               hold=sampler.hold, pace=sampler.pace, blend=sampler.blend)
+                               hold=sampler.hold, pace=sampler.pace, blend=sampler.blend,
+                               seam_from=sampler.seam_from)
         outs.append(Motion.concat([w.future for w in windows], 1))
     return Motion.concat(outs, 0)
 
@@ -73,13 +74,15 @@ class Sampler:
     forecast wrist must come before the object may move (``model.geometry.
     hold_until_touched``; 0: off); ``pace``: every window after the first played at this
     fraction of its forecast speed (``Predictor.rollout``; 1: off); ``blend``: the first
-    frames drawn toward the predictor's direct forecast (``Predictor.rollout``)."""
+    frames drawn toward the predictor's direct forecast; ``seam_from``: the windows from that
+    frame on made to start where the motion was going (both ``Predictor.rollout``)."""
 
     ddim: bool = False
     temperature: float = 1.0
     hold: float = 0.0
     pace: float = 1.0
     blend: bool = False
+    seam_from: int | None = None
 
     @staticmethod
     def parse(name: str, temperature: float, hold: float = 0.0, pace: float = 1.0) -> Sampler:
@@ -95,8 +98,9 @@ class Sampler:
         hold = f", hold {self.hold * 100:g} cm" if self.hold else ""
         pace = f", pace {self.pace:g}" if self.pace != 1 else ""
         blend = ", blended with the direct forecast" if self.blend else ""
+        seam = f", seams from frame {self.seam_from}" if self.seam_from is not None else ""
         return (f"{'ddim' if self.ddim else 'ddpm'}, temperature {self.temperature:g}{hold}"
-                + pace + blend)
+                + pace + blend + seam)
 
     def argv(self) -> str:
         """The command-line arguments that give this sampler ('' for the default)."""
@@ -116,7 +120,9 @@ class Sampler:
         hold = f"-hold{self.hold:g}" if self.hold else ""
         pace = f"-pace{self.pace:g}" if self.pace != 1 else ""
         blend = "-blend" if self.blend else ""
-        return f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}{pace}{blend}"
+        seam = f"-seam{self.seam_from}" if self.seam_from is not None else ""
+        return (f"-{'ddim' if self.ddim else 'ddpm'}{self.temperature:g}{hold}{pace}{blend}"
+                + seam)
 
 
 VARIANTS = ("diffusion", "full", "no-relative", "no-schedule", "guidance", "both")
