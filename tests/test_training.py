@@ -82,14 +82,21 @@ def test_crossval_writes_the_table_and_annotate_stores_it(data_root, tmp_path, m
     per_fold = [f["rows"][row]["mpjpe_h"] for f in report["folds"]]
     assert abs(mean - sum(per_fold) / 2) < 1e-6 and std >= 0
     assert row in out.read_text() and "consensus of 2" in out.read_text()
-    # The same fold models under the deterministic sampler: read back, not retrained, and
-    # its rows named apart, so that both tables can go into one checkpoint.
+    # The same fold models under the deterministic sampler, blended toward a direct
+    # forecaster trained per fold: read back, not retrained, and its rows named apart, so
+    # that both tables can go into one checkpoint.
     point = tmp_path / "cv-ddim0.md"
     main(["--data", str(data_root), "crossval", "--name", "t", "--folds", "2", "--config",
           "tiny", "--horizon", "25", "--samples", "1", "--steps", "3", "--stride", "120",
-          "--sampler", "ddim", "--temperature", "0", "--out", str(point), "steps=2",
+          "--sampler", "ddim", "--temperature", "0", "--blend", "--direct-train", "steps=3",
+          "batch=4", "warmup=1", "width=16", "--out", str(point), "steps=2",
           "eval_every=2", "batch=4", "eval_windows=4", "eval_steps=2"])
-    point_row = "diffusion without correction [ddim, temperature 0], 25 frames, 1 sample"
+    for i in range(2):  # each fold's direct forecaster never saw its held-out takes either
+        direct = torch.load(tmp_path / "runs" / "crossval" / "t" / f"fold{i}" / "horizon.pt",
+                            weights_only=False)
+        assert not set(direct["split"]["train"]) & held[i] and direct["config"]["width"] == 16
+    point_row = ("diffusion without correction [ddim, temperature 0, blended with the direct "
+                 "forecast], 25 frames, 1 sample")
     point_mean = json.loads(point.with_suffix(".json").read_text())["mean_std"][point_row]
     ship = tmp_path / "runs" / "crossval" / "t" / "fold0" / "diffusion.pt"
     main(["annotate", str(ship), "--crossval", str(out.with_suffix(".json")),

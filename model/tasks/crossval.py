@@ -68,6 +68,11 @@ def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
                 ship=corr, folds=args.folds, fold=fold, crossval=None,
                 overrides=[f"steps={args.corrector_steps}", "batch=16",
                            f"eval_every={args.corrector_steps}"]))
+    if args.blend and not (run / "horizon.pt").exists():
+        run_training(argparse.Namespace(
+            what="horizon", data=args.data, run=None, ship=run / "horizon.pt",
+            folds=args.folds, fold=fold, crossval=None, figures=None,
+            overrides=args.direct_train))
     return ship, corr
 
 
@@ -80,7 +85,7 @@ def variants_of(args) -> list[str]:
 
 
 def sampler_of(args) -> Sampler:
-    return Sampler.parse(args.sampler, args.temperature, args.hold, args.pace)
+    return Sampler.parse(args.sampler, args.temperature, args.hold, args.pace, args.blend)
 
 
 def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
@@ -89,7 +94,8 @@ def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
                     args.seed, corr, tuple(variants_of(args)), args.stride, args.long_stride,
                     args.folds, require_held_out=True,
                     guidance=GuidanceConfig.parse(args.guidance), sampler=sampler_of(args),
-                    corrector_max_t=args.corrector_max_t)
+                    corrector_max_t=args.corrector_max_t,
+                    direct=ship.parent / "horizon.pt" if args.blend else None)
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
@@ -131,6 +137,7 @@ def command_of(args, only: bool = True) -> str:
             + (f"--corrector-max-t {args.corrector_max_t} "
                if args.corrector_max_t is not None else "")
             + (sampler_of(args).argv() + " " if sampler_of(args) != Sampler() else "")
+            + (f"--direct-train {' '.join(args.direct_train)} " if args.direct_train else "")
             + (f"--start-from {args.start_from} " if args.start_from else "")
             + (f"--only {' '.join(map(str, args.only))} " if only and args.only else "")
             + " ".join(args.overrides)).strip()
@@ -257,4 +264,7 @@ def add_arguments(p) -> None:
     add_sampler_arguments(p)
     p.add_argument("--guidance", nargs="+", default=[], metavar="KEY=VALUE",
                    help="the guidance variants' config (model.guidance.GuidanceConfig.parse)")
+    p.add_argument("--direct-train", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="with --blend: the direct forecaster's training overrides "
+                        "(model.training.horizon; default its shipped recipe)")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE for the diffusion recipe")

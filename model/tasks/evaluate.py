@@ -85,11 +85,12 @@ class Sampler:
     seam_from: int | None = None
 
     @staticmethod
-    def parse(name: str, temperature: float, hold: float = 0.0, pace: float = 1.0) -> Sampler:
+    def parse(name: str, temperature: float, hold: float = 0.0, pace: float = 1.0,
+              blend: bool = False) -> Sampler:
         if name not in SAMPLERS or temperature < 0 or hold < 0 or not 0 < pace <= 1:
             raise ValueError(f"sampler must be ddpm or ddim, temperature and hold >= 0, pace "
                              f"in (0, 1]: {name}, {temperature}, {hold}, {pace}")
-        return Sampler(name == "ddim", temperature, hold, pace)
+        return Sampler(name == "ddim", temperature, hold, pace, blend)
 
     def label(self) -> str:
         """'' for the evaluation's default, else e.g. 'ddim, temperature 0, hold 20 cm'."""
@@ -264,8 +265,8 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
              variants: tuple[str, ...] = ("diffusion",), stride: int = 10,
              long_stride: int = 30, folds: int = 4, require_held_out: bool = False,
              sdf_resolution: int = SDF_RESOLUTION, guidance: GuidanceConfig | None = None,
-             sampler: Sampler | None = None, corrector_max_t: int | None = None
-             ) -> dict[str, dict[str, float]]:
+             sampler: Sampler | None = None, corrector_max_t: int | None = None,
+             direct: Path | None = None) -> dict[str, dict[str, float]]:
     """The table on ``split``: "val" (the first version's interleaved split) or "fold:I"
     (fold I of ``folds`` blocked folds; only honest for a model not trained on it). A
     checkpoint trained on some of the split's sequences is warned about, or refused with
@@ -279,7 +280,9 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     paper's, T/2), named in the rows that correct when given."""
     from model.tasks.train import data_split
 
-    pred = Predictor.load(checkpoint)
+    if sampler is not None and sampler.blend and direct is None:
+        raise SystemExit("--blend needs the direct forecaster's checkpoint (--direct)")
+    pred = Predictor.load(checkpoint, direct=direct if sampler and sampler.blend else None)
     modes = correction_modes(corrector, list(variants), guidance, corrector_max_t)
     labels = guidance_labels(guidance, sampler, corrector_max_t)
     seqs = omomo.load_all(data_root / "omomo")
@@ -326,13 +329,15 @@ def main(args) -> None:
     rows = evaluate(args.data, args.checkpoint, args.split, args.horizon, args.samples,
                     args.steps, args.seed, args.corrector, tuple(args.variants), args.stride,
                     args.long_stride, args.folds, guidance=GuidanceConfig.parse(args.guidance),
-                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold, args.pace),
-                    corrector_max_t=args.corrector_max_t)
+                    sampler=Sampler.parse(args.sampler, args.temperature, args.hold, args.pace,
+                                          args.blend),
+                    corrector_max_t=args.corrector_max_t, direct=args.direct)
     cmd = (f"python -m model evaluate --checkpoint {args.checkpoint} --split {args.split} "
            f"--corrector {args.corrector} --variants {' '.join(args.variants)} "
            f"--sampler {args.sampler} --temperature {args.temperature:g} "
            + (f"--hold {args.hold:g} " if args.hold else "")
            + (f"--pace {args.pace:g} " if args.pace != 1 else "")
+           + (f"--blend --direct {args.direct} " if args.blend else "")
            + (f"--guidance {' '.join(args.guidance)} " if args.guidance else "")
            + (f"--corrector-max-t {args.corrector_max_t} "
               if args.corrector_max_t is not None else "") +
@@ -350,6 +355,8 @@ def main(args) -> None:
 
 def add_arguments(p) -> None:
     p.add_argument("--checkpoint", type=Path, default=Path("checkpoints/diffusion.pt"))
+    p.add_argument("--direct", type=Path, default=Path("checkpoints/horizon.pt"),
+                   help="the direct forecaster that --blend draws toward")
     p.add_argument("--split", default="val",
                    help="train or val (the first version's split), or fold:I (blocked folds)")
     p.add_argument("--folds", type=int, default=4, help="number of folds for --split fold:I")
@@ -444,3 +451,6 @@ def add_sampler_arguments(p) -> None:
     p.add_argument("--pace", type=float, default=1.0,
                    help="play every window after the first at this fraction of its forecast "
                         "speed (Predictor.rollout; default 1: off)")
+    p.add_argument("--blend", action="store_true",
+                   help="blend the first 100 frames toward the direct forecaster "
+                        "(Predictor.rollout; crossval trains one per fold)")
