@@ -409,7 +409,7 @@ def horizon_probe(args) -> None:
     Trans. Err. in mm (the ratio to the better of zero and constant velocity at 100 frames,
     to constant velocity at 25), then the object in the body, contact floating and foot
     skating (%) as ``model.metrics`` measures them."""
-    from model.guidance import GuidanceConfig, carry_hands, push_out
+    from model.guidance import GuidanceConfig, push_and_carry
     from model.nets.horizon import ramp_blend
     from model.tasks.evaluate import correction_modes, forecast_variant
     from model.training.horizon import HorizonTrainConfig, train_horizon
@@ -435,9 +435,8 @@ def horizon_probe(args) -> None:
                     "rollout, guidance (served)": guided, "ramp blend, guidance": blended,
                     # guidance's last act (the object out of the body, the hands carried)
                     # once more, on the blended frames
-                    "ramp blend, guidance, pushed after": carry_hands(
-                        body, blended, push_out(body, blended, pts, served.margin, served.push),
-                        pts)}
+                    "ramp blend, guidance, pushed after": push_and_carry(body, blended, pts,
+                                                                         served)}
             cells = []
             for name, m in rows.items():
                 m = m.frame_slice(0, horizon)
@@ -485,6 +484,12 @@ def blend_probe(args) -> None:
                   flush=True)
 
 
+def steps_mm(joints: torch.Tensor) -> torch.Tensor:
+    """(..., T, J, 3) joints -> (..., T - 1): the joints' mean speed from each frame to the
+    next, mm a frame."""
+    return (joints[..., 1:, :, :] - joints[..., :-1, :, :]).norm(dim=-1).mean(-1) * 1000
+
+
 def joins(args) -> None:
     """How smooth a 200-frame point forecast is across its window joins, blended and not: the
     shipped checkpoints (``checkpoints/diffusion.pt`` and ``horizon.pt``), the README's real
@@ -506,7 +511,7 @@ def joins(args) -> None:
                                   temperature=s.temperature, hold=s.hold, blend=blended,
                                   correction=mode)
                 f = torch.cat([past.joints[:, -1:]] + [w.future.joints for w in ws], 1)[0]
-                speed = (f[1:] - f[:-1]).norm(dim=-1).mean(-1) * 1000  # step k: k -> k + 1
+                speed = steps_mm(f)  # step k: frame k -> k + 1
                 at = ", ".join(f"{k}: {float(speed[k]):.1f}" for k in range(0, 200, FUTURE))
                 print(f"{name}, {'guidance' if mode else 'no correction'}, "
                       f"{'blended' if blended else 'plain'}: median "
@@ -529,7 +534,7 @@ def long_joins(args) -> None:
 
     seqs, points = load_takes(args)
     sdfs = omomo.object_sdfs(args.data / "omomo", 64)
-    rec = torch.cat([(s.joints[1:] - s.joints[:-1]).norm(dim=-1).mean(-1) for s in seqs]) * 1000
+    rec = torch.cat([steps_mm(s.joints) for s in seqs])
     limit = float(rec.quantile(0.999))
     w = make_windows(seqs, stride=args.stride_long, length=PAST)
     objects = [w.object_names[i] for i in w.object_index]
@@ -552,7 +557,7 @@ def long_joins(args) -> None:
         f = forecast_variant(pred, w.motion, pts, objects, 200, samples, steps, 0, mode, sdfs,
                              sampler)
         j = torch.cat([w.motion.joints[:, -1:].repeat_interleave(samples, 0), f.joints], 1)
-        step = (j[:, 1:] - j[:, :-1]).norm(dim=-1).mean(-1) * 1000  # (B, 200)
+        step = steps_mm(j)  # (B, 200)
         cells = [f"{k}: {float(step[:, k].mean()):.1f} / {float(step[:, k].quantile(0.95)):.1f}"
                  for k in range(FUTURE, 200, FUTURE)]
         within = torch.ones(200, dtype=torch.bool)

@@ -300,6 +300,19 @@ def carry_hands(body: CapsuleBody, before: Motion, after: Motion, points: torch.
     return Motion(joints, after.object_rotation, after.object_translation)
 
 
+def push_and_carry(body: CapsuleBody, m: Motion, points: torch.Tensor, c: GuidanceConfig,
+                   scale: torch.Tensor | None = None) -> Motion:
+    """Guidance's last act under ``c``: the object pushed out of the body (``push_out``, its
+    margin and steps) and, with ``c.carry``, the hands that touch it carried along
+    (``carry_hands``); ``m`` itself where nothing moved."""
+    with section("guidance: push out"):
+        pushed = push_out(body, m, points, c.margin, c.push)
+    if pushed is not m and c.carry:
+        with section("guidance: carry"):
+            pushed = carry_hands(body, m, pushed, points, scale)
+    return pushed
+
+
 @dataclass(frozen=True)
 class GuidanceConfig:
     """How guidance runs: the terms' weights, the steps it runs at (the corrector's schedule
@@ -465,13 +478,9 @@ class GuidanceHook:
         ... of the forecast: the object pushed out of the body once more and the hands that
         touch it carried (guidance's last act, ``push_out`` and ``carry_hands``) from frame
         ``config.settle`` on; ``m`` itself before it or where nothing is inside."""
-        c = self.config
-        if not c.push or first_frame < c.settle:
+        if not self.config.push or first_frame < self.config.settle:
             return m
-        pushed = push_out(self.body, m, self.points, c.margin, c.push)
-        if pushed is not m and c.carry:
-            pushed = carry_hands(self.body, m, pushed, self.points)
-        return pushed
+        return push_and_carry(self.body, m, self.points, self.config)
 
 
 def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
@@ -541,11 +550,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                 fut = torch.where(changed[:, None, None], lifted.to_features(), fut)
     if bool(push.any()):
         m = Motion.from_features(fut)
-        with section("guidance: push out"):
-            pushed = push_out(first.body, m, points, c.margin, c.push)
-        if pushed is not m and c.carry:
-            with section("guidance: carry"):
-                pushed = carry_hands(first.body, m, pushed, points, scale)
+        pushed = push_and_carry(first.body, m, points, c, scale)
         if pushed is not m:
             changed = push & (pushed.object_translation != m.object_translation
                               ).flatten(1).any(1)

@@ -195,6 +195,7 @@ def blend(a: Motion, b: Motion, weight: torch.Tensor) -> Motion:
                                           + w4 * (b.object_rotation - a.object_rotation)),
                   a.object_translation + w3 * (b.object_translation - a.object_translation))
 
+
 @dataclass(frozen=True)
 class CanonicalFrame:
     """The person-fixed frame of a window: origin (B, 3) with z = 0, heading yaw (B,)."""

@@ -295,12 +295,13 @@ class Predictor:
                 future = paced(pasts, future, pace)
             if seam:
                 future = seamed(pasts, future)
-            known = context.repeat(samples) if self.context_frames > PAST else pasts
-            next_past = known.cat(future).frame_slice(-self.context_frames)
+            own = future  # what the next window reads: the rollout's own frames
             if lead is not None and direct is not None:
                 future, ended = self._blend(future, direct, lead.first_frame, hook)
                 if ended:  # the later windows continue the blended forecast
-                    next_past = known.cat(future).frame_slice(-self.context_frames)
+                    own = future
+            known = context.repeat(samples) if self.context_frames > PAST else pasts
+            next_past = known.cat(own).frame_slice(-self.context_frames)
             next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
         return WindowResult(future, 0, 0, out.hook_steps,
                             reference=hook.reference_name() if hook else None,

@@ -430,15 +430,14 @@ class Engine:
         (``long``: a horizon past the forecaster's frames), and off for sampled ones (their
         samples would all be drawn toward one forecast)."""
         direct = self.predictor.direct if self.predictor is not None else None
-        loaded = direct is not None
         if value is None:
+            if direct is None or not deterministic(sampler, temperature):
+                return False
             policy = self.settings.point_blend
-            wanted = policy == "always" or (policy == "long" and direct is not None
-                                            and horizon > direct.config.frames)
-            return loaded and wanted and deterministic(sampler, temperature)
+            return policy == "always" or (policy == "long" and horizon > direct.config.frames)
         if not isinstance(value, bool):
             raise InvalidArgument("blend", f"true or false, got {value!r}")
-        if value and not loaded:
+        if value and direct is None:
             raise InvalidArgument("blend", "no direct forecaster is loaded")
         return value
 

@@ -66,7 +66,6 @@ class HorizonRegressor(nn.Module):
         self.out = nn.Sequential(nn.LayerNorm(c.width), head)
         self.register_buffer("basis", dct_matrix(c.frames)[:c.coefficients].T.clone(),
                              persistent=False)  # (frames, K): the inverse DCT
-
         self.meta: dict = {}  # a loaded checkpoint's training record (``load``)
 
     def forward(self, past: torch.Tensor) -> torch.Tensor:
@@ -86,7 +85,6 @@ class HorizonRegressor(nn.Module):
         frame = canonical_frame(past)
         y = self(to_canonical(past, frame).to_features())[:, :frames]
         return from_canonical(Motion.from_features(y), frame)
-
 
     def save(self, path: str | Path, **meta) -> None:
         """Its config and weights, and ``meta`` (what trained it: data, seed, commit,
