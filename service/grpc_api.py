@@ -226,13 +226,15 @@ class RequestIdInterceptor(grpc.ServerInterceptor):
             unary, handler.request_deserializer, handler.response_serializer)
 
 
-def build_server(settings: Settings, engine: Engine) -> tuple[grpc.Server, health.HealthServicer,
-                                                             int]:
+def build_server(settings: Settings, engine: Engine, shared: bool = False
+                 ) -> tuple[grpc.Server, health.HealthServicer, int]:
+    """The gRPC server, its health servicer and its port; ``shared``: one of several workers'
+    on the same port (SO_REUSEPORT, ``service/workers.py``)."""
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=max(8, settings.queue_size)),
                          interceptors=[RequestIdInterceptor(),
                                        AuthInterceptor(settings.api_keys)],
                          options=[("grpc.max_receive_message_length", settings.max_mesh_bytes
-                                   + 1024 * 1024)])
+                                   + 1024 * 1024), ("grpc.so_reuseport", int(shared))])
     pb_grpc.add_InterDiffServicer_to_server(InterDiffServicer(engine), server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

@@ -17,7 +17,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response, Streami
 from fastapi.security import HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile as StarletteUpload
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -96,6 +96,9 @@ class Guard:
 
     def __init__(self, app, settings: Settings) -> None:
         self.app, self.settings = app, settings
+        # Which of several workers answered (service/workers.py), for logs and load checks.
+        self._worker = ([] if settings.worker is None else
+                        [(b"x-interdiff-worker", str(settings.worker).encode())])
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
@@ -109,7 +112,8 @@ class Guard:
             if message["type"] == "http.response.start":
                 status["code"] = message["status"]
                 message = {**message, "headers": [*message.get("headers", []),
-                                                  (b"x-request-id", rid.encode())]}
+                                                  (b"x-request-id", rid.encode()),
+                                                  *self._worker]}
             await send(message)
 
         try:
@@ -248,7 +252,8 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     @app.get("/metrics", response_class=PlainTextResponse, responses={200: {
         "description": f"Prometheus text format ({CONTENT_TYPE_LATEST})"}})
     def prometheus() -> Response:
-        return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+        content, media_type = metrics.exposition()
+        return Response(content, media_type=media_type)
 
     @app.post("/v1/objects", response_model=ObjectSummary, status_code=201,
               dependencies=BEARER, responses=errors(400, 422, 429),

@@ -1,6 +1,17 @@
-"""Prometheus metrics of the service (one registry per process)."""
+"""Prometheus metrics of the service: one registry per process, or, with several workers
+(``service/workers.py`` sets PROMETHEUS_MULTIPROC_DIR), their values summed over them."""
 
-from prometheus_client import Counter, Gauge, Histogram
+import os
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
 
 REQUESTS = Counter("interdiff_requests_total", "Requests by API, route and status",
                    ["api", "route", "status"])
@@ -15,8 +26,18 @@ BATCH_ROWS = Histogram("interdiff_batch_rows", "Sample rows per batched network 
 STEPS = Counter("interdiff_diffusion_steps_total", "Diffusion steps run (per window)")
 STEP_SECONDS = Counter("interdiff_diffusion_step_seconds_total",
                        "Time in batched steps (the network and the hooks)")
-IN_FLIGHT = Gauge("interdiff_requests_in_flight", "Prediction requests admitted")
+IN_FLIGHT = Gauge("interdiff_requests_in_flight", "Prediction requests admitted",
+                  multiprocess_mode="livesum")  # summed over live workers (service/workers.py)
 CACHE = Counter("interdiff_cache_total", "Object geometry cache lookups", ["cache", "result"])
 REDIS_ERRORS = Counter("interdiff_redis_errors_total", "Failed Redis calls")
 RESAVED = Counter("interdiff_objects_resaved_total",
                   "Objects this process held that the store had lost and were saved again")
+
+
+def exposition() -> tuple[bytes, str]:
+    """The metrics page and its content type: this process's, or every worker's summed."""
+    if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        return generate_latest(), CONTENT_TYPE_LATEST
+    registry = CollectorRegistry()
+    multiprocess.MultiProcessCollector(registry)
+    return generate_latest(registry), CONTENT_TYPE_LATEST

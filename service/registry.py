@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import threading
 from collections import OrderedDict
@@ -122,7 +123,9 @@ class DirectoryStore:
     def put(self, asset: ObjectAsset, summary: dict) -> None:
         # Write-then-rename so a crash never leaves a half-written object.
         for suffix, data in ((".idfb", asset.to_bytes()), (".json", json.dumps(summary).encode())):
-            tmp = self.root / f"{asset.object_id}{suffix}.tmp"
+            # A name of this process's and thread's own: workers and replicas sharing the
+            # directory may save the same object at once.
+            tmp = self.root / f"{asset.object_id}{suffix}.{os.getpid()}-{threading.get_ident()}.tmp"
             tmp.write_bytes(data)
             tmp.replace(self.root / f"{asset.object_id}{suffix}")
 

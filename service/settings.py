@@ -142,7 +142,14 @@ class Settings(BaseSettings):
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="comma-separated API keys; empty: no auth")
     shutdown_grace_s: float = Field(20.0, description="SIGTERM: time for in-flight work")
-    torch_threads: int = Field(0, description="torch CPU threads (0: torch's default)")
+    torch_threads: int = Field(0, description="torch CPU threads (0: torch's default; with "
+                               "several workers, the cores shared out among them)")
+    workers: int = Field(1, ge=0, description="serving processes on the same two ports, each "
+                         "with the model and one torch thread of its own (0: one per core the "
+                         "process may use); more than one lifts a busy service's throughput "
+                         "past what one Python process can do (docs/workers.md)")
+    worker: int | None = Field(None, description="set by the supervisor for each of its "
+                               "workers (its index); leave unset")
     torchscript: bool = Field(True, description="run the diffusion model's decoder and "
                               "encoder and the corrector's network as frozen TorchScript "
                               "graphs (faster on the CPU, the same answer to rounding; false: "

@@ -1,0 +1,139 @@
+"""Several serving processes on one pair of ports (``INTERDIFF_WORKERS``, service/workers.py):
+both answer, an object registered through one is served by the other, metrics are summed over
+them, a worker that dies is started again while the other serves, SIGTERM stops them all
+cleanly, and a taken port stops the service at once."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from interdiff_client import Client, read_omomo
+from model.data import examples
+from tests.servers import ROOT, Service, free_port
+
+
+def _children(pid: int) -> list[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(p) for p in f.read().split()]
+
+
+def _workers_seen(url: str, calls: int) -> dict[str, int]:
+    """How many of ``calls`` requests, each on a new connection, each worker answered."""
+    seen: dict[str, int] = {}
+    for _ in range(calls):
+        r = httpx.get(f"{url}/v2/health/live", timeout=10)
+        assert r.status_code == 200
+        worker = r.headers["x-interdiff-worker"]
+        seen[worker] = seen.get(worker, 0) + 1
+    return seen
+
+
+def _counted(url: str, route: str) -> float:
+    text = httpx.get(f"{url}/metrics", timeout=10).text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+               if line.startswith("interdiff_requests_total{")
+               and f'route="{route}"' in line and 'status="200"' in line)
+
+
+@pytest.fixture(scope="module")
+def two(tmp_path_factory):
+    s = Service(tmp_path_factory.mktemp("workers"), INTERDIFF_WORKERS="2").wait_ready(120)
+    yield s
+    s.stop()
+
+
+def test_both_workers_answer_and_share_objects_and_metrics(two, data_root):
+    for _ in range(100):  # both ready (the service is ready when one is)
+        if len({httpx.get(f"{two.url}/v2/health/ready").headers["x-interdiff-worker"]
+                for _ in range(8)}) == 2:
+            break
+        time.sleep(0.2)
+    assert len(_children(two.proc.pid)) == 2
+    seen = _workers_seen(two.url, 40)
+    assert set(seen) == {"0", "1"}, seen  # 40 connections all on one worker: p = 2^-39
+
+    before = _counted(two.url, "/v2/health/live")
+    _workers_seen(two.url, 20)
+    # Summed over both workers: one worker's own count would miss the other's share.
+    assert _counted(two.url, "/v2/health/live") - before == 20
+
+    # An object registered through one worker, forecast by the other: the shared store.
+    mesh = examples.mesh_path(data_root)
+    r = httpx.post(f"{two.url}/v1/objects", timeout=120,
+                   files={"file": (mesh.name, mesh.read_bytes())})
+    assert r.status_code == 201, r.text
+    obj, registrar = r.json()["object_id"], r.headers["x-interdiff-worker"]
+    past = examples.past_json(examples.pasts(data_root)["held"])
+    for _ in range(40):  # new connections until the other worker answers
+        r = httpx.post(f"{two.url}/v1/predict", timeout=120, json={
+            "object_id": obj, "past": past, "horizon": 30, "steps": 2})
+        assert r.status_code == 200, r.text
+        if r.headers["x-interdiff-worker"] != registrar:
+            break
+    assert r.headers["x-interdiff-worker"] != registrar
+    frames = r.json()["frames"][0]
+    assert len(frames) == 30 and np.isfinite(np.array([f["joints"] for f in frames])).all()
+    with Client(two.grpc_target, transport="grpc") as g:
+        got = list(g.stream(read_omomo(data_root / "omomo/sequences/sub8_largebox_000.pt",
+                                       start=40), obj, horizon=30, samples=2, steps=2))
+    assert [w.frames for w in got] == [25, 5]
+
+
+def test_a_dead_worker_is_started_again_while_the_other_serves(two):
+    first = _children(two.proc.pid)
+    os.kill(first[0], signal.SIGKILL)
+    # The other answers meanwhile (a connection the kernel had queued for the killed worker is
+    # reset: a client tries again).
+    answers = []
+    for _ in range(10):
+        try:
+            answers.append(httpx.get(f"{two.url}/v2/health/live", timeout=10))
+        except httpx.TransportError:
+            continue
+    assert answers and all(r.status_code == 200 for r in answers)
+    end = time.monotonic() + 90
+    while time.monotonic() < end:
+        now = _children(two.proc.pid)
+        if len(now) == 2 and first[0] not in now:
+            seen = _workers_seen(two.url, 20)
+            if len(seen) == 2 and httpx.get(f"{two.url}/v2/health/ready").status_code == 200:
+                break
+        time.sleep(0.5)
+    else:
+        pytest.fail(f"the killed worker was not replaced: {_children(two.proc.pid)}")
+    assert first[1] in _children(two.proc.pid)  # the other went on
+    assert f"(pid {first[0]}) exited with -9" in open(two.log.name).read()
+
+
+def test_sigterm_stops_every_worker_and_exits_0(two):
+    # (The module's last test on the shared service: it stops it.)
+    kids = _children(two.proc.pid)
+    assert len(kids) == 2
+    assert two.stop() == 0
+    for pid in kids:
+        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(
+            f"/proc/{pid}/status").read().lower()
+
+
+def test_a_taken_port_stops_the_service_at_once(tmp_path):
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    env = {**os.environ, "INTERDIFF_WORKERS": "2", "INTERDIFF_HOST": "127.0.0.1",
+           "INTERDIFF_HTTP_PORT": str(port), "INTERDIFF_GRPC_PORT": str(free_port()),
+           "INTERDIFF_OBJECT_DIR": str(tmp_path / "objects")}
+    try:
+        done = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        taken.close()
+    assert done.returncode == 1
+    assert f"cannot bind 127.0.0.1:{port}" in done.stderr + done.stdout
