@@ -14,6 +14,8 @@ machine.
    held;
 2. 5 samples / 1 sample, the default correction;
 3. 16 clients' throughput / one client's (streams, the default correction, 1 sample, held);
+   with ``--workers N``, also 16 clients' throughput from the service run as N workers
+   (``INTERDIFF_WORKERS``) / one client's of the one-process service, their runs alternated;
 4. the first streamed window's arrival / the whole 100 frames (one client);
 5. the published procedure (the paper-size transformer, 1000 steps, the encoder run at every
    step, 4 windows; in this process, untrained weights: the cost does not depend on them)
@@ -135,6 +137,8 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", nargs="+", choices=GROUPS, default=list(GROUPS),
                     help="only these groups of rows")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="also measure 16 clients against the service as this many workers")
     args = ap.parse_args()
     want = set(args.only)
     data = args.data
@@ -200,15 +204,39 @@ def main() -> int:
             return first or 0.0, time.perf_counter() - t0
 
         if "clients" in want:
-            one_t, many_t = [], []
+            one_t, many_t, wide_t = [], [], []
             throughput(s.url, 1, 1, stream_once)
-            for _ in range(2):
-                one_t.append(throughput(s.url, 1, 6, stream_once))
-                many_t.append(throughput(s.url, 16, 2, stream_once))
+            if args.workers:
+                # The same service as several workers beside it, idle while the other runs.
+                wide = Service(tmp / "workers", **SHIPPED_ENV, INTERDIFF_TORCH_THREADS="0",
+                               INTERDIFF_WORKERS=str(args.workers)).wait_ready(180)
+                wide_oid = register_mesh(wide.url, mesh)
+
+                def wide_once(cc: httpx.Client) -> None:
+                    with cc.stream("POST", "/v1/predict/stream", json={
+                            "object_id": wide_oid, "past": held, "horizon": 100,
+                            **asked}) as r:
+                        for _ in r.iter_lines():
+                            pass
+                throughput(wide.url, 16, 1, wide_once)  # every worker warm
+            try:
+                for _ in range(2 if not args.workers else 3):
+                    one_t.append(throughput(s.url, 1, 6, stream_once))
+                    many_t.append(throughput(s.url, 16, 2, stream_once))
+                    if args.workers:
+                        wide_t.append(throughput(wide.url, 16, 2, wide_once))
+            finally:
+                if args.workers:
+                    wide.stop()
             one, many = statistics.median(one_t), statistics.median(many_t)
             rows.append((f"16 clients' throughput / one client's (default correction, "
                          f"{default})", f"{many / one:.2f}x",
                          f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))
+            if args.workers:
+                w = statistics.median(wide_t)
+                rows.append((f"16 clients' throughput, {args.workers} workers / one client's, "
+                             f"one process ({default})", f"{w / one:.2f}x",
+                             f"{w:.2f} / {one:.2f} requests/s", GOALS["clients"]))
         if "first" in want:
             firsts, wholes = zip(*(stream_once(c) for _ in range(args.repeats + 1)),
                                  strict=True)
@@ -224,7 +252,8 @@ def main() -> int:
               f"{torch.__version__}, shipped checkpoints, HTTP, 100 frames, {steps}; "
               f"`python -m bench.serving --repeats {args.repeats}"
               f"{f' --steps {args.steps}' if args.steps else ''}"
-              f"{' --only ' + ' '.join(args.only) if want != set(GROUPS) else ''}`")
+              f"{' --only ' + ' '.join(args.only) if want != set(GROUPS) else ''}"
+              f"{f' --workers {args.workers}' if args.workers else ''}`")
     lines = [header, "", "| figure | ratio | medians | goal |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {m} | {g} |" for a, b, m, g in rows]
     emit("\n".join(lines) + "\n", args.out)

@@ -179,9 +179,9 @@ class Settings(BaseSettings):
     @field_validator("guidance")
     @classmethod
     def _guidance_words(cls, v: str) -> str:
-        from model.guidance import GuidanceConfig  # torch: only when guidance is configured
-
         if v.strip():
+            from model.guidance import GuidanceConfig  # torch: only when guidance is configured
+
             GuidanceConfig.parse(v)  # an unknown word fails at start-up, not at a request
         return v
 
