@@ -105,8 +105,13 @@ def serve(settings: Settings) -> int:
         log.info("worker %d (pid %d)", settings.worker, os.getpid())
     tracing.setup(settings.tracing, settings.otlp_endpoint)
     engine = Engine(settings)
-    grpc_server, health_servicer, grpc_port = build_server(settings, engine,
-                                                           shared=settings.worker is not None)
+    try:
+        grpc_server, health_servicer, grpc_port = build_server(
+            settings, engine, shared=settings.worker is not None)
+    except RuntimeError as e:  # the port is taken (one process never shares it)
+        log.error("gRPC port %d: %s", settings.grpc_port, e)
+        engine.close()
+        return 1
     grpc_server.start()
     log.info("gRPC listening on %s:%d", settings.host, grpc_port)
 

@@ -137,3 +137,22 @@ def test_a_taken_port_stops_the_service_at_once(tmp_path):
         taken.close()
     assert done.returncode == 1
     assert f"cannot bind 127.0.0.1:{port}" in done.stderr + done.stdout
+
+
+def test_one_process_does_not_share_a_taken_grpc_port(tmp_path):
+    # A listener that would share the port (SO_REUSEPORT, as another worker's): one process
+    # refuses it rather than splitting its clients with it.
+    taken = socket.socket()
+    taken.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    env = {**os.environ, "INTERDIFF_HOST": "127.0.0.1", "INTERDIFF_HTTP_PORT": str(free_port()),
+           "INTERDIFF_GRPC_PORT": str(port), "INTERDIFF_OBJECT_DIR": str(tmp_path / "objects")}
+    try:
+        done = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        taken.close()
+    assert done.returncode == 1
+    assert f"gRPC port {port}" in done.stderr + done.stdout
