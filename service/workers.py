@@ -20,6 +20,7 @@ stops the service with its exit code.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import shutil
@@ -64,6 +65,14 @@ def hold_port(host: str, port: int) -> socket.socket:
     return sock
 
 
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent thread dies
+
+
+def _term_on_parent_death() -> None:
+    """In a new worker before it runs Python's service: SIGTERM when the supervisor dies."""
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 @dataclass
 class _Worker:
     index: int
@@ -93,8 +102,12 @@ def supervise(settings: Settings) -> int:
            "PROMETHEUS_MULTIPROC_DIR": metrics_dir}
 
     def start(index: int) -> _Worker:
+        # Its own process group: a terminal's Ctrl-C reaches the supervisor only, which
+        # passes one SIGINT on (two would skip the drain); SIGTERM to it should the
+        # supervisor die, so that no worker outlives it holding the ports.
         proc = subprocess.Popen([sys.executable, "-m", "service"],
-                                env={**env, "INTERDIFF_WORKER": str(index)})
+                                env={**env, "INTERDIFF_WORKER": str(index)},
+                                process_group=0, preexec_fn=_term_on_parent_death)
         log.info("worker %d started (pid %d)", index, proc.pid)
         return _Worker(index, proc, time.monotonic())
 

@@ -122,6 +122,29 @@ def test_sigterm_stops_every_worker_and_exits_0(two):
             f"/proc/{pid}/status").read().lower()
 
 
+def test_no_worker_outlives_a_killed_supervisor(tmp_path):
+    s = Service(tmp_path, INTERDIFF_WORKERS="2").wait_ready(120)
+    kids = _children(s.proc.pid)
+    s.proc.kill()
+    s.proc.wait()
+    end = time.monotonic() + 40  # each drains first (nothing in flight)
+    while time.monotonic() < end and any(_running(pid) for pid in kids):
+        time.sleep(0.2)
+    left = [pid for pid in kids if _running(pid)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    s.stop()
+    assert not left
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "zombie" not in f.read().lower()
+    except FileNotFoundError:
+        return False
+
+
 def test_a_taken_port_stops_the_service_at_once(tmp_path):
     taken = socket.socket()
     taken.bind(("127.0.0.1", 0))
