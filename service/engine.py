@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -36,6 +37,9 @@ from service.derivation import MeshFile, PointCloud, Source, Workers
 from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull, TooLarge
 from service.registry import DirectoryStore, RedisStore, Registry
 from service.settings import CORRECTIONS, Settings, redacted
+
+if TYPE_CHECKING:
+    from service.workers import Peers
 
 log = logging.getLogger(__name__)
 
@@ -215,6 +219,14 @@ class Engine:
         self._admitted = 0
         self._admit_lock = threading.Lock()
         self.load_error: str | None = None
+        # One of several workers: the others' readiness (service.workers.Peers).
+        self.peers: Peers | None = None
+
+    def serving(self) -> bool:
+        """Whether readiness is true: warm and not draining, and, for one of several workers,
+        every worker warm (``service/workers.py``)."""
+        return (self.ready.is_set() and not self.draining.is_set()
+                and (self.peers is None or self.peers.all_ready()))
 
     # Life cycle.
 

@@ -194,7 +194,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     @app.get("/v2/health/ready", response_model=Health,
              responses={503: {"model": Health, "description": "not ready or draining"}})
     def ready(engine: EngineDep) -> JSONResponse:
-        ok = engine.ready.is_set() and not engine.draining.is_set()
+        ok = engine.serving()
         return JSONResponse({"ready": ok, "draining": engine.draining.is_set()},
                             status_code=200 if ok else 503)
 
@@ -214,7 +214,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     def model_ready(engine: EngineDep) -> Response:
         """200 when the model serves, 503 while it loads or drains (the protocol's model
         readiness; the same as /v2/health/ready for this one-model server)."""
-        if engine.ready.is_set() and not engine.draining.is_set():
+        if engine.serving():
             return Response(status_code=200)
         return error_response(NotReady("the model is loading or the server is draining"))
 

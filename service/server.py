@@ -105,6 +105,10 @@ def serve(settings: Settings) -> int:
         log.info("worker %d (pid %d)", settings.worker, os.getpid())
     tracing.setup(settings.tracing, settings.otlp_endpoint)
     engine = Engine(settings)
+    if settings.worker is not None and settings.worker_dir is not None:
+        from service.workers import Peers
+
+        engine.peers = Peers(settings.worker_dir, settings.workers, settings.worker)
     try:
         grpc_server, health_servicer, grpc_port = build_server(
             settings, engine, shared=settings.worker is not None)
@@ -162,7 +166,18 @@ def serve(settings: Settings) -> int:
 
         def warm() -> None:
             engine.warm()
-            if engine.ready.is_set() and not engine.draining.is_set():
+            if engine.ready.is_set() and engine.peers is not None:
+                engine.peers.mark_ready()
+                log.info("warm; ready while every worker is")
+                # gRPC health follows the workers' readiness until the drain ends it.
+                serving = None
+                while not engine.draining.is_set():
+                    if engine.serving() != serving:
+                        serving = engine.serving()
+                        set_serving(health_servicer, serving)
+                    time.sleep(0.5)
+                set_serving(health_servicer, False)  # (should a check race the drain's)
+            elif engine.serving():
                 set_serving(health_servicer, True)
                 log.info("ready")
 

@@ -145,11 +145,13 @@ class Settings(BaseSettings):
     torch_threads: int = Field(0, description="torch CPU threads (0: torch's default; with "
                                "several workers, the cores shared out among them)")
     workers: int = Field(1, ge=0, description="serving processes on the same two ports, each "
-                         "with the model and one torch thread of its own (0: one per core the "
+                         "with the model and its share of the cores (0: one per core the "
                          "process may use); more than one lifts a busy service's throughput "
                          "past what one Python process can do (docs/workers.md)")
     worker: int | None = Field(None, description="set by the supervisor for each of its "
                                "workers (its index); leave unset")
+    worker_dir: Path | None = Field(None, description="set by the supervisor for its workers "
+                                    "(where each marks itself ready); leave unset")
     torchscript: bool = Field(True, description="run the diffusion model's decoder and "
                               "encoder and the corrector's network as frozen TorchScript "
                               "graphs (faster on the CPU, the same answer to rounding; false: "

@@ -11,7 +11,8 @@ the object directory), as for replicas.
 The supervisor imports no torch. It holds both ports bound (not listening) while it runs, so
 another program cannot take them, and fails at once if one is taken. Prometheus metrics are
 summed over the workers (prometheus-client's multiprocess mode: a fresh directory for their
-values; ``/metrics`` on any worker reports all of them). SIGTERM and SIGINT go to every
+values; ``/metrics`` on any worker reports all of them), and a worker reports ready only while
+every worker is (``Peers``). SIGTERM and SIGINT go to every
 worker, which drains as a single process does; the supervisor exits when they all have, 0 if
 they all exited 0. A worker that dies is started again; one that dies within
 ``EARLY_EXIT_S`` of its start ``EARLY_EXITS`` times in a row (a bad setting, a taken port)
@@ -31,6 +32,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from service.request_ids import configure_logging
 from service.settings import Settings
@@ -41,6 +43,31 @@ EARLY_EXIT_S = 30.0  # s: a worker that exits sooner after its start counts as f
 EARLY_EXITS = 3  # such exits in a row of one worker stop the service
 RESTART_DELAY_S = 1.0  # s: before a worker that died is started again
 KILL_AFTER_S = 15.0  # s past the drain's grace: workers still running are killed
+
+
+@dataclass(frozen=True)
+class Peers:
+    """The workers' readiness, shared through marker files in the supervisor's directory:
+    each worker marks itself ready (its pid) when warm, and reports ready only while every
+    worker's mark names a live process, so that a readiness probe never passes while some
+    worker still warms or is being started again."""
+
+    root: Path
+    count: int
+    index: int
+
+    def mark_ready(self) -> None:
+        tmp = self.root / f".ready-{self.index}.{os.getpid()}"
+        tmp.write_text(str(os.getpid()))
+        tmp.replace(self.root / f"ready-{self.index}")
+
+    def all_ready(self) -> bool:
+        for k in range(self.count):
+            try:
+                os.kill(int((self.root / f"ready-{k}").read_text()), 0)
+            except (OSError, ValueError):  # no mark, or its process is gone
+                return False
+        return True
 
 
 def worker_count(settings: Settings) -> int:
@@ -96,10 +123,12 @@ def supervise(settings: Settings) -> int:
         log.error("cannot bind %s:%d and %d: %s", settings.host, settings.http_port,
                   settings.grpc_port, e)
         return 1
-    metrics_dir = tempfile.mkdtemp(prefix="interdiff-metrics-")
-    env = {**os.environ, "INTERDIFF_WORKERS": "1",
+    run_dir = Path(tempfile.mkdtemp(prefix="interdiff-workers-"))
+    metrics_dir = run_dir / "metrics"
+    metrics_dir.mkdir()
+    env = {**os.environ, "INTERDIFF_WORKERS": str(n), "INTERDIFF_WORKER_DIR": str(run_dir),
            "INTERDIFF_TORCH_THREADS": str(torch_threads(settings, n)),
-           "PROMETHEUS_MULTIPROC_DIR": metrics_dir}
+           "PROMETHEUS_MULTIPROC_DIR": str(metrics_dir)}
 
     def start(index: int) -> _Worker:
         # Its own process group: a terminal's Ctrl-C reaches the supervisor only, which
@@ -130,7 +159,7 @@ def supervise(settings: Settings) -> int:
         log.info("%d workers on HTTP %s:%d and gRPC %s:%d, %s torch threads each", n,
                  settings.host, settings.http_port, settings.host, settings.grpc_port,
                  env["INTERDIFF_TORCH_THREADS"])
-        code = _watch(workers, start, stopping, settings.shutdown_grace_s, metrics_dir)
+        code = _watch(workers, start, stopping, settings.shutdown_grace_s, run_dir)
     finally:
         for w in workers:
             if w.proc.poll() is None:
@@ -138,13 +167,13 @@ def supervise(settings: Settings) -> int:
                 w.proc.wait()
         for sock in held:
             sock.close()
-        shutil.rmtree(metrics_dir, ignore_errors=True)
+        shutil.rmtree(run_dir, ignore_errors=True)
     log.info("stopped")
     return code
 
 
 def _watch(workers: list[_Worker], start, stopping: list[float], grace_s: float,
-           metrics_dir: str) -> int:
+           run_dir: Path) -> int:
     """Restart workers that die until told to stop, then wait for all; the exit code."""
     from prometheus_client import multiprocess
 
@@ -160,7 +189,8 @@ def _watch(workers: list[_Worker], start, stopping: list[float], grace_s: float,
             rc = w.proc.poll()
             if rc is None or stopping:
                 continue
-            multiprocess.mark_process_dead(w.proc.pid, metrics_dir)
+            multiprocess.mark_process_dead(w.proc.pid, str(run_dir / "metrics"))
+            (run_dir / f"ready-{w.index}").unlink(missing_ok=True)
             early = time.monotonic() - w.started < EARLY_EXIT_S
             log.warning("worker %d (pid %d) exited with %d%s; starting it again", w.index,
                         w.proc.pid, rc, " soon after its start" if early else "")

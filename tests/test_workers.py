@@ -4,15 +4,18 @@ them, a worker that dies is started again while the other serves, SIGTERM stops 
 cleanly, and a taken port stops the service at once."""
 
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
 import time
 
+import grpc
 import httpx
 import numpy as np
 import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from interdiff_client import Client, read_omomo
 from model.data import examples
@@ -50,14 +53,18 @@ def two(tmp_path_factory):
 
 
 def test_both_workers_answer_and_share_objects_and_metrics(two, data_root):
-    for _ in range(100):  # both ready (the service is ready when one is)
-        if len({httpx.get(f"{two.url}/v2/health/ready").headers["x-interdiff-worker"]
-                for _ in range(8)}) == 2:
-            break
-        time.sleep(0.2)
     assert len(_children(two.proc.pid)) == 2
     seen = _workers_seen(two.url, 40)
     assert set(seen) == {"0", "1"}, seen  # 40 connections all on one worker: p = 2^-39
+    # Ready from one worker (wait_ready) means ready from every worker, over both transports.
+    ready = [httpx.get(f"{two.url}/v2/health/ready", timeout=10) for _ in range(20)]
+    assert {r.headers["x-interdiff-worker"] for r in ready} == {"0", "1"}
+    assert all(r.status_code == 200 for r in ready)
+    for _ in range(6):  # new channels, so both workers' health services answer
+        with grpc.insecure_channel(two.grpc_target) as channel:
+            assert health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(), timeout=10).status == \
+                health_pb2.HealthCheckResponse.SERVING
 
     before = _counted(two.url, "/v2/health/live")
     _workers_seen(two.url, 20)
@@ -98,6 +105,16 @@ def test_a_dead_worker_is_started_again_while_the_other_serves(two):
         except httpx.TransportError:
             continue
     assert answers and all(r.status_code == 200 for r in answers)
+    # The worker that lives on reports not ready while the other is missing or warming.
+    killed = re.search(rf"worker (\d) started \(pid {first[0]}\)",
+                       open(two.log.name).read()).group(1)
+    end = time.monotonic() + 10
+    while True:
+        r = httpx.get(f"{two.url}/v2/health/ready", timeout=10)
+        if r.status_code == 503 and r.headers["x-interdiff-worker"] != killed:
+            break
+        assert time.monotonic() < end, "the other worker stayed ready"
+        time.sleep(0.05)
     end = time.monotonic() + 90
     while time.monotonic() < end:
         now = _children(two.proc.pid)
