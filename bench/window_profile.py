@@ -39,6 +39,7 @@ from model import timing
 from model.data import default_data_root, examples
 from service.derivation import MeshFile
 from service.engine import Engine, PredictParams, WindowOut, default_steps
+from service.server import freeze_heap
 from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
@@ -75,7 +76,7 @@ def main() -> int:
 
     def client() -> None:
         try:
-            engine.warm()
+            engine.warm(before_ready=freeze_heap if settings.gc_freeze else None)  # as served
             mesh = examples.mesh_path(args.data)
             oid = engine.register(MeshFile(mesh.read_bytes(), "obj", "largebox", 200_000))[
                 "object_id"]

@@ -11,7 +11,7 @@ import logging
 import secrets
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -268,13 +268,15 @@ class Engine:
             log.exception("model failed to load")
             return False
 
-    def warm(self) -> None:
-        """One real prediction through the batcher, then report ready (the batcher must be
-        serving)."""
+    def warm(self, before_ready: Callable[[], object] | None = None) -> None:
+        """One real prediction through the batcher, ``before_ready()`` if given, then report
+        ready (the batcher must be serving)."""
         try:
             t0 = time.perf_counter()
             self._warm()
             log.info("warm in %.1f s", time.perf_counter() - t0)
+            if before_ready is not None:
+                before_ready()
             self.ready.set()
         except Exception as e:
             self.load_error = f"{type(e).__name__}: {e}"

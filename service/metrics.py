@@ -26,6 +26,8 @@ BATCH_ROWS = Histogram("interdiff_batch_rows", "Sample rows per batched network 
 STEPS = Counter("interdiff_diffusion_steps_total", "Diffusion steps run (per window)")
 STEP_SECONDS = Counter("interdiff_diffusion_step_seconds_total",
                        "Time in batched steps (the network and the hooks)")
+GC_FROZEN = Gauge("interdiff_gc_frozen_objects", "Objects moved out of the garbage "
+                  "collector's sight after the warm-up (gc.freeze)", multiprocess_mode="max")
 IN_FLIGHT = Gauge("interdiff_requests_in_flight", "Prediction requests admitted",
                   multiprocess_mode="livesum")  # summed over live workers (service/workers.py)
 CACHE = Counter("interdiff_cache_total", "Object geometry cache lookups", ["cache", "result"])

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ctypes
 import faulthandler
+import gc
 import logging
 import os
 import signal
@@ -24,7 +25,7 @@ import time
 
 import uvicorn
 
-from service import tracing
+from service import metrics, tracing
 from service.engine import Engine
 from service.grpc_api import build_server, set_serving
 from service.http_app import create_app
@@ -82,6 +83,18 @@ def cap_malloc_arenas(arenas: int) -> None:
         ctypes.CDLL("libc.so.6").mallopt(M_ARENA_MAX, arenas)
     except (OSError, AttributeError):
         log.info("not glibc: malloc arenas left as they are")
+
+
+def freeze_heap() -> int:
+    """Move every object alive now into the garbage collector's permanent generation
+    (``gc.freeze``, after a collection of what is garbage already); the count. Called once
+    warm: the modules, the model and the caches then stay out of every later collection,
+    whose full passes otherwise walk all of them (224 ms for one, ``docs/profile.md``
+    section 15)."""
+    gc.collect()
+    gc.freeze()
+    metrics.GC_FROZEN.set(gc.get_freeze_count())
+    return gc.get_freeze_count()
 
 
 def shared_socket(host: str, port: int) -> socket.socket:
@@ -164,8 +177,11 @@ def serve(settings: Settings) -> int:
     if engine.load(batcher_thread=False):
         assert engine.batcher is not None
 
+        def frozen() -> None:
+            log.info("%d objects out of the garbage collector's sight", freeze_heap())
+
         def warm() -> None:
-            engine.warm()
+            engine.warm(before_ready=frozen if settings.gc_freeze else None)
             if engine.ready.is_set() and engine.peers is not None:
                 engine.peers.mark_ready()
                 log.info("warm; ready while every worker is")

@@ -156,6 +156,10 @@ class Settings(BaseSettings):
                               "encoder and the corrector's network as frozen TorchScript "
                               "graphs (faster on the CPU, the same answer to rounding; false: "
                               "eager torch)")
+    gc_freeze: bool = Field(True, description="after the warm-up, keep every object it left "
+                            "(modules, model, caches) out of Python's garbage collector "
+                            "(gc.freeze), whose full collections walked all of them: pauses "
+                            "of about 0.2 s in the middle of a forecast (docs/profile.md)")
     malloc_arenas: int = Field(2, description="glibc malloc arenas (0: glibc's default of 8 "
                                "per core, which lets RSS creep under many threads)")
     log_level: str = Field("INFO", description="logging level")

@@ -57,6 +57,15 @@ def test_grpc_request_id_is_echoed(service):
     assert len(dict(future.initial_metadata())["x-request-id"]) == 32
 
 
+def test_the_warm_heap_is_out_of_the_collectors_sight(service):
+    # gc.freeze after the warm-up, before readiness: the modules, the model and the caches
+    # (far more than 10,000 objects) are never walked again by a full collection.
+    text = httpx.get(f"{service.url}/metrics").text
+    frozen = [float(line.split()[-1]) for line in text.splitlines()
+              if line.startswith("interdiff_gc_frozen_objects ")]
+    assert frozen and frozen[0] > 10_000, frozen
+
+
 def test_tracing_spans_for_a_forecast(tmp_path):
     """INTERDIFF_TRACING=console: a forecast gives its span, each window's queue wait under
     it, the batched diffusion steps linked to it, and the timed sections (the denoiser, the
