@@ -74,12 +74,18 @@ def timed(fn) -> float:
 
 def alternate(a, b, repeats: int) -> tuple[float, float]:
     """Medians of a() and b(), alternating (a b, b a, ...) after one warm-up of each."""
+    ta, tb = alternate_times(a, b, repeats)
+    return statistics.median(ta), statistics.median(tb)
+
+
+def alternate_times(a, b, repeats: int) -> tuple[list[float], list[float]]:
+    """Every time of a() and of b(), alternating (a b, b a, ...) after one warm-up of each."""
     ta, tb = [], []
     a(), b()
     for r in range(repeats):
         for which in ("ab" if r % 2 == 0 else "ba"):
             (ta if which == "a" else tb).append(timed(a if which == "a" else b))
-    return statistics.median(ta), statistics.median(tb)
+    return ta, tb
 
 
 def register_mesh(url: str, mesh: Path) -> str:

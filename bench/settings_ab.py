@@ -7,7 +7,8 @@ Both processes serve the shipped checkpoints and register the OMOMO large box fr
 the request is 100 frames from the held past of ``sub8_largebox_000`` (50 steps, or
 ``--steps``; ``default`` leaves them to the service, to compare ``INTERDIFF_DEFAULT_STEPS``;
 the default correction, or ``--correction``'s). For 1 and 5 samples the two alternate call by
-call (A B, B A, ...) after a warm-up call each; then 16 clients' throughput alternates,
+call (A B, B A, ...) after a warm-up call each (their medians and the slowest call); then
+16 clients' throughput alternates,
 process by process, twice. The idle process costs nothing while the other is measured, so
 the machine's drift falls on both. Prints the medians per value, with the time and machine.
 ``--env-a`` / ``--env-b``: more settings for one side's process only (e.g. the previous
@@ -24,7 +25,7 @@ from pathlib import Path
 import httpx
 
 from bench.output import stamp
-from bench.serving import alternate, register_mesh, throughput
+from bench.serving import alternate_times, register_mesh, throughput
 from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
 
@@ -76,9 +77,10 @@ def main() -> int:
         order = [args.a, args.b]
         rows = []
         for samples in (1, 5):
-            medians = alternate(call(args.a, samples), call(args.b, samples), args.repeats)
-            rows.append((f"100 frames, {samples} sample{'s' if samples > 1 else ''} (s)",
-                         *medians))
+            times = alternate_times(call(args.a, samples), call(args.b, samples), args.repeats)
+            what = f"100 frames, {samples} sample{'s' if samples > 1 else ''}"
+            rows.append((f"{what} (s, median)", *map(statistics.median, times)))
+            rows.append((f"{what} (s, slowest of {args.repeats})", *map(max, times)))
         rates: dict[str, list[float]] = {v: [] for v in order}
         for r in range(2):
             for v in order if r % 2 == 0 else order[::-1]:
