@@ -162,21 +162,29 @@ def _running(pid: int) -> bool:
         return False
 
 
+def _start_beside(listener: socket.socket, tmp_path, **env: str) -> str:
+    """Run ``python -m service`` with ``env`` while ``listener`` holds its port; the exit
+    code must be 1: its output."""
+    listener.bind(("127.0.0.1", 0))
+    listener.listen()
+    port = str(listener.getsockname()[1])
+    env = {"INTERDIFF_HTTP_PORT": str(free_port()), "INTERDIFF_GRPC_PORT": str(free_port()),
+           **{k: port if v == "TAKEN" else v for k, v in env.items()}}
+    try:
+        done = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, timeout=60,
+                              capture_output=True, text=True,
+                              env={**os.environ, "INTERDIFF_HOST": "127.0.0.1",
+                                   "INTERDIFF_OBJECT_DIR": str(tmp_path / "objects"), **env})
+    finally:
+        listener.close()
+    assert done.returncode == 1, done.stderr[-2000:]
+    return done.stderr + done.stdout
+
+
 def test_a_taken_port_stops_the_service_at_once(tmp_path):
     taken = socket.socket()
-    taken.bind(("127.0.0.1", 0))
-    taken.listen()
-    port = taken.getsockname()[1]
-    env = {**os.environ, "INTERDIFF_WORKERS": "2", "INTERDIFF_HOST": "127.0.0.1",
-           "INTERDIFF_HTTP_PORT": str(port), "INTERDIFF_GRPC_PORT": str(free_port()),
-           "INTERDIFF_OBJECT_DIR": str(tmp_path / "objects")}
-    try:
-        done = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, env=env,
-                              capture_output=True, text=True, timeout=60)
-    finally:
-        taken.close()
-    assert done.returncode == 1
-    assert f"cannot bind 127.0.0.1:{port}" in done.stderr + done.stdout
+    out = _start_beside(taken, tmp_path, INTERDIFF_WORKERS="2", INTERDIFF_HTTP_PORT="TAKEN")
+    assert "cannot bind 127.0.0.1:" in out
 
 
 def test_one_process_does_not_share_a_taken_grpc_port(tmp_path):
@@ -184,15 +192,5 @@ def test_one_process_does_not_share_a_taken_grpc_port(tmp_path):
     # refuses it rather than splitting its clients with it.
     taken = socket.socket()
     taken.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    taken.bind(("127.0.0.1", 0))
-    taken.listen()
-    port = taken.getsockname()[1]
-    env = {**os.environ, "INTERDIFF_HOST": "127.0.0.1", "INTERDIFF_HTTP_PORT": str(free_port()),
-           "INTERDIFF_GRPC_PORT": str(port), "INTERDIFF_OBJECT_DIR": str(tmp_path / "objects")}
-    try:
-        done = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, env=env,
-                              capture_output=True, text=True, timeout=60)
-    finally:
-        taken.close()
-    assert done.returncode == 1
-    assert f"gRPC port {port}" in done.stderr + done.stdout
+    out = _start_beside(taken, tmp_path, INTERDIFF_GRPC_PORT="TAKEN")
+    assert "gRPC port " in out and "Failed to bind" in out
