@@ -216,21 +216,15 @@ def main() -> int:
                 # The same service as several workers beside it, idle while the other runs.
                 wide = Service(tmp / "workers", **SHIPPED_ENV, INTERDIFF_TORCH_THREADS="0",
                                INTERDIFF_WORKERS=str(args.workers)).wait_ready(180)
-                wide_oid = register_mesh(wide.url, mesh)
-
-                def wide_once(cc: httpx.Client) -> None:
-                    with cc.stream("POST", "/v1/predict/stream", json={
-                            "object_id": wide_oid, "past": held, "horizon": 100,
-                            **asked}) as r:
-                        for _ in r.iter_lines():
-                            pass
-                throughput(wide.url, 16, 1, wide_once)  # every worker warm
+                # The same id (an object's id is its content's hash): the same requests.
+                assert register_mesh(wide.url, mesh) == oid
+                throughput(wide.url, 16, 1, stream_once)  # every worker warm
             try:
                 for _ in range(2 if not args.workers else 3):
                     one_t.append(throughput(s.url, 1, 6, stream_once))
                     many_t.append(throughput(s.url, 16, 2, stream_once))
                     if args.workers:
-                        wide_t.append(throughput(wide.url, 16, 2, wide_once))
+                        wide_t.append(throughput(wide.url, 16, 2, stream_once))
             finally:
                 if args.workers:
                     wide.stop()

@@ -19,7 +19,6 @@ import gc
 import logging
 import os
 import signal
-import socket
 import threading
 import time
 
@@ -31,6 +30,7 @@ from service.grpc_api import build_server, set_serving
 from service.http_app import create_app
 from service.request_ids import configure_logging
 from service.settings import Settings
+from service.workers import Peers, shared_socket
 
 log = logging.getLogger("service")
 
@@ -93,20 +93,9 @@ def freeze_heap() -> int:
     section 15)."""
     gc.collect()
     gc.freeze()
-    metrics.GC_FROZEN.set(gc.get_freeze_count())
-    return gc.get_freeze_count()
-
-
-def shared_socket(host: str, port: int) -> socket.socket:
-    """A TCP socket bound to (host, port) with SO_REUSEPORT, not listening yet: each worker
-    binds its own, and the kernel spreads new connections over the workers that listen."""
-    family, kind, proto, _, address = socket.getaddrinfo(
-        host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
-    sock = socket.socket(family, kind, proto)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    sock.bind(address)
-    return sock
+    count = gc.get_freeze_count()
+    metrics.GC_FROZEN.set(count)
+    return count
 
 
 def serve(settings: Settings) -> int:
@@ -119,8 +108,6 @@ def serve(settings: Settings) -> int:
     tracing.setup(settings.tracing, settings.otlp_endpoint)
     engine = Engine(settings)
     if settings.worker is not None and settings.worker_dir is not None:
-        from service.workers import Peers
-
         engine.peers = Peers(settings.worker_dir, settings.workers, settings.worker)
     try:
         grpc_server, health_servicer, grpc_port = build_server(
@@ -188,8 +175,9 @@ def serve(settings: Settings) -> int:
                 # gRPC health follows the workers' readiness until the drain ends it.
                 serving = None
                 while not engine.draining.is_set():
-                    if engine.serving() != serving:
-                        serving = engine.serving()
+                    now = engine.serving()
+                    if now != serving:
+                        serving = now
                         set_serving(health_servicer, serving)
                     time.sleep(0.5)
                 set_serving(health_servicer, False)  # (should a check race the drain's)

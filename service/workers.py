@@ -81,12 +81,15 @@ def torch_threads(settings: Settings, workers: int) -> int:
     return settings.torch_threads or max(1, len(os.sched_getaffinity(0)) // workers)
 
 
-def hold_port(host: str, port: int) -> socket.socket:
-    """(host, port) bound with SO_REUSEPORT and not listening: the workers can bind it too,
-    a program without SO_REUSEPORT cannot; OSError if it is taken."""
+def shared_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to (host, port) with SO_REUSEPORT, not listening: each worker binds
+    its own (the kernel spreads new connections over those that listen), and the supervisor
+    holds one so that a program without SO_REUSEPORT cannot take the port; OSError if it is
+    taken."""
     family, kind, proto, _, address = socket.getaddrinfo(
         host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
     sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     sock.bind(address)
     return sock
@@ -117,7 +120,7 @@ def supervise(settings: Settings) -> int:
                   "INTERDIFF_GRPC_PORT are %d and %d)", settings.http_port, settings.grpc_port)
         return 2
     try:
-        held = [hold_port(settings.host, port)
+        held = [shared_socket(settings.host, port)
                 for port in (settings.http_port, settings.grpc_port)]
     except OSError as e:
         log.error("cannot bind %s:%d and %d: %s", settings.host, settings.http_port,

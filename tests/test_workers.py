@@ -134,9 +134,7 @@ def test_sigterm_stops_every_worker_and_exits_0(two):
     kids = _children(two.proc.pid)
     assert len(kids) == 2
     assert two.stop() == 0
-    for pid in kids:
-        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(
-            f"/proc/{pid}/status").read().lower()
+    assert not [pid for pid in kids if _running(pid)]
 
 
 def test_no_worker_outlives_a_killed_supervisor(tmp_path):
