@@ -13,7 +13,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -37,9 +36,7 @@ from service.derivation import MeshFile, PointCloud, Source, Workers
 from service.errors import InvalidArgument, NotReady, OutOfRange, QueueFull, TooLarge
 from service.registry import DirectoryStore, RedisStore, Registry
 from service.settings import CORRECTIONS, Settings, redacted
-
-if TYPE_CHECKING:
-    from service.workers import Peers
+from service.workers import Peers
 
 log = logging.getLogger(__name__)
 
@@ -219,8 +216,10 @@ class Engine:
         self._admitted = 0
         self._admit_lock = threading.Lock()
         self.load_error: str | None = None
-        # One of several workers: the others' readiness (service.workers.Peers).
-        self.peers: Peers | None = None
+        # One of several workers: every worker's readiness (service/workers.py).
+        self.peers = (Peers(settings.worker_dir, settings.workers, settings.worker)
+                      if settings.worker is not None and settings.worker_dir is not None
+                      else None)
 
     def serving(self) -> bool:
         """Whether readiness is true: warm and not draining, and, for one of several workers,

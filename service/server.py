@@ -30,7 +30,7 @@ from service.grpc_api import build_server, set_serving
 from service.http_app import create_app
 from service.request_ids import configure_logging
 from service.settings import Settings
-from service.workers import Peers, shared_socket
+from service.workers import shared_socket
 
 log = logging.getLogger("service")
 
@@ -107,8 +107,6 @@ def serve(settings: Settings) -> int:
         log.info("worker %d (pid %d)", settings.worker, os.getpid())
     tracing.setup(settings.tracing, settings.otlp_endpoint)
     engine = Engine(settings)
-    if settings.worker is not None and settings.worker_dir is not None:
-        engine.peers = Peers(settings.worker_dir, settings.workers, settings.worker)
     try:
         grpc_server, health_servicer, grpc_port = build_server(
             settings, engine, shared=settings.worker is not None)
