@@ -7,10 +7,11 @@ What users send (``model.data.examples``): the OMOMO large box registered from i
 real past of ``sub8_largebox_000`` (while the box is held, by default), correction on. For
 each batch setting (the batcher with INTERDIFF_MAX_BATCH=32, and without it: 1) the script
 starts ``python -m service`` on free ports and for each N drives N client threads that
-together send ``--requests`` streaming predictions over HTTP (NDJSON). It prints p50 / p95
-latency, time to the first window, throughput and errors. Bounded: every request has a
-timeout and the loop ends after the fixed request count. The ratios of issue 10 (correction,
-samples, clients, first window, the published procedure) come from ``bench/serving.py``.
+together send ``--requests`` streaming predictions over HTTP (NDJSON; ``bench.load_client``).
+It prints p50 / p95 latency, time to the first window, throughput and errors. Bounded:
+every request has a timeout and the loop ends after the fixed request count. The ratios of
+issue 10 (correction, samples, clients, first window, the published procedure) come from
+``bench/serving.py``.
 """
 
 from __future__ import annotations
@@ -24,12 +25,12 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.load_client import LoadClient  # noqa: E402
 from bench.serving import register_mesh  # noqa: E402
 from model.data import default_data_root, examples  # noqa: E402
 from tests.servers import SHIPPED_ENV, Service  # noqa: E402
@@ -45,29 +46,21 @@ def run_clients(url: str, body: dict, clients: int, requests: int) -> dict:
     counter = {"left": requests}
 
     def client() -> None:
-        with httpx.Client(base_url=url, timeout=120) as c:
+        with LoadClient(url, timeout=120) as c:
             while True:
                 with lock:
                     if counter["left"] == 0:
                         return
                     counter["left"] -= 1
-                t0 = time.perf_counter()
-                first = None
                 try:
-                    with c.stream("POST", "/v1/predict/stream", json=body) as r:
-                        if r.status_code != 200:
-                            raise RuntimeError(f"status {r.status_code}: {r.read()[:200]}")
-                        for line in r.iter_lines():
-                            if first is None:
-                                first = time.perf_counter() - t0
-                            if json.loads(line)["type"] == "error":
-                                raise RuntimeError(line)
+                    first, whole = c.stream("/v1/predict/stream", body)
                     with lock:
-                        latencies.append(time.perf_counter() - t0)
+                        latencies.append(whole)
                         firsts.append(first)
                 except Exception as e:  # noqa: BLE001 - counted and reported
                     with lock:
                         errors.append(str(e)[:200])
+                    c.close()  # a failed answer may leave the connection mid-body
 
     start = time.perf_counter()
     threads = [threading.Thread(target=client) for _ in range(clients)]

@@ -28,10 +28,9 @@ import tempfile
 import threading
 from pathlib import Path
 
-import httpx
-
+from bench.load_client import LoadClient, throughput
 from bench.output import emit, stamp
-from bench.serving import register_mesh, throughput
+from bench.serving import register_mesh
 from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
 
@@ -96,8 +95,8 @@ def main() -> int:
         body = {"object_id": register_mesh(service.url, mesh), "past": past, "horizon": 100,
                 "samples": 1}
 
-        def one(c: httpx.Client) -> None:
-            c.post("/v1/predict", json=body).raise_for_status()
+        def one(c: LoadClient) -> None:
+            c.post("/v1/predict", body)
 
         throughput(service.url, args.clients, 1, one)  # warm
         spy = threading.Thread(target=record, args=(service.proc.pid, args.seconds,

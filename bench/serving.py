@@ -5,7 +5,9 @@
 What users send: the shipped service (``python -m service``, its checkpoints, default
 settings) on free ports of 127.0.0.1; the OMOMO large box registered from its mesh; pasts
 from ``sub8_largebox_000`` while the box is held and while nobody touches it; 100 future
-frames, the service's default steps (``--steps`` to ask for others), over HTTP. Each ratio
+frames, the service's default steps (``--steps`` to ask for others), over HTTP, sent by
+``bench.load_client`` (whose own CPU the throughput rows print: the clients share the
+service's cores). Each ratio
 alternates its two calls ``--repeats`` times after a warm-up round, so the shared machine's
 drift falls on both; the table gives the medians beside the ratio, with the time and
 machine.
@@ -27,10 +29,8 @@ machine.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +38,7 @@ from pathlib import Path
 import httpx
 import torch
 
+from bench.load_client import Load, LoadClient, throughput
 from bench.output import emit, stamp
 from model.data import default_data_root, examples
 from model.diffusion import sampling
@@ -95,20 +96,10 @@ def register_mesh(url: str, mesh: Path) -> str:
     return r.json()["object_id"]
 
 
-def throughput(url: str, clients: int, each: int, request: Callable[[httpx.Client], object]
-               ) -> float:
-    """Requests per second of ``clients`` threads, each sending ``request`` ``each`` times."""
-    def client() -> None:
-        with httpx.Client(base_url=url, timeout=600) as c:
-            for _ in range(each):
-                request(c)
-    threads = [threading.Thread(target=client) for _ in range(clients)]
-    t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return clients * each / (time.perf_counter() - t0)
+def generator(*runs: list[Load]) -> str:
+    """The load generator's own CPU in each run (median), so a table says what it took."""
+    cores = " / ".join(f"{statistics.median(x.generator_cores for x in r):.2f}" for r in runs)
+    return f" (the clients' own CPU: {cores} cores)"
 
 
 def published_row(data: Path, service_call: Callable[[], None], repeats: int
@@ -152,7 +143,7 @@ def main() -> int:
     s = Service(tmp, **SHIPPED_ENV, INTERDIFF_TORCH_THREADS="0").wait_ready(180)
     rows: list[tuple[str, str, str, str]] = []
     try:
-        c = httpx.Client(base_url=s.url, timeout=600)
+        c = LoadClient(s.url)
         mesh = examples.mesh_path(data)
         oid = register_mesh(s.url, mesh)
         ps = {k: examples.past_json(v) for k, v in examples.pasts(data).items()}
@@ -167,9 +158,8 @@ def main() -> int:
 
         def predict(past: dict, **kw):
             def call() -> None:
-                r = c.post("/v1/predict", json={"object_id": oid, "past": past, "horizon": 100,
-                                                "seed": 1, **asked, **kw})
-                r.raise_for_status()
+                c.post("/v1/predict", {"object_id": oid, "past": past, "horizon": 100,
+                                       "seed": 1, **asked, **kw})
             return call
 
         for name, past in ps.items() if "correction" in want else ():
@@ -197,17 +187,9 @@ def main() -> int:
 
         held = ps["held"]
 
-        def stream_once(cc: httpx.Client) -> tuple[float, float]:
-            t0 = time.perf_counter()
-            first = None
-            with cc.stream("POST", "/v1/predict/stream", json={
-                    "object_id": oid, "past": held, "horizon": 100, **asked}) as r:
-                for line in r.iter_lines():
-                    if first is None:
-                        first = time.perf_counter() - t0
-                    if json.loads(line)["type"] == "error":
-                        raise RuntimeError(line)
-            return first or 0.0, time.perf_counter() - t0
+        def stream_once(cc: LoadClient) -> tuple[float, float]:
+            return cc.stream("/v1/predict/stream",
+                             {"object_id": oid, "past": held, "horizon": 100, **asked})
 
         if "clients" in want:
             one_t, many_t, wide_t = [], [], []
@@ -228,15 +210,17 @@ def main() -> int:
             finally:
                 if args.workers:
                     wide.stop()
-            one, many = statistics.median(one_t), statistics.median(many_t)
+            one, many = (statistics.median(x.rate for x in t) for t in (one_t, many_t))
             rows.append((f"16 clients' throughput / one client's (default correction, "
                          f"{default})", f"{many / one:.2f}x",
-                         f"{many:.2f} / {one:.2f} requests/s", GOALS["clients"]))
+                         f"{many:.2f} / {one:.2f} requests/s{generator(many_t, one_t)}",
+                         GOALS["clients"]))
             if args.workers:
-                w = statistics.median(wide_t)
+                w = statistics.median(x.rate for x in wide_t)
                 rows.append((f"16 clients' throughput, {args.workers} workers / one client's, "
                              f"one process ({default})", f"{w / one:.2f}x",
-                             f"{w:.2f} / {one:.2f} requests/s", GOALS["clients"]))
+                             f"{w:.2f} / {one:.2f} requests/s{generator(wide_t, one_t)}",
+                             GOALS["clients"]))
         if "first" in want:
             firsts, wholes = zip(*(stream_once(c) for _ in range(args.repeats + 1)),
                                  strict=True)

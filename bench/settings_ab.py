@@ -22,10 +22,9 @@ import statistics
 import tempfile
 from pathlib import Path
 
-import httpx
-
+from bench.load_client import LoadClient, throughput
 from bench.output import stamp
-from bench.serving import alternate_times, register_mesh, throughput
+from bench.serving import alternate_times, register_mesh
 from model.data import default_data_root, examples
 from tests.servers import SHIPPED_ENV, Service
 
@@ -67,12 +66,13 @@ def main() -> int:
                 sent["steps"] = int(args.steps)
             return sent if args.correction is None else {**sent, "correction": args.correction}
 
+        clients = {v: LoadClient(services[v].url) for v in services}
+
         def call(value: str, samples: int):
-            return lambda: httpx.post(f"{services[value].url}/v1/predict",
-                                      json=body(value, samples), timeout=600).raise_for_status()
+            return lambda: clients[value].post("/v1/predict", body(value, samples))
 
         def one_request(value: str):
-            return lambda c: c.post("/v1/predict", json=body(value, 1)).raise_for_status()
+            return lambda c: c.post("/v1/predict", body(value, 1))
 
         order = [args.a, args.b]
         rows = []
@@ -84,7 +84,7 @@ def main() -> int:
         rates: dict[str, list[float]] = {v: [] for v in order}
         for r in range(2):
             for v in order if r % 2 == 0 else order[::-1]:
-                rates[v].append(throughput(services[v].url, 16, 2, one_request(v)))
+                rates[v].append(throughput(services[v].url, 16, 2, one_request(v)).rate)
         rows.append(("16 clients (requests/s)", *(statistics.median(rates[v]) for v in order)))
     finally:
         for s in services.values():

@@ -17,6 +17,7 @@ import trimesh
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from bench.load_client import LoadClient, throughput
 from model.body import CapsuleBody
 from model.data import procedural
 from model.geometry import ground_penetration
@@ -364,6 +365,23 @@ def test_stream_ndjson_first_window_before_the_last(service):
     # The first window was delivered while the later windows were still being computed.
     assert arrivals[0] + 0.5 * last_compute < arrivals[3]
     assert messages[-1]["windows"] == 4
+
+
+def test_the_benchmarks_load_client_reads_whole_answers_and_raises_on_errors(service):
+    """``bench.load_client``, which every throughput figure is measured with."""
+    oid = _register_points(httpx.Client(base_url=service.url, timeout=60))
+    body = {"object_id": oid, "past": _past(), "horizon": 50, "steps": 4}
+    with LoadClient(service.url) as c:
+        first, whole = c.stream("/v1/predict/stream", body)
+        assert 0 < first <= whole
+        frames = json.loads(c.post("/v1/predict", body))["frames"]  # on the same connection
+        assert len(frames) == 1 and len(frames[0]) == 50 and _frame_shapes_ok(frames[0][0])
+        with pytest.raises(RuntimeError, match="404"):
+            c.stream("/v1/predict/stream", {**body, "object_id": "obj_" + "0" * 24})
+    load = throughput(service.url, 3, 2, lambda c: c.stream("/v1/predict/stream", body))
+    assert load.rate > 0 and load.generator_cores > 0
+    with pytest.raises(RuntimeError, match="2 of 2 clients failed"):
+        throughput(service.url, 2, 1, lambda c: c.post("/v1/predict", {**body, "horizon": -1}))
 
 
 def test_stream_sse(service):
