@@ -38,9 +38,18 @@ class LoadClient:
         self.conn.close()
 
     def _send(self, path: str, body: dict) -> http.client.HTTPResponse:
-        self.conn.request("POST", path, orjson.dumps(body),
-                          {"Content-Type": "application/json"})
-        r = self.conn.getresponse()
+        data = orjson.dumps(body)
+        for retry in (False, True):
+            try:
+                self.conn.request("POST", path, data, {"Content-Type": "application/json"})
+                r = self.conn.getresponse()
+                break
+            except ConnectionError:
+                # The server closes a connection idle past its keep-alive (uvicorn: 5 s);
+                # the request never reached it, so it is sent again on a new one.
+                self.conn.close()
+                if retry:
+                    raise
         if r.status != 200:
             raise RuntimeError(f"POST {path}: {r.status} {r.read()[:300]!r}")
         return r

@@ -378,6 +378,8 @@ def test_the_benchmarks_load_client_reads_whole_answers_and_raises_on_errors(ser
         assert len(frames) == 1 and len(frames[0]) == 50 and _frame_shapes_ok(frames[0][0])
         with pytest.raises(RuntimeError, match="404"):
             c.stream("/v1/predict/stream", {**body, "object_id": "obj_" + "0" * 24})
+        time.sleep(6)  # past uvicorn's keep-alive (5 s): the server closes the connection
+        assert c.stream("/v1/predict/stream", body)[1] > 0  # sent again on a new one
     load = throughput(service.url, 3, 2, lambda c: c.stream("/v1/predict/stream", body))
     assert load.rate > 0 and load.generator_cores > 0
     with pytest.raises(RuntimeError, match="2 of 2 clients failed"):
