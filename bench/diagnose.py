@@ -13,6 +13,8 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py hedge --runs runs/crossval/w192 --folds 0 1  # toward the last frame
     python bench/diagnose.py hedge --model checkpoints/diffusion.pt  # on its own training windows
     python bench/diagnose.py horizon --runs runs/crossval/w192 --folds 0 1  # a direct 100 frames
+    python bench/diagnose.py blend --runs runs/crossval/w192  # the blend as served, settle
+    python bench/diagnose.py mix --runs runs/crossval/w192  # the blend's ensemble and span
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
 Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
@@ -484,6 +486,53 @@ def blend_probe(args) -> None:
                   flush=True)
 
 
+def mix_probe(args) -> None:
+    """The blend's two knobs, offline, on each fold's held-out windows: the direct forecaster
+    as the mean of ``--ensemble`` forecasters (training seeds 0 ... n - 1, as the horizon
+    probe trains them) and the ramp's span (``--spans``: the direct forecast's share of frame
+    t is t / span, whole from frame span on; served: one seed, span 100). The rollout is the
+    served one (the point forecast with guidance), blended after it is made, as
+    ``ramp_blend`` does (with the push after the blend off, the served blend is that:
+    ``tests/test_horizon.py``). At 25 frames (windows every 10) and 100 (every 30); MPJPE-H /
+    Trans. Err. mm (the ratio as issue 8's), then the object in the body, contact floating
+    and foot skating (%)."""
+    from model.nets.horizon import ramp_weights
+    from model.tasks.evaluate import correction_modes, forecast_variant
+    from model.training.horizon import HorizonTrainConfig, train_horizon
+
+    takes = load_takes(args)
+    sdfs = omomo.object_sdfs(args.data / "omomo", 64)
+    guidance = correction_modes(None, ["guidance"])["guidance"]
+    body = CapsuleBody()
+    for k in args.folds:
+        pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
+        split = data_split(args.data, 4, k)
+        directs = [train_horizon(args.data, split, cfg=HorizonTrainConfig(seed=s))
+                   for s in range(max(args.ensemble))]
+        for horizon, stride in ((25, 10), (100, 30)):
+            past, fut, pts, objects = probe_windows(args, takes, k, horizon, stride)
+            base = baseline_mm(past, fut)
+            guided = forecast_variant(pred, past, pts, objects, horizon, 1, 1, 0, guidance,
+                                      sdfs, POINT_FORECAST)
+            forecasts = [d.forecast(past, 100).frame_slice(0, horizon) for d in directs]
+            rows = {"rollout, guidance (served)": guided}
+            for n in args.ensemble:
+                mean = forecasts[0]
+                for i in range(1, n):  # the running mean (rotations: the nearest to it)
+                    mean = blend(mean, forecasts[i], torch.full((horizon,), 1.0 / (i + 1)))
+                rows[f"direct x{n}"] = mean
+                for span in args.spans:
+                    rows[f"direct x{n}, span {span}"] = blend(
+                        guided, mean, ramp_weights(0, horizon, span).to(mean.joints.dtype))
+            cells = []
+            for name, m in rows.items():
+                j, t = errors_mm(m, fut)
+                cells.append(f"{name}: {j:.1f} / {t:.1f} ({j / base:.3f}), "
+                             + shares(m, fut, pts, body))
+            print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
+                  flush=True)
+
+
 def steps_mm(joints: torch.Tensor) -> torch.Tensor:
     """(..., T, J, 3) joints -> (..., T - 1): the joints' mean speed from each frame to the
     next, mm a frame."""
@@ -595,7 +644,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
                                      "hold", "ground", "mirror", "seeds", "hedge", "horizon",
-                                     "blend", "joins", "long-joins"])
+                                     "blend", "joins", "long-joins", "mix"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
@@ -612,13 +661,17 @@ def main() -> None:
     p.add_argument("--settle", type=int, nargs="+", default=[100, 0, 25],
                    help="the blend probe's settle settings (the first one's alone at 25 "
                    "frames: a later push leaves the first window as it is)")
+    p.add_argument("--ensemble", type=int, nargs="+", default=[1, 3],
+                   help="the mix probe's ensemble sizes of direct forecasters")
+    p.add_argument("--spans", type=int, nargs="+", default=[100, 75, 50],
+                   help="the mix probe's ramp spans (frames)")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
      "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe,
      "seeds": seeds_probe, "hedge": hedge_probe,
      "horizon": horizon_probe, "blend": blend_probe, "joins": joins,
-     "long-joins": long_joins}[args.probe](args)
+     "long-joins": long_joins, "mix": mix_probe}[args.probe](args)
 
 
 if __name__ == "__main__":
