@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from model import baselines  # noqa: E402
 from model.body import HAND_MARKERS, BodyConfig, CapsuleBody  # noqa: E402
+from model.correction import HOOK_POINTS  # noqa: E402
 from model.data import default_data_root, omomo  # noqa: E402
 from model.data.windows import make_windows, mirror  # noqa: E402
 from model.diffusion.schedule import cosine  # noqa: E402
@@ -456,7 +457,8 @@ def blend_probe(args) -> None:
     probe trains it) under each ``--settle`` (guidance's push once more on the blended
     windows from that frame on, ``GuidanceHook.settle``; 100: never), at 25 frames (windows
     every 10; a 25-frame forecast is the first window of the 100-frame one) and 100 (every
-    30); figures as the horizon probe's."""
+    30), beside the same forecast not blended and the recorded future's own shares; figures
+    as the horizon probe's."""
     import dataclasses
 
     from model.guidance import GuidanceConfig
@@ -474,14 +476,22 @@ def blend_probe(args) -> None:
         for horizon, stride in ((25, 10), (100, 30)):
             past, fut, pts, objects = probe_windows(args, takes, k, horizon, stride)
             base = baseline_mm(past, fut)
-            cells = []
+            served = forecast_variant(pred, past, pts, objects, horizon, 1, 1, 0,
+                                      correction_modes(None, ["guidance"])["guidance"], sdfs,
+                                      POINT_FORECAST)
+            j, t = errors_mm(served, fut)
+            cells = [f"not blended: {j:.1f} / {t:.1f} ({j / base:.3f}), "
+                     + shares(served, fut, pts, body)]
             for settle in (args.settle if horizon > FUTURE else args.settle[:1]):
-                mode = correction_modes(None, ["guidance"], GuidanceConfig(settle=settle))
-                m = forecast_variant(pred, past, pts, objects, horizon, 1, 1, 0,
-                                     mode["guidance"], sdfs, sampler)
-                j, t = errors_mm(m, fut)
-                cells.append(f"settle from {settle}: {j:.1f} / {t:.1f} ({j / base:.3f}), "
-                             + shares(m, fut, pts, body))
+                for n in (args.settle_points if settle < horizon else args.settle_points[:1]):
+                    mode = correction_modes(None, ["guidance"], GuidanceConfig(
+                        settle=settle, settle_points=n))
+                    m = forecast_variant(pred, past, pts, objects, horizon, 1, 1, 0,
+                                         mode["guidance"], sdfs, sampler)
+                    j, t = errors_mm(m, fut)
+                    cells.append(f"settle from {settle} ({n} points): {j:.1f} / {t:.1f} "
+                                 f"({j / base:.3f}), " + shares(m, fut, pts, body))
+            cells.append(f"ground truth {shares(fut, fut, pts, body)}")
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
 
@@ -661,6 +671,8 @@ def main() -> None:
     p.add_argument("--settle", type=int, nargs="+", default=[100, 0, 25],
                    help="the blend probe's settle settings (the first one's alone at 25 "
                    "frames: a later push leaves the first window as it is)")
+    p.add_argument("--settle-points", type=int, nargs="+", default=[HOOK_POINTS],
+                   help="the blend probe's counts of object points its settle pushes with")
     p.add_argument("--ensemble", type=int, nargs="+", default=[1, 3],
                    help="the mix probe's ensemble sizes of direct forecasters")
     p.add_argument("--spans", type=int, nargs="+", default=[100, 75, 50],

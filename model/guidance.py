@@ -347,6 +347,9 @@ class GuidanceConfig:
     # 100: none of the shipped direct forecaster's 100 frames, the blend the four folds
     # measured (docs/generalisation.md, session 25; the others are not measured yet).
     settle: int = 100
+    # How many of the request's object points (of the shape encoder's SHAPE_POINTS) the
+    # settle's push sees; HOOK_POINTS: the same as guidance's energy and its push.
+    settle_points: int = HOOK_POINTS
 
     def __post_init__(self) -> None:
         bad = [f"{k}={getattr(self, k)}" for k, ok in (
@@ -354,7 +357,7 @@ class GuidanceConfig:
             ("floor", self.floor in (0, 1, 2, 3)), ("points", self.points >= 1),
             ("whole_body", self.whole_body in (0, 1)), ("push", self.push >= 0),
             ("carry", self.carry in (0, 1)),
-            ("settle", self.settle >= 0),
+            ("settle", self.settle >= 0), ("settle_points", self.settle_points >= 1),
             ("gap", self.gap >= 0),
             ("margin", self.margin >= 0), ("reach", self.reach >= 0), ("rate", self.rate > 0))
             if not ok]
@@ -365,7 +368,8 @@ class GuidanceConfig:
     def parse(spec: str | Sequence[str]) -> GuidanceConfig:
         """The default with what ``KEY=VALUE`` words change: a weight's name
         (``contact=2``), ``max_t``, ``iterations``, ``floor`` (0 to 3), ``points``,
-        ``whole_body`` (0 or 1), ``push``, ``carry`` (0 or 1), ``settle``, ``gap``, ``margin`` and
+        ``whole_body`` (0 or 1), ``push``, ``carry`` (0 or 1), ``settle``, ``settle_points``,
+        ``gap``, ``margin`` and
         ``reach`` (m), ``rate``;
         values out of range are refused."""
         words = spec.split() if isinstance(spec, str) else list(spec)
@@ -426,6 +430,8 @@ class GuidanceHook:
     body: CapsuleBody = field(default_factory=CapsuleBody)
     applied: list[int] = field(default_factory=list)
     _past_state: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+    # (B, P', 3): the points the settle's push sees (``config.settle_points``; None: ``points``)
+    settle_points: torch.Tensor | None = None
 
     def past_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The body's size (B,) and whether a hand holds the object at the past's last frame
@@ -480,7 +486,8 @@ class GuidanceHook:
         ``config.settle`` on; ``m`` itself before it or where nothing is inside."""
         if not self.config.push or first_frame < self.config.settle:
             return m
-        return push_and_carry(self.body, m, self.points, self.config)
+        points = self.points if self.settle_points is None else self.settle_points
+        return push_and_carry(self.body, m, points, self.config)
 
 
 def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
@@ -589,7 +596,9 @@ class GuidanceMode:
              schedule: Schedule) -> GuidanceHook:
         c = self.config
         steps = scheduled_steps(schedule, until=c.max_t)
-        return GuidanceHook(normalizer, past, points[:, :c.points], self.sdf, steps, c)
+        return GuidanceHook(normalizer, past, points[:, :c.points], self.sdf, steps, c,
+                            settle_points=points[:, :c.settle_points]
+                            if c.settle_points != c.points else None)
 
 
 @dataclass

@@ -361,14 +361,14 @@ def test_guidance_config_reads_its_words_back_and_picks_its_steps(cube):
     assert GuidanceConfig.parse("") == GuidanceConfig()  # words change the default, only them
     assert GuidanceConfig.parse("ground=3").weights == dataclasses.replace(
         GuidanceConfig().weights, ground=3.0)
-    assert len(GuidanceConfig().spec(full=True).split()) == 17
+    assert len(GuidanceConfig().spec(full=True).split()) == 18
     pushed = GuidanceConfig.parse("margin=0.01 rate=2")
     assert (pushed.margin, pushed.rate) == (0.01, 2.0) and GuidanceConfig.parse(
         pushed.spec()) == pushed
     with pytest.raises(ValueError):
         GuidanceConfig.parse("stiffness=3")
     for wrong in ("points=0", "whole_body=2", "margin=-0.01", "rate=0", "floor=4", "push=-1",
-                  "carry=2", "settle=-1"):
+                  "carry=2", "settle=-1", "settle_points=0"):
         with pytest.raises(ValueError, match=wrong.split("=")[0]):
             GuidanceConfig.parse(wrong)
     m, norm, _ = _window(penetrating=True)
@@ -674,3 +674,25 @@ def test_settle_pushes_a_blended_window_out_of_the_body_only_from_its_frame_on(c
     assert (depth(fut) < -0.06).all() and (depth(out) > 0).all()  # 7 cm in, then out
     no_push = dataclasses.replace(hook, config=dataclasses.replace(hook.config, push=0))
     assert no_push.settle(fut, 25) is fut
+
+
+def test_the_settle_pushes_with_its_own_count_of_the_objects_points(cube):
+    """``GuidanceConfig.settle_points``: the settle's push sees that many of the request's
+    object points, guidance's energy and push ``points``; pushed with all of them, every one
+    leaves the body, pushed with only the first, not every one does."""
+    m, norm, _ = _window(penetrating=True)
+    past, fut, pts = m.frame_slice(0, PAST), m.frame_slice(PAST), _cube_points()  # 200 points
+    sched = respace(cosine(), 50)
+
+    def hook(settle_points: int) -> GuidanceHook:
+        return GuidanceMode(cube, _settings(points=1, settle_points=settle_points, margin=0.01,
+                                            push=3, settle=0)).hook(norm, past, pts, sched)
+
+    depth = lambda x: BODY.signed_distance(x.joints, object_points_world(  # noqa: E731
+        x, pts)).amin(-1)
+    every, one = hook(200), hook(1)
+    assert every.points.shape[1] == 1 and every.settle_points.shape[1] == 200
+    assert one.settle_points is None  # the energy's own points
+    every.body = one.body = BODY
+    assert (depth(fut) < -0.06).all() and (depth(every.settle(fut, 0)) > 0).all()
+    assert not (depth(one.settle(fut, 0)) > 0).all()
