@@ -343,13 +343,14 @@ class GuidanceConfig:
     push: int = 3  # at the last guided step, this many ``push_out`` iterations (0: none)
     carry: int = 1  # 1: the push moves the wrists of the hands that touch the object with it
     # A blended forecast's windows from this frame on (0-based, of the forecast) get the push
-    # (and the carry) once more after the blend (``GuidanceHook.settle``); 0: every window;
-    # 100: none of the shipped direct forecaster's 100 frames, the blend the four folds
-    # measured (docs/generalisation.md, session 25; the others are not measured yet).
-    settle: int = 100
-    # How many of the request's object points (of the shape encoder's SHAPE_POINTS) the
-    # settle's push sees; HOOK_POINTS: the same as guidance's energy and its push.
-    settle_points: int = HOOK_POINTS
+    # (and the carry) once more after the blend (``GuidanceHook.settle``), with this many of
+    # the request's object points (of the shape encoder's 256; guidance's own push sees
+    # ``points``); 0: every window, 100: none of the direct forecaster's 100 frames. 25 and
+    # 256 (session 28, the four folds): the blend's object in the body at 100 frames 0.85 %
+    # (1.22 with no settle, 0.96 with 64 points; unblended 0.88), the first window as
+    # sampled (docs/generalisation.md).
+    settle: int = 25
+    settle_points: int = 256
 
     def __post_init__(self) -> None:
         bad = [f"{k}={getattr(self, k)}" for k, ok in (
