@@ -469,6 +469,7 @@ def blend_probe(args) -> None:
     sdfs = omomo.object_sdfs(args.data / "omomo", 64)
     body = CapsuleBody()
     sampler = dataclasses.replace(POINT_FORECAST, blend=True)
+    served_mode = correction_modes(None, ["guidance"])["guidance"]
     for k in args.folds:
         pred = Predictor.load(args.runs / f"fold{k}" / "diffusion.pt")
         pred.direct = train_horizon(args.data, data_split(args.data, 4, k),
@@ -477,8 +478,7 @@ def blend_probe(args) -> None:
             past, fut, pts, objects = probe_windows(args, takes, k, horizon, stride)
             base = baseline_mm(past, fut)
             served = forecast_variant(pred, past, pts, objects, horizon, 1, 1, 0,
-                                      correction_modes(None, ["guidance"])["guidance"], sdfs,
-                                      POINT_FORECAST)
+                                      served_mode, sdfs, POINT_FORECAST)
             j, t = errors_mm(served, fut)
             cells = [f"not blended: {j:.1f} / {t:.1f} ({j / base:.3f}), "
                      + shares(served, fut, pts, body)]

@@ -1,12 +1,12 @@
 """The benchmarks' HTTP client: a load generator that leaves the cores to the service.
 
 The service and its benchmark share this machine's two cores, so whatever the clients spend
-is taken from the service. httpx spent 10 ms of CPU on one streamed 100-frame forecast, and
-21-23 ms each under 16 client threads (the GIL's hand-offs): 0.42-0.45 of a core, a fifth of
-the machine, at 16 clients (`docs/bench-serving.md`, session 28). This client is one
-keep-alive connection of the standard library's ``http.client`` whose answers are parsed by
-orjson: 1.5-2.0 ms a request. ``throughput`` reports the generator's own CPU beside the rate,
-so every table says how much of the machine its clients took.
+is taken from the service. httpx spent 10.5-12.4 ms of CPU on one streamed 100-frame
+forecast, and 21.6-25.6 ms each under 16 client threads (the GIL's hand-offs): 0.34-0.47 of a
+core, about a fifth of the machine, at 16 clients (`docs/bench-serving.md`, session 28). This
+client is one keep-alive connection of the standard library's ``http.client`` whose answers
+are parsed by orjson: 1.4-2.3 ms a request. ``throughput`` reports the generator's own CPU
+beside the rate, so every table says how much of the machine its clients took.
 """
 
 from __future__ import annotations
