@@ -276,8 +276,10 @@ class Predictor:
             direct = None
             if lead is not None:
                 assert self.direct is not None, "a blended window needs the direct forecaster"
-                direct = lead.direct if lead.direct is not None else \
-                    self.direct.forecast(past).repeat(samples)
+                # The direct forecast held like the rollout's (the hold's radius, the same
+                # points): blending two held objects keeps the object still.
+                direct = lead.direct if lead.direct is not None else hold_until_touched(
+                    past, self.direct.forecast(past), shown, hold).repeat(samples)
             shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
             job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb,
                                                                      history),
@@ -401,7 +403,8 @@ class Predictor:
         the next past, so the motion slows window by window (the point forecast's hedge
         against a future it cannot see: ``docs/generalisation.md``). ``blend``: the first N
         frames (the direct forecaster's, ``self.direct``) drawn toward its forecast of the
-        past, frame t by t / N (``Lead``): each window as sampled, its next past the
+        past (held by ``hold`` as the rollout is), frame t by t / N (``Lead``): each window
+        as sampled, its next past the
         rollout's own frames, until the blend's last window, whose blended frames (the last
         the direct forecast's) the later windows continue. Every tensor operation runs
         inside ``run`` (see ``predict_window``), none on the iterating thread.

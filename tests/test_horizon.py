@@ -128,6 +128,29 @@ def test_a_blended_rollout_is_the_ramp_blend_of_the_rollout_and_the_direct_forec
     assert not torch.allclose(blended.joints[:, 50:], plain.joints[:, 50:])
 
 
+def test_a_blended_rollout_keeps_an_untouched_object_still_under_the_hold():
+    """The hold applies to the direct forecast too: an object five metres from every hand
+    stays at its last pose through the blend and after it, which the direct forecast alone
+    (and so the blend without the hold) moves."""
+    pred = _blending_predictor(frames=50)
+    past, pts = _motion(b=2, seed=4), torch.randn(2, 64, 3) * 0.1
+    past = Motion(past.joints, past.object_rotation,
+                  past.object_translation + torch.tensor([5.0, 0, 0]))
+    kw = dict(samples=2, steps=2, ddim=True, temperature=0.0, blend=True)
+    last = past.frame_slice(PAST - 1)
+
+    def objects(hold):
+        ws = Motion.concat([w.future for w in pred.rollout(past, pts, 75, hold=hold, **kw)], 1)
+        return ws.object_translation, ws.object_rotation
+    t, r = objects(0.5)
+    torch.testing.assert_close(t, last.object_translation.repeat_interleave(2, 0).expand_as(t),
+                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(r, last.object_rotation.repeat_interleave(2, 0).expand_as(r),
+                               atol=1e-5, rtol=0)
+    moved, _ = objects(0.0)
+    assert (moved - last.object_translation.repeat_interleave(2, 0)).abs().max() > 1e-3
+
+
 def test_a_blend_needs_the_direct_forecaster_of_whole_windows():
     import pytest
 
