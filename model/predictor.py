@@ -404,10 +404,10 @@ class Predictor:
         against a future it cannot see: ``docs/generalisation.md``). ``blend``: the first N
         frames (the direct forecaster's, ``self.direct``) drawn toward its forecast of the
         past (held by ``hold`` as the rollout is), frame t by t / N (``Lead``): each window
-        as sampled, its next past the
-        rollout's own frames, until the blend's last window, whose blended frames (the last
-        the direct forecast's) the later windows continue. Every tensor operation runs
-        inside ``run`` (see ``predict_window``), none on the iterating thread.
+        as sampled, its next past the rollout's own frames, until the blend's last window,
+        whose blended frames (the last the direct forecast's) the later windows continue.
+        Every tensor operation runs inside ``run`` (see ``predict_window``), none on the
+        iterating thread.
         ``seam_from``: every window that starts at or after this frame of the forecast is made
         to start where the motion was going (``seamed``; None: none): past frame 100 the
         rollout's own pasts make its window joins jump (``docs/generalisation.md``).
