@@ -500,7 +500,8 @@ def mix_probe(args) -> None:
     """The blend's two knobs, offline, on each fold's held-out windows: the direct forecaster
     as the mean of ``--ensemble`` forecasters (training seeds 0 ... n - 1, as the horizon
     probe trains them) and the ramp's span (``--spans``: the direct forecast's share of frame
-    t is t / span, whole from frame span on; served: one seed, span 100). The rollout is the
+    t is t / span, whole from frame span on; served: one seed, span 100; ``--pose-spans``:
+    another span for the pose, ``pose_blend``). The rollout is the
     served one (the point forecast with guidance), blended after it is made, as
     ``ramp_blend`` does (with the push after the blend off, the served blend is that:
     ``tests/test_horizon.py``). At 25 frames (windows every 10) and 100 (every 30); MPJPE-H /
@@ -532,8 +533,11 @@ def mix_probe(args) -> None:
                     mean = blend(mean, forecasts[i], torch.full((horizon,), 1.0 / (i + 1)))
                 rows[f"direct x{n}"] = mean
                 for span in args.spans:
-                    rows[f"direct x{n}, span {span}"] = blend(
-                        guided, mean, ramp_weights(0, horizon, span).to(mean.joints.dtype))
+                    w = ramp_weights(0, horizon, span).to(mean.joints.dtype)
+                    rows[f"direct x{n}, span {span}"] = blend(guided, mean, w)
+                    for pose in args.pose_spans:
+                        rows[f"direct x{n}, span {span}, pose span {pose}"] = pose_blend(
+                            guided, mean, w, ramp_weights(0, horizon, pose).to(w.dtype))
             cells = []
             for name, m in rows.items():
                 j, t = errors_mm(m, fut)
@@ -541,6 +545,20 @@ def mix_probe(args) -> None:
                              + shares(m, fut, pts, body))
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
+
+
+def pose_blend(a: Motion, b: Motion, weight: torch.Tensor, pose_weight: torch.Tensor
+               ) -> Motion:
+    """``blend`` of ``a`` toward ``b`` with ``weight`` (T,) for the pelvis and the object, and
+    ``pose_weight`` (T,) for the joints relative to the pelvis (the pose apart from where the
+    body is)."""
+    m = blend(a, b, weight)
+    pelvis = JOINT["pelvis"]
+    local_a = a.joints - a.joints[:, :, pelvis:pelvis + 1]
+    local_b = b.joints - b.joints[:, :, pelvis:pelvis + 1]
+    local = local_a + pose_weight[None, :, None, None] * (local_b - local_a)
+    return Motion(m.joints[:, :, pelvis:pelvis + 1] + local, m.object_rotation,
+                  m.object_translation)
 
 
 def steps_mm(joints: torch.Tensor) -> torch.Tensor:
@@ -677,6 +695,9 @@ def main() -> None:
                    help="the mix probe's ensemble sizes of direct forecasters")
     p.add_argument("--spans", type=int, nargs="+", default=[100, 75, 50],
                    help="the mix probe's ramp spans (frames)")
+    p.add_argument("--pose-spans", type=int, nargs="*", default=[],
+                   help="the mix probe's ramp spans for the pose (the joints relative to the "
+                   "pelvis; the pelvis and the object keep --spans'), each beside every span")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
