@@ -501,7 +501,8 @@ def mix_probe(args) -> None:
     as the mean of ``--ensemble`` forecasters (training seeds 0 ... n - 1, as the horizon
     probe trains them) and the ramp's span (``--spans``: the direct forecast's share of frame
     t is t / span, whole from frame span on; served: one seed, span 100; ``--pose-spans``:
-    another span for the pose, ``pose_blend``). The rollout is the
+    another span for the pose, ``pose_blend``; ``--anchors``: the direct forecast made again
+    from the blended frames, ``re_anchored``). The rollout is the
     served one (the point forecast with guidance), blended after it is made, as
     ``ramp_blend`` does (with the push after the blend off, the served blend is that:
     ``tests/test_horizon.py``). At 25 frames (windows every 10) and 100 (every 30); MPJPE-H /
@@ -535,6 +536,9 @@ def mix_probe(args) -> None:
                 for span in args.spans:
                     w = ramp_weights(0, horizon, span).to(mean.joints.dtype)
                     rows[f"direct x{n}, span {span}"] = blend(guided, mean, w)
+                    if n == 1 and args.anchors and horizon > max(args.anchors):
+                        rows[f"span {span}, re-anchored at {args.anchors}"] = re_anchored(
+                            guided, directs[0], w, args.anchors, past)
                     for pose in args.pose_spans:
                         rows[f"direct x{n}, span {span}, pose span {pose}"] = pose_blend(
                             guided, mean, w, ramp_weights(0, horizon, pose).to(w.dtype))
@@ -545,6 +549,21 @@ def mix_probe(args) -> None:
                              + shares(m, fut, pts, body))
             print(f"fold {k}, {horizon} frames, {len(pts)} windows: " + "; ".join(cells),
                   flush=True)
+
+
+def re_anchored(rollout: Motion, direct, weight: torch.Tensor, anchors: list[int],
+                past: Motion) -> Motion:
+    """The ramp blend of ``rollout`` (B, T) toward the direct forecaster's forecast of
+    ``past``, forecast again at each anchor frame a (1-based, ascending) from the blended
+    forecast's last ``PAST`` frames up to a: frames a + 1 ... are blended (same ``weight``)
+    toward that later forecast instead."""
+    out = blend(rollout, direct.forecast(past, rollout.frames), weight)
+    for a in anchors:
+        known = past.cat(out.frame_slice(0, a))
+        later = direct.forecast(known, rollout.frames - a)
+        rest = blend(rollout.frame_slice(a), later, weight[a:])
+        out = out.frame_slice(0, a).cat(rest)
+    return out
 
 
 def pose_blend(a: Motion, b: Motion, weight: torch.Tensor, pose_weight: torch.Tensor
@@ -695,6 +714,9 @@ def main() -> None:
                    help="the mix probe's ensemble sizes of direct forecasters")
     p.add_argument("--spans", type=int, nargs="+", default=[100, 75, 50],
                    help="the mix probe's ramp spans (frames)")
+    p.add_argument("--anchors", type=int, nargs="*", default=[],
+                   help="the mix probe's re-anchoring frames: the direct forecast made again "
+                   "from the blended frames up to each (``re_anchored``)")
     p.add_argument("--pose-spans", type=int, nargs="*", default=[],
                    help="the mix probe's ramp spans for the pose (the joints relative to the "
                    "pelvis; the pelvis and the object keep --spans'), each beside every span")
