@@ -536,9 +536,10 @@ def mix_probe(args) -> None:
                 for span in args.spans:
                     w = ramp_weights(0, horizon, span).to(mean.joints.dtype)
                     rows[f"direct x{n}, span {span}"] = blend(guided, mean, w)
-                    if n == 1 and args.anchors and horizon > max(args.anchors):
-                        rows[f"span {span}, re-anchored at {args.anchors}"] = re_anchored(
-                            guided, directs[0], w, args.anchors, past)
+                    for anchors in args.anchors if n == 1 and horizon > FUTURE else []:
+                        frames = [int(a) for a in anchors.split(",")]
+                        rows[f"span {span}, re-anchored at {anchors}"] = re_anchored(
+                            guided, directs[0], w, frames, past)
                     for pose in args.pose_spans:
                         rows[f"direct x{n}, span {span}, pose span {pose}"] = pose_blend(
                             guided, mean, w, ramp_weights(0, horizon, pose).to(w.dtype))
@@ -714,9 +715,10 @@ def main() -> None:
                    help="the mix probe's ensemble sizes of direct forecasters")
     p.add_argument("--spans", type=int, nargs="+", default=[100, 75, 50],
                    help="the mix probe's ramp spans (frames)")
-    p.add_argument("--anchors", type=int, nargs="*", default=[],
-                   help="the mix probe's re-anchoring frames: the direct forecast made again "
-                   "from the blended frames up to each (``re_anchored``)")
+    p.add_argument("--anchors", nargs="*", default=[],
+                   help="the mix probe's re-anchorings, each a comma-separated list of frames: "
+                   "the direct forecast made again from the blended frames up to each "
+                   "(``re_anchored``), e.g. 25 25,50,75")
     p.add_argument("--pose-spans", type=int, nargs="*", default=[],
                    help="the mix probe's ramp spans for the pose (the joints relative to the "
                    "pelvis; the pelvis and the object keep --spans'), each beside every span")
