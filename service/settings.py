@@ -78,14 +78,16 @@ class Settings(BaseSettings):
                               "at 1; 1: off (1: by four folds 0.6 is no closer at 100 frames, "
                               "only slower and less in the object; docs/generalisation.md)")
     point_blend: BlendPolicy = Field(
-        "long", description="which deterministic forecasts (DDIM at temperature 0) whose "
+        "always", description="which deterministic forecasts (DDIM at temperature 0) whose "
         "request does not say are blended toward the direct forecaster's (its first 100 "
         "frames, frame t by t / 100; model.predictor.Predictor.rollout): never, long (those "
-        "longer than its 100 frames) or always; sampled ones never (long: past frame 100 the "
-        "plain rollout's window joins jump and the blended ones do not; by four folds the "
-        "blend is 5 % closer at 100 frames and closer at 25, but leaves more of the object in "
-        "the body, 1.22 % against 0.85, over issue 11's bar 0.90, so forecasts of up to 100 "
-        "frames stay as they were; docs/generalisation.md)")
+        "longer than its 100 frames) or always; sampled ones never (always, since session 29: "
+        "by four folds the blend, with guidance's push once more on its later windows and the "
+        "hold on the direct forecast, is closer on the body at 25 and 100 frames, 0.676x the "
+        "better of zero and constant velocity against 0.713x, and on the object, and leaves "
+        "0.86 % of the object in the body at 100 frames against 0.88, under issue 11's bar "
+        "0.90; past frame 100 the plain rollout's window joins jump and the blended ones do "
+        "not; docs/generalisation.md)")
     seam_from: int = Field(100, ge=0, description="every window of a forecast that starts at "
                            "or after this frame is made to start where the motion was going "
                            "(its first frame's offset from the constant-velocity step, fading "

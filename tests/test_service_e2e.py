@@ -201,7 +201,7 @@ def test_pace_plays_the_later_windows_slower(service):
     fraction of its forecast speed; sampled forecasts default to 1."""
     c = httpx.Client(base_url=service.url, timeout=60)
     oid = _register_points(c)
-    body = {"object_id": oid, "past": _past(), "horizon": 50, "seed": 2}
+    body = {"object_id": oid, "past": _past(), "horizon": 50, "seed": 2, "blend": False}
     plain = c.post("/v1/predict", json={**body, "pace": 1}).json()
     slow = c.post("/v1/predict", json={**body, "pace": 0.5}).json()
     assert plain["summary"]["pace"] == 1 and slow["summary"]["pace"] == 0.5
@@ -220,7 +220,7 @@ def test_pace_plays_the_later_windows_slower(service):
         assert r.status_code == 422 and r.json()["field"] == "pace", r.text
     stub = pb_grpc.InterDiffStub(grpc.insecure_channel(service.grpc_target))
     resp = stub.Predict(pb.PredictRequest(object_id=oid, past=_grpc_frames(body["past"]),
-                                          horizon=50, seed=2, pace=0.5))
+                                          horizon=50, seed=2, pace=0.5, blend=False))
     assert resp.summary.pace == pytest.approx(0.5)
     got = np.array([f.joints for f in resp.samples[0].frames]).reshape(b.shape)
     np.testing.assert_allclose(got, b, atol=1e-5)
@@ -229,9 +229,9 @@ def test_pace_plays_the_later_windows_slower(service):
 def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     """``blend`` over HTTP and gRPC: the first 100 frames are the plain forecast blended frame
     t by t / 100 toward the loaded direct forecaster's forecast of the past (computed here
-    from its checkpoint), frame 100 is the direct forecast's; on for the point forecast
-    longer than the forecaster's 100 frames unless asked otherwise (the server's default,
-    ``long``), off for shorter ones and for samples."""
+    from its checkpoint), frame 100 is the direct forecast's; on for every point forecast
+    unless asked otherwise (the server's default, ``always``, since session 29), off for
+    samples."""
     from model.nets.horizon import HorizonRegressor
     from model.rotations import quat_to_matrix
 
@@ -247,8 +247,9 @@ def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     np.testing.assert_array_equal(joints(default), joints(blended))
     sampled = c.post("/v1/predict", json={**body, "samples": 2, "steps": 2}).json()
     assert sampled["summary"]["blend"] is False
-    short = c.post("/v1/predict", json={**body, "horizon": 100}).json()
-    assert short["summary"]["blend"] is False
+    short = c.post("/v1/predict", json={**body, "horizon": 25}).json()
+    assert short["summary"]["blend"] is True
+    np.testing.assert_array_equal(joints(short), joints(blended)[:25])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
     m = Motion(t(past["joints"]), quat_to_matrix(t(past["object_rotation"])),
                t(past["object_translation"]))
@@ -268,7 +269,7 @@ def test_blend_draws_the_point_forecast_toward_the_direct_forecast(service):
     r = c.post("/v1/predict", json={**body, "blend": "yes"})
     assert r.status_code == 422 and r.json()["field"] == "blend", r.text
     meta = c.get("/v2/models/interdiff").json()
-    assert meta["direct"]["config"]["frames"] == 100 and meta["defaults"]["point_blend"] == "long"
+    assert meta["direct"]["config"]["frames"] == 100 and meta["defaults"]["point_blend"] == "always"
 
 
 def test_windows_past_frame_100_start_where_the_motion_was_going(service):
