@@ -535,11 +535,11 @@ def mix_probe(args) -> None:
                 rows[f"direct x{n}"] = mean
                 for span in args.spans:
                     w = ramp_weights(0, horizon, span).to(mean.joints.dtype)
-                    rows[f"direct x{n}, span {span}"] = blend(guided, mean, w)
+                    blended = rows[f"direct x{n}, span {span}"] = blend(guided, mean, w)
                     for anchors in args.anchors if n == 1 and horizon > FUTURE else []:
                         frames = [int(a) for a in anchors.split(",")]
                         rows[f"span {span}, re-anchored at {anchors}"] = re_anchored(
-                            guided, directs[0], w, frames, past)
+                            guided, blended, directs[0], w, frames, past)
                     for pose in args.pose_spans:
                         rows[f"direct x{n}, span {span}, pose span {pose}"] = pose_blend(
                             guided, mean, w, ramp_weights(0, horizon, pose).to(w.dtype))
@@ -552,13 +552,13 @@ def mix_probe(args) -> None:
                   flush=True)
 
 
-def re_anchored(rollout: Motion, direct, weight: torch.Tensor, anchors: list[int],
-                past: Motion) -> Motion:
-    """The ramp blend of ``rollout`` (B, T) toward the direct forecaster's forecast of
-    ``past``, forecast again at each anchor frame a (1-based, ascending) from the blended
-    forecast's last ``PAST`` frames up to a: frames a + 1 ... are blended (same ``weight``)
-    toward that later forecast instead."""
-    out = blend(rollout, direct.forecast(past, rollout.frames), weight)
+def re_anchored(rollout: Motion, blended: Motion, direct, weight: torch.Tensor,
+                anchors: list[int], past: Motion) -> Motion:
+    """``blended``, the ramp blend (``weight``) of ``rollout`` (B, T) toward ``direct``'s
+    forecast of ``past``, with the direct forecast made again at each anchor frame a (1-based,
+    ascending) from the blend's last ``PAST`` frames up to a: frames a + 1 ... are blended
+    (same ``weight``) toward that later forecast instead."""
+    out = blended
     for a in anchors:
         known = past.cat(out.frame_slice(0, a))
         later = direct.forecast(known, rollout.frames - a)
