@@ -30,7 +30,9 @@ LABEL org.opencontainers.image.title="interdiff" \
       org.opencontainers.image.version="${VERSION}" \
       org.opencontainers.image.revision="${COMMIT}" \
       org.opencontainers.image.licenses="code: see README; weights: CC BY-NC-SA 4.0 (trained on OMOMO)"
+# numba caches its compiled loops (model/body_kernels.py) where the service may write.
 ENV PATH=/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
+    NUMBA_CACHE_DIR=/app/var/numba \
     INTERDIFF_HTTP_PORT=8000 INTERDIFF_GRPC_PORT=50051
 COPY --from=build /venv /venv
 WORKDIR /app

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import trimesh
 
+from model import body_kernels
 from model.hoi import JOINT, SMPL_PARENTS, heading
 
 # End segments, as (joint, direction joint, length at reference size): the segment starts at
@@ -232,11 +233,15 @@ class CapsuleBody:
         each as the whole set would place it)."""
         c = self.capsules(joints, scale) if capsules is None else capsules
         yaw = heading(joints)  # (B, T)
+        pick = slice(None) if only is None else only
+        if body_kernels.applies(joints, c.a, c.b, c.r):
+            return body_kernels.place_markers(c.a, c.b, c.r, yaw, self._marker_bone[pick],
+                                              self._marker_s[pick], self._marker_dir[pick],
+                                              MOVED)
         fwd = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
         up = torch.zeros_like(fwd)
         up[..., 2] = 1.0
         left = torch.linalg.cross(up, fwd)
-        pick = slice(None) if only is None else only
         bone = self._marker_bone[pick].to(joints.device)
         s = self._marker_s[pick].to(joints)
         local = self._marker_dir[pick].to(joints)

@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from model import body_kernels
 from model.body import MARKER_NAMES, CapsuleBody
 from model.consensus import medoid
 from model.correction import CONTACT, CorrectionMode, Corrector
@@ -243,6 +244,7 @@ class Engine:
             s = self.settings
             if s.torch_threads:
                 torch.set_num_threads(s.torch_threads)
+            body_kernels.enable(s.geometry_kernels)
             t0 = time.perf_counter()
             direct = s.horizon_checkpoint if s.horizon_checkpoint is not None and \
                 s.horizon_checkpoint.exists() else None

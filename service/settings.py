@@ -158,6 +158,10 @@ class Settings(BaseSettings):
                               "encoder and the corrector's network as frozen TorchScript "
                               "graphs (faster on the CPU, the same answer to rounding; false: "
                               "eager torch)")
+    geometry_kernels: bool = Field(True, description="compute the body's markers for the "
+                                   "correction with compiled loops (numba; "
+                                   "model/body_kernels.py: faster on the CPU, the same "
+                                   "markers to float32 rounding; false: the torch formulas)")
     gc_freeze: bool = Field(True, description="after the warm-up, keep every object it left "
                             "(modules, model, caches) out of Python's garbage collector "
                             "(gc.freeze), whose full collections walked all of them: pauses "

@@ -5,8 +5,9 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from model import rotations
+from model import body_kernels, rotations
 from model.body import (
+    BONE_NAMES,
     MARKER_NAMES,
     NUM_MARKERS,
     CapsuleBody,
@@ -18,7 +19,7 @@ from model.body import (
     skeleton_size,
 )
 from model.data import procedural
-from model.hoi import Motion
+from model.hoi import JOINT, Motion
 
 
 @pytest.fixture
@@ -203,3 +204,68 @@ def test_a_subset_of_markers_is_placed_as_in_the_whole_set(joints):
     body = CapsuleBody()
     only = [3, 40, 12, 66]
     torch.testing.assert_close(body.markers(joints, only=only), body.markers(joints)[:, :, only])
+
+
+def _torch_markers(body, joints, **kw):
+    """The markers by the torch formulas (the compiled loops off)."""
+    body_kernels.enable(False)
+    try:
+        return body.markers(joints, **kw)
+    finally:
+        body_kernels.enable(True)
+
+
+def _crossed(joints):
+    """Three bodies: the walk, the same with every joint jittered by up to 4 cm, and one whose
+    left wrist (hence the hand's end segment) is pulled into the chest and right knee into
+    the other thigh, so markers fall inside neighbouring capsules and are moved out."""
+    g = torch.Generator().manual_seed(5)
+    jitter = joints + 0.04 * (2 * torch.rand(joints.shape, generator=g) - 1)
+    crossed = joints.clone()
+    crossed[..., JOINT["l_wrist"], :] = 0.5 * (joints[..., JOINT["spine3"], :]
+                                              + joints[..., JOINT["spine2"], :])
+    crossed[..., JOINT["r_knee"], :] = joints[..., JOINT["l_knee"], :] + \
+        torch.tensor([0.0, 0.03, 0.05])
+    return torch.cat([joints, jitter, crossed])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_markers_are_the_torch_formulas(joints, dtype):
+    body = CapsuleBody()
+    j = _crossed(joints).to(dtype)
+    assert body_kernels.applies(j)
+    fast, slow = body.markers(j), _torch_markers(body, j)
+    assert fast.shape == slow.shape == (3, 20, 67, 3) and fast.dtype == dtype
+    atol = 2e-6 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(fast, slow, atol=atol, rtol=0)
+    only = [3, 40, 12, 66]
+    torch.testing.assert_close(body.markers(j, only=only), slow[:, :, only], atol=atol, rtol=0)
+
+
+def test_the_compiled_markers_move_markers_out_of_a_neighbour(joints):
+    """The crossed body's left hand lies in its chest: some of the hand's markers leave
+    their own capsule's surface (moved out by the loop) and all lie on or outside the union."""
+    body = CapsuleBody()
+    j = _crossed(joints)[2:]
+    hand = [i for i, n in enumerate(MARKER_NAMES) if n in ("l_palm", "l_hand_back",
+                                                            "l_hand_front", "l_wrist_in",
+                                                            "l_wrist_out")]
+    m = body.markers(j)[:, :, hand]
+    c = body.capsules(j)
+    own = BONE_NAMES.index("l_hand")
+    on_own = capsule_sdf(Capsules(c.a[..., own:own + 1, :], c.b[..., own:own + 1, :],
+                                  c.r[..., own:own + 1]), m)
+    assert on_own.abs().max() > 0.005  # moved off the hand's own surface
+    assert body.signed_distance(j, m).min() > -1e-4  # not inside any capsule
+
+
+def test_markers_that_need_a_gradient_take_the_torch_formulas(joints):
+    body = CapsuleBody()
+    j = joints.clone().requires_grad_(True)
+    assert not body_kernels.applies(j)
+    m = body.markers(j)
+    m.sum().backward()
+    assert j.grad is not None and torch.isfinite(j.grad).all() and j.grad.abs().sum() > 0
+    with torch.no_grad():
+        assert body_kernels.applies(j)
+        torch.testing.assert_close(body.markers(j), m.detach(), atol=2e-6, rtol=0)

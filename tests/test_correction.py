@@ -1,6 +1,6 @@
 import torch
 
-from model import rotations
+from model import body_kernels, rotations
 from model.body import HAND_MARKERS, MARKER_NAMES, CapsuleBody
 from model.correction import (
     CorrectionHook,
@@ -263,3 +263,29 @@ def test_rows_name_the_correctors_schedule_when_it_is_not_the_papers():
     assert paper["full"] == "InterDiff (full)"
     assert low["full"] == "InterDiff (full) (corrector t <= 100)" and "t <= 100" in low["both"]
     assert low["guidance"] == paper["guidance"] and low["diffusion"] == paper["diffusion"]
+
+
+def test_the_correction_with_compiled_markers_is_the_torch_formulas():
+    """The hook's markers by the compiled loops (``model.body_kernels``, served) or by the
+    torch formulas: the same corrected window to float32 rounding, on a window whose hand is
+    pushed into the torso (markers moved out of a neighbour)."""
+    hook, m, norm = _hook(False, scheduled_steps(cosine()))
+    torch.nn.init.normal_(hook.corrector.net.out.lin.weight, std=0.05)  # a non-trivial net
+    feats = m.to_features()
+    feats[:, PAST:] += 0.02 * torch.randn(feats[:, PAST:].shape,
+                                          generator=torch.Generator().manual_seed(4))
+    x0 = norm.normalize(feats)
+    info = sampling.StepInfo(0, 250, 1000)
+    out = {}
+    with torch.no_grad():
+        for on in (True, False):
+            body_kernels.enable(on)
+            try:
+                out[on] = hook(x0, info)
+            finally:
+                body_kernels.enable(True)
+    assert out[True].applied and out[False].applied
+    assert not torch.equal(out[True].x0, x0)
+    # Features (m, 6D rotations) to a micrometre; the markers themselves agree to 2e-6 m.
+    torch.testing.assert_close(norm.denormalize(out[True].x0), norm.denormalize(out[False].x0),
+                               atol=1e-5, rtol=0)

@@ -1,0 +1,150 @@
+"""Compiled loops (numba) for the capsule body's geometry where no gradient is needed.
+
+The torch formulas in ``model.body`` run a few hundred small operations a call; on the CPU a
+served correction's 35 frames x 67 markers x 24 capsules cost far less than the operations'
+own overhead (``docs/profile.md``, section 16). These loops compute the same quantities in
+one pass each. ``CapsuleBody.markers`` uses them when it may (a CPU float tensor that needs
+no gradient, and ``enabled()``); ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch
+formulas. The two agree to float32 rounding (``tests/test_body.py``): these loops measure
+each capsule exactly, where the torch code ranks the capsules by dot products first and
+measures the best two exactly.
+
+numba compiles each loop at its first call (1-3 s; cached on disk in ``__pycache__`` or
+``NUMBA_CACHE_DIR``), which the service's warm-up does before readiness.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+
+_ENABLED = True
+
+
+def enable(on: bool) -> None:
+    """Use the loops where they apply (the default) or always the torch formulas."""
+    global _ENABLED
+    _ENABLED = on
+
+
+def enabled() -> bool:
+    return _ENABLED
+
+
+def applies(*tensors: torch.Tensor) -> bool:
+    """Whether the loops may stand in for torch: enabled, and every tensor a CPU float32 or
+    float64 tensor that autograd will not track."""
+    if not _ENABLED:
+        return False
+    grad = torch.is_grad_enabled()
+    return all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+               and not (grad and t.requires_grad) for t in tensors)
+
+
+# The loops' constants, passed in the inputs' float type so that float32 stays float32 (the
+# torch formulas' own rounding): 0, 1/2, 1, the clamps of |b - a|^2, of the directions' and
+# of the normals' lengths, and infinity.
+_CONSTANTS = (0.0, 0.5, 1.0, 1e-12, 1e-6, 1e-9, np.inf)
+
+
+@numba.njit(cache=True, nogil=True)
+def _segments(a, b, r, f, k, seg, c):  # pragma: no cover - compiled
+    """Frame f's capsule k into seg[k] (9,): start, axis b - a, |axis|^2 (clamped), and the
+    centre's reach (half the segment plus the radius), which bounds it from below."""
+    for i in range(3):
+        seg[k, i] = a[f, k, i]
+        seg[k, 3 + i] = b[f, k, i] - a[f, k, i]
+    sq = seg[k, 3] * seg[k, 3] + seg[k, 4] * seg[k, 4] + seg[k, 5] * seg[k, 5]
+    seg[k, 6] = max(sq, c[3])
+    seg[k, 7] = c[1] * np.sqrt(sq) + r[f, k]
+    seg[k, 8] = r[f, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest(px, py, pz, seg, first, c):  # pragma: no cover - compiled
+    """The union of the capsules in seg at a point: its signed distance and the offset from
+    the deciding capsule's segment to the point. Capsule ``first`` is measured first; a
+    capsule whose bounding sphere lies beyond the best so far is skipped."""
+    best = c[6]
+    ox = oy = oz = c[0]
+    n = seg.shape[0]
+    for j in range(n + 1):
+        k = first if j == 0 else j - 1
+        if j > 0 and k == first:
+            continue
+        apx, apy, apz = px - seg[k, 0], py - seg[k, 1], pz - seg[k, 2]
+        abx, aby, abz = seg[k, 3], seg[k, 4], seg[k, 5]
+        if j > 0:  # the centre's distance less the reach bounds this capsule's distance
+            cx, cy, cz = apx - c[1] * abx, apy - c[1] * aby, apz - c[1] * abz
+            bound = best + seg[k, 7]
+            if bound > c[0] and cx * cx + cy * cy + cz * cz >= bound * bound:
+                continue
+        t = min(max((apx * abx + apy * aby + apz * abz) / seg[k, 6], c[0]), c[2])
+        fx, fy, fz = apx - t * abx, apy - t * aby, apz - t * abz
+        d = np.sqrt(fx * fx + fy * fy + fz * fz) - seg[k, 8]
+        if d < best:
+            best, ox, oy, oz = d, fx, fy, fz
+    return best, ox, oy, oz
+
+
+@numba.njit(cache=True, nogil=True)
+def _place(a, b, r, cos, sin, bone, s, local, moved, c, out):  # pragma: no cover - compiled
+    """Markers of L frames into out (L, M, 3): capsules a, b (L, K, 3), r (L, K); the
+    heading's cos, sin (L,); each marker's bone, place along it and body-frame direction;
+    the constants c (``_CONSTANTS``)."""
+    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
+    for f in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            _segments(a, b, r, f, k, seg, c)
+        for i in range(bone.shape[0]):
+            k = bone[i]
+            # The direction in the world: forward (cos, sin, 0), left (-sin, cos, 0), up.
+            dx = local[i, 0] * cos[f] - local[i, 1] * sin[f]
+            dy = local[i, 0] * sin[f] + local[i, 1] * cos[f]
+            dz = local[i, 2]
+            abx, aby, abz = seg[k, 3], seg[k, 4], seg[k, 5]
+            n = max(np.sqrt(abx * abx + aby * aby + abz * abz), c[4])
+            ux, uy, uz = abx / n, aby / n, abz / n
+            if s[i] > c[2]:  # an end cap: beyond the segment's end, along the bone
+                wx, wy, wz = ux, uy, uz
+            else:
+                dot = dx * ux + dy * uy + dz * uz
+                wx, wy, wz = dx - dot * ux, dy - dot * uy, dz - dot * uz
+                n = max(np.sqrt(wx * wx + wy * wy + wz * wz), c[4])
+                wx, wy, wz = wx / n, wy / n, wz / n
+            along = min(s[i], c[2])
+            px = seg[k, 0] + along * abx + r[f, k] * wx
+            py = seg[k, 1] + along * aby + r[f, k] * wy
+            pz = seg[k, 2] + along * abz + r[f, k] * wz
+            # Inside a neighbouring capsule: onto its surface along its normal, and once more
+            # if that moved it by more than ``moved`` (as ``CapsuleBody.markers``).
+            for _ in range(2):
+                depth, ox, oy, oz = _nearest(px, py, pz, seg, k, c)
+                if depth >= c[0]:
+                    break
+                n = max(np.sqrt(ox * ox + oy * oy + oz * oz), c[5])
+                px, py, pz = px - depth * (ox / n), py - depth * (oy / n), pz - depth * (oz / n)
+                if depth >= -moved:
+                    break
+            out[f, i, 0], out[f, i, 1], out[f, i, 2] = px, py, pz
+
+
+def place_markers(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, yaw: torch.Tensor,
+                  bone: torch.Tensor, s: torch.Tensor, local: torch.Tensor, moved: float
+                  ) -> torch.Tensor:
+    """``CapsuleBody.markers`` as one loop: capsules a, b (..., K, 3), r (..., K), the
+    heading (...,), the markers' bones (M,), places (M,) and directions (M, 3) ->
+    (..., M, 3)."""
+    lead, k = a.shape[:-2], a.shape[-2]
+    dtype = a.dtype
+
+    def flat(x: torch.Tensor, *shape: int) -> np.ndarray:
+        return x.detach().to(dtype).reshape(-1, *shape).contiguous().numpy()
+
+    rad = flat(r, k)
+    out = np.empty((rad.shape[0], bone.shape[0], 3), dtype=rad.dtype)
+    c = np.array(_CONSTANTS, dtype=rad.dtype)
+    _place(flat(a, k, 3), flat(b, k, 3), rad, flat(yaw.cos()), flat(yaw.sin()),
+           bone.numpy().astype(np.int64), flat(s), flat(local, 3), c[0] + moved, c, out)
+    return torch.from_numpy(out).reshape(*lead, bone.shape[0], 3)
