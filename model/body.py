@@ -388,6 +388,8 @@ def capsule_sdf_and_normal(c: Capsules, points: torch.Tensor
 
 def capsule_sdf(c: Capsules, points: torch.Tensor) -> torch.Tensor:
     """Union-of-capsules signed distance: capsules (..., K, *), points (..., N, 3) -> (..., N)."""
+    if body_kernels.applies(c.a, c.b, c.r, points):
+        return body_kernels.union_sdf(c.a, c.b, c.r, points)
     _, length = _segments(c, points)
     return (length - c.r[..., None, :]).amin(-1)
 

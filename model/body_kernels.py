@@ -148,3 +148,61 @@ def place_markers(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, yaw: torch.
     _place(flat(a, k, 3), flat(b, k, 3), rad, flat(yaw.cos()), flat(yaw.sin()),
            bone.numpy().astype(np.int64), flat(s), flat(local, 3), c[0] + moved, c, out)
     return torch.from_numpy(out).reshape(*lead, bone.shape[0], 3)
+
+
+@numba.njit(cache=True, nogil=True)
+def _union_sdf(a, b, r, points, c, out):  # pragma: no cover - compiled
+    """out (L, N): the union of frame l's capsules (a, b (L, K, 3), r (L, K)) at its points
+    (L, N, 3), each capsule measured exactly (the bounding spheres skip the far ones)."""
+    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
+    for f in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            _segments(a, b, r, f, k, seg, c)
+        for i in range(points.shape[1]):
+            out[f, i] = _nearest(points[f, i, 0], points[f, i, 1], points[f, i, 2], seg, 0,
+                                 c)[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_point(x, y, out):  # pragma: no cover - compiled
+    """out (L, M): each point of x (L, M, 3)'s distance to the nearest of y (L, P, 3)."""
+    for f in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            best = np.inf
+            for j in range(y.shape[1]):
+                dx, dy, dz = x[f, i, 0] - y[f, j, 0], x[f, i, 1] - y[f, j, 1], \
+                    x[f, i, 2] - y[f, j, 2]
+                best = min(best, dx * dx + dy * dy + dz * dz)
+            out[f, i] = np.sqrt(best)
+
+
+def union_sdf(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, points: torch.Tensor
+              ) -> torch.Tensor:
+    """``model.body.capsule_sdf`` as one loop: capsules a, b (..., K, 3), r (..., K), points
+    (..., N, 3) -> (..., N)."""
+    lead = torch.broadcast_shapes(a.shape[:-2], points.shape[:-2])
+    k, n = a.shape[-2], points.shape[-2]
+    dtype = points.dtype
+
+    def flat(x: torch.Tensor, *shape: int) -> np.ndarray:
+        return x.detach().to(dtype).expand(*lead, *shape).reshape(-1, *shape).contiguous() \
+            .numpy()
+
+    pts = flat(points, n, 3)
+    out = np.empty(pts.shape[:2], dtype=pts.dtype)
+    _union_sdf(flat(a, k, 3), flat(b, k, 3), flat(r, k), pts,
+               np.array(_CONSTANTS, dtype=pts.dtype), out)
+    return torch.from_numpy(out).reshape(*lead, n)
+
+
+def nearest_point_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Each point of x (..., M, 3)'s distance to the nearest point of y (..., P, 3) ->
+    (..., M): ``torch.cdist(x, y).amin(-1)`` as one loop."""
+    lead = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    m, p = x.shape[-2], y.shape[-2]
+    dtype = torch.promote_types(x.dtype, y.dtype)
+    xs = x.detach().to(dtype).expand(*lead, m, 3).reshape(-1, m, 3).contiguous().numpy()
+    ys = y.detach().to(dtype).expand(*lead, p, 3).reshape(-1, p, 3).contiguous().numpy()
+    out = np.empty(xs.shape[:2], dtype=xs.dtype)
+    _nearest_point(xs, ys, out)
+    return torch.from_numpy(out).reshape(*lead, m)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from model import body_kernels
 from model.body import (
     BONE,
     HAND_MARKERS,
@@ -35,6 +36,8 @@ def object_points_world(m: Motion, points: torch.Tensor) -> torch.Tensor:
 
 def marker_object_distance(markers: torch.Tensor, object_points: torch.Tensor) -> torch.Tensor:
     """Each marker's distance to the nearest object point: (B,T,M,3), (B,T,P,3) -> (B,T,M)."""
+    if body_kernels.applies(markers, object_points):
+        return body_kernels.nearest_point_distance(markers, object_points)
     return torch.cdist(markers, object_points).amin(-1)
 
 

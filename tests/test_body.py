@@ -269,3 +269,52 @@ def test_markers_that_need_a_gradient_take_the_torch_formulas(joints):
     with torch.no_grad():
         assert body_kernels.applies(j)
         torch.testing.assert_close(body.markers(j), m.detach(), atol=2e-6, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_union_sdf_is_the_torch_formula(joints, dtype):
+    """Points around and inside the bodies (each within 20 cm of a joint along every axis),
+    one capsule set per frame, and one set broadcast over the frames' points."""
+    body = CapsuleBody()
+    j = _crossed(joints).to(dtype)
+    g = torch.Generator().manual_seed(2)
+    near = j[:, :, torch.randint(0, 22, (300,), generator=g)]
+    points = near + 0.2 * (2 * torch.rand(near.shape, generator=g, dtype=dtype) - 1)
+    c = body.capsules(j)
+    body_kernels.enable(False)
+    try:
+        slow = capsule_sdf(c, points)
+        first = Capsules(c.a[:, :1], c.b[:, :1], c.r[:, :1])
+        slow_broadcast = capsule_sdf(first, points)
+        exact = capsule_sdf(body.capsules(j.double()), points.double())  # float64
+    finally:
+        body_kernels.enable(True)
+    fast = capsule_sdf(c, points)
+    assert (slow < 0).float().mean() > 0.05 and (slow > 0).float().mean() > 0.5
+    # The loop measures each capsule directly: to float32 rounding of the float64 formula;
+    # the torch path's dot products (|p - a|^2 expanded) are off by up to ~1e-5 m in float32.
+    atol = 2e-6 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(fast.double(), exact, atol=atol, rtol=0)
+    torch.testing.assert_close(fast, slow, atol=2e-5 if dtype == torch.float32 else 1e-9,
+                               rtol=0)
+    torch.testing.assert_close(capsule_sdf(first, points), slow_broadcast, atol=2e-5, rtol=0)
+
+
+def test_the_compiled_nearest_point_distance_is_the_least_distance():
+    """Against the direct formula in float64; ``torch.cdist`` (the torch path), which
+    measures by |x|^2 + |y|^2 - 2 x.y, is off by up to about 1e-5 m at these sizes."""
+    from model.geometry import marker_object_distance
+
+    g = torch.Generator().manual_seed(1)
+    markers, points = torch.rand(3, 7, 67, 3, generator=g), torch.rand(3, 7, 64, 3, generator=g)
+
+    def direct(x, y):
+        return (x.double()[..., :, None, :] - y.double()[..., None, :, :]).norm(dim=-1).amin(-1)
+
+    assert body_kernels.applies(markers, points)
+    fast = marker_object_distance(markers, points)
+    torch.testing.assert_close(fast.double(), direct(markers, points), atol=1e-6, rtol=0)
+    torch.testing.assert_close(fast, torch.cdist(markers, points).amin(-1), atol=3e-5, rtol=0)
+    one = points[:1, :1]  # broadcast over rows and frames
+    torch.testing.assert_close(marker_object_distance(markers, one).double(),
+                               direct(markers, one.expand(3, 7, 64, 3)), atol=1e-6, rtol=0)
