@@ -265,7 +265,10 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     feats = torch.cat([calls[k][0].normalize.denormalize(calls[k][1]) for k in due])
     gate = per_row(sizes, [h.gate for h in hooks]).bool()
     relative = per_row(sizes, [h.relative for h in hooks]).bool()
-    t_rows = per_row(sizes, [calls[k][2].t for k in due])
+    # The blend's weight fades with the noise level, but the sampler's last step (index 0,
+    # whose x0 estimate is the forecast) takes the whole correction, as at t = 0, also where
+    # a one-step schedule ends at t = T - 1 (as guidance does, ``guidance._guide``).
+    t_rows = per_row(sizes, [0 if calls[k][2].index == 0 else calls[k][2].t for k in due])
     t_max = calls[due[0]][2].num_train_timesteps
     points = torch.cat([h.points for h in hooks])
     past = Motion.concat([h.past for h in hooks], 0)

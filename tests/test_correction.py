@@ -220,7 +220,7 @@ def test_correction_from_the_known_past_equals_the_whole_window_formula():
     feats = m.to_features()
     feats[:, PAST:] += 0.01 * torch.randn(feats[:, PAST:].shape, generator=g)
     est = Motion.from_features(feats)
-    info = sampling.StepInfo(0, 250, 1000)
+    info = sampling.StepInfo(max(hook.steps), 250, 1000)  # not the last step: blended at 250
     with torch.no_grad():
         out = hook(norm.normalize(feats), info)
         body = hook.corrector.body
@@ -289,3 +289,20 @@ def test_the_correction_with_compiled_markers_is_the_torch_formulas():
     # Features (m, 6D rotations) to a micrometre; the markers themselves agree to 2e-6 m.
     torch.testing.assert_close(norm.denormalize(out[True].x0), norm.denormalize(out[False].x0),
                                atol=1e-5, rtol=0)
+
+
+def test_the_last_step_is_corrected_whole_even_where_a_one_step_schedule_ends_noisy():
+    """The blend x0 t/T + corrected (1 - t/T) spares the early steps; the last step's estimate
+    is the forecast, so it takes the whole correction, as at t = 0, even at a one-step
+    schedule's t = T - 1 (the served point forecast); an earlier step at that noise level
+    takes a thousandth of it."""
+    hook, m, norm = _hook(False, frozenset({0, 1}))
+    torch.nn.init.normal_(hook.corrector.net.out.lin.weight, std=0.05)  # a non-trivial net
+    x0 = norm.normalize(m.to_features())
+    with torch.no_grad():
+        at_zero = hook(x0, sampling.StepInfo(0, 0, 1000)).x0
+        last_noisy = hook(x0, sampling.StepInfo(0, 999, 1000)).x0
+        early = hook(x0, sampling.StepInfo(1, 999, 1000)).x0
+    assert (at_zero - x0).abs().max() > 0.1  # the correction moves the object
+    torch.testing.assert_close(last_noisy, at_zero, atol=0, rtol=0)
+    torch.testing.assert_close(early - x0, 0.001 * (at_zero - x0), atol=1e-4, rtol=1e-3)
