@@ -3,11 +3,12 @@
 The torch formulas in ``model.body`` run a few hundred small operations a call; on the CPU a
 served correction's 35 frames x 67 markers x 24 capsules cost far less than the operations'
 own overhead (``docs/profile.md``, section 16). These loops compute the same quantities in
-one pass each. ``CapsuleBody.markers`` uses them when it may (a CPU float tensor that needs
-no gradient, and ``enabled()``); ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch
-formulas. The two agree to float32 rounding (``tests/test_body.py``): these loops measure
-each capsule exactly, where the torch code ranks the capsules by dot products first and
-measures the best two exactly.
+one pass each. ``CapsuleBody.markers``, ``capsule_sdf`` and ``marker_object_distance`` use
+them when they may (``applies``: CPU float tensors that need no gradient, and the loops not
+turned off by ``enable``); ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch formulas.
+The two agree to float32 rounding (``tests/test_body.py``): these loops measure each capsule
+exactly, where the torch code ranks the capsules by dot products first and measures the best
+two exactly.
 
 numba compiles each loop at its first call (1-3 s; cached on disk in ``__pycache__`` or
 ``NUMBA_CACHE_DIR``), which the service's warm-up does before readiness.
@@ -28,10 +29,6 @@ def enable(on: bool) -> None:
     _ENABLED = on
 
 
-def enabled() -> bool:
-    return _ENABLED
-
-
 def applies(*tensors: torch.Tensor) -> bool:
     """Whether the loops may stand in for torch: enabled, and every tensor a CPU float32 or
     float64 tensor that autograd will not track."""
@@ -40,6 +37,12 @@ def applies(*tensors: torch.Tensor) -> bool:
     grad = torch.is_grad_enabled()
     return all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
                and not (grad and t.requires_grad) for t in tensors)
+
+
+def _rows(x: torch.Tensor, lead: tuple[int, ...], shape: tuple[int, ...], dtype: torch.dtype
+          ) -> np.ndarray:
+    """x broadcast to (*lead, *shape), as a contiguous (L, *shape) array of that float type."""
+    return x.detach().to(dtype).expand(*lead, *shape).reshape(-1, *shape).contiguous().numpy()
 
 
 # The loops' constants, passed in the inputs' float type so that float32 stays float32 (the
@@ -136,17 +139,14 @@ def place_markers(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, yaw: torch.
     """``CapsuleBody.markers`` as one loop: capsules a, b (..., K, 3), r (..., K), the
     heading (...,), the markers' bones (M,), places (M,) and directions (M, 3) ->
     (..., M, 3)."""
-    lead, k = a.shape[:-2], a.shape[-2]
-    dtype = a.dtype
-
-    def flat(x: torch.Tensor, *shape: int) -> np.ndarray:
-        return x.detach().to(dtype).reshape(-1, *shape).contiguous().numpy()
-
-    rad = flat(r, k)
+    lead, k, dtype = a.shape[:-2], a.shape[-2], a.dtype
+    rad = _rows(r, lead, (k,), dtype)
     out = np.empty((rad.shape[0], bone.shape[0], 3), dtype=rad.dtype)
     c = np.array(_CONSTANTS, dtype=rad.dtype)
-    _place(flat(a, k, 3), flat(b, k, 3), rad, flat(yaw.cos()), flat(yaw.sin()),
-           bone.numpy().astype(np.int64), flat(s), flat(local, 3), c[0] + moved, c, out)
+    _place(_rows(a, lead, (k, 3), dtype), _rows(b, lead, (k, 3), dtype), rad,
+           _rows(yaw.cos(), lead, (), dtype), _rows(yaw.sin(), lead, (), dtype),
+           bone.numpy().astype(np.int64), s.to(dtype).numpy(), local.to(dtype).numpy(),
+           c[0] + moved, c, out)
     return torch.from_numpy(out).reshape(*lead, bone.shape[0], 3)
 
 
@@ -181,17 +181,11 @@ def union_sdf(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, points: torch.T
     """``model.body.capsule_sdf`` as one loop: capsules a, b (..., K, 3), r (..., K), points
     (..., N, 3) -> (..., N)."""
     lead = torch.broadcast_shapes(a.shape[:-2], points.shape[:-2])
-    k, n = a.shape[-2], points.shape[-2]
-    dtype = points.dtype
-
-    def flat(x: torch.Tensor, *shape: int) -> np.ndarray:
-        return x.detach().to(dtype).expand(*lead, *shape).reshape(-1, *shape).contiguous() \
-            .numpy()
-
-    pts = flat(points, n, 3)
+    k, n, dtype = a.shape[-2], points.shape[-2], points.dtype
+    pts = _rows(points, lead, (n, 3), dtype)
     out = np.empty(pts.shape[:2], dtype=pts.dtype)
-    _union_sdf(flat(a, k, 3), flat(b, k, 3), flat(r, k), pts,
-               np.array(_CONSTANTS, dtype=pts.dtype), out)
+    _union_sdf(_rows(a, lead, (k, 3), dtype), _rows(b, lead, (k, 3), dtype),
+               _rows(r, lead, (k,), dtype), pts, np.array(_CONSTANTS, dtype=pts.dtype), out)
     return torch.from_numpy(out).reshape(*lead, n)
 
 
@@ -201,8 +195,7 @@ def nearest_point_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     lead = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
     m, p = x.shape[-2], y.shape[-2]
     dtype = torch.promote_types(x.dtype, y.dtype)
-    xs = x.detach().to(dtype).expand(*lead, m, 3).reshape(-1, m, 3).contiguous().numpy()
-    ys = y.detach().to(dtype).expand(*lead, p, 3).reshape(-1, p, 3).contiguous().numpy()
+    xs, ys = _rows(x, lead, (m, 3), dtype), _rows(y, lead, (p, 3), dtype)
     out = np.empty(xs.shape[:2], dtype=xs.dtype)
     _nearest_point(xs, ys, out)
     return torch.from_numpy(out).reshape(*lead, m)

@@ -158,10 +158,11 @@ class Settings(BaseSettings):
                               "encoder and the corrector's network as frozen TorchScript "
                               "graphs (faster on the CPU, the same answer to rounding; false: "
                               "eager torch)")
-    geometry_kernels: bool = Field(True, description="compute the body's markers for the "
-                                   "correction with compiled loops (numba; "
-                                   "model/body_kernels.py: faster on the CPU, the same "
-                                   "markers to float32 rounding; false: the torch formulas)")
+    geometry_kernels: bool = Field(True, description="compute the body's markers, the union "
+                                   "of its capsules at points and the nearest object point "
+                                   "with compiled loops where no gradient is needed (numba; "
+                                   "model/body_kernels.py: faster on the CPU, the same values "
+                                   "to float32 rounding; false: the torch formulas)")
     gc_freeze: bool = Field(True, description="after the warm-up, keep every object it left "
                             "(modules, model, caches) out of Python's garbage collector "
                             "(gc.freeze), whose full collections walked all of them: pauses "
