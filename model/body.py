@@ -413,6 +413,8 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     farther than ``ceiling`` from every point, so it cannot decide a value below it. No
     gradient is meant to flow (the measures are diagnostics).
     """
+    if body_kernels.applies(c.a, c.b, c.r, points):
+        return body_kernels.union_sdf(c.a, c.b, c.r, points, ceiling)
     return capsule_sdf_below_and_capsule(c, points, ceiling)[0]
 
 

@@ -2,10 +2,13 @@
 
 The torch formulas in ``model.body`` run a few hundred small operations a call; on the CPU a
 served correction's 35 frames x 67 markers x 24 capsules cost far less than the operations'
-own overhead (``docs/profile.md``, section 16). These loops compute the same quantities in
-one pass each. ``CapsuleBody.markers``, ``capsule_sdf`` and ``marker_object_distance`` use
-them when they may (``applies``: CPU float tensors that need no gradient, and the loops not
-turned off by ``enable``); ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch formulas.
+own overhead (``docs/profile.md``, sections 16 and 17). These loops compute the same
+quantities in one pass each. ``CapsuleBody.markers``, ``capsule_sdf``, ``capsule_sdf_below``
+and ``marker_object_distance`` use them when they may (``applies``: CPU float tensors that
+need no gradient, and the loops not turned off by ``enable``); below a ceiling (what the gate,
+the contact tests and the diagnostics ask for) they skip whatever lies beyond it from the
+sphere bounding a frame's points. ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch
+formulas.
 The two agree to float32 rounding (``tests/test_body.py``): these loops measure each capsule
 exactly, where the torch code ranks the capsules by dot products first and measures the best
 two exactly.
@@ -15,6 +18,8 @@ numba compiles each loop at its first call (1-3 s; cached on disk in ``__pycache
 """
 
 from __future__ import annotations
+
+import math
 
 import numba
 import numpy as np
@@ -47,8 +52,9 @@ def _rows(x: torch.Tensor, lead: tuple[int, ...], shape: tuple[int, ...], dtype:
 
 # The loops' constants, passed in the inputs' float type so that float32 stays float32 (the
 # torch formulas' own rounding): 0, 1/2, 1, the clamps of |b - a|^2, of the directions' and
-# of the normals' lengths, and infinity.
-_CONSTANTS = (0.0, 0.5, 1.0, 1e-12, 1e-6, 1e-9, np.inf)
+# of the normals' lengths, infinity, and the margin (m) by which a capsule or a point must lie
+# beyond a ceiling to be skipped (far above float32's rounding of a body's distances).
+_CONSTANTS = (0.0, 0.5, 1.0, 1e-12, 1e-6, 1e-9, np.inf, 1e-5)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -151,51 +157,102 @@ def place_markers(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, yaw: torch.
 
 
 @numba.njit(cache=True, nogil=True)
-def _union_sdf(a, b, r, points, c, out):  # pragma: no cover - compiled
-    """out (L, N): the union of frame l's capsules (a, b (L, K, 3), r (L, K)) at its points
-    (L, N, 3), each capsule measured exactly (the bounding spheres skip the far ones)."""
-    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
-    for f in range(a.shape[0]):
-        for k in range(a.shape[1]):
-            _segments(a, b, r, f, k, seg, c)
-        for i in range(points.shape[1]):
-            out[f, i] = _nearest(points[f, i, 0], points[f, i, 1], points[f, i, 2], seg, 0,
-                                 c)[0]
+def _sphere(p, f):  # pragma: no cover - compiled
+    """Frame f's points p (L, N, 3): the centre of their bounding box and the radius of the
+    sphere about it that holds them all."""
+    lo_x = hi_x = p[f, 0, 0]
+    lo_y = hi_y = p[f, 0, 1]
+    lo_z = hi_z = p[f, 0, 2]
+    for i in range(1, p.shape[1]):
+        lo_x, hi_x = min(lo_x, p[f, i, 0]), max(hi_x, p[f, i, 0])
+        lo_y, hi_y = min(lo_y, p[f, i, 1]), max(hi_y, p[f, i, 1])
+        lo_z, hi_z = min(lo_z, p[f, i, 2]), max(hi_z, p[f, i, 2])
+    cx, cy, cz = (lo_x + hi_x) / 2, (lo_y + hi_y) / 2, (lo_z + hi_z) / 2
+    far = 0.0
+    for i in range(p.shape[1]):
+        dx, dy, dz = p[f, i, 0] - cx, p[f, i, 1] - cy, p[f, i, 2] - cz
+        far = max(far, dx * dx + dy * dy + dz * dz)
+    return cx, cy, cz, np.sqrt(far)
 
 
 @numba.njit(cache=True, nogil=True)
-def _nearest_point(x, y, out):  # pragma: no cover - compiled
-    """out (L, M): each point of x (L, M, 3)'s distance to the nearest of y (L, P, 3)."""
+def _union_sdf(a, b, r, points, ceiling, c, out):  # pragma: no cover - compiled
+    """out (L, N): the union of frame l's capsules (a, b (L, K, 3), r (L, K)) at its points
+    (L, N, 3), each capsule measured exactly (the bounding spheres skip the far ones), values
+    above ``ceiling`` read as it. Below an infinite ceiling, a capsule that lies farther than
+    the ceiling from the sphere bounding the frame's points is not measured: it cannot decide
+    a value below it."""
+    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
+    near = np.empty((a.shape[1], 9), dtype=a.dtype)
+    for f in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            _segments(a, b, r, f, k, seg, c)
+        use = seg
+        if ceiling < c[6]:
+            cx, cy, cz, reach = _sphere(points, f)
+            n = 0
+            for k in range(seg.shape[0]):
+                if _nearest(cx, cy, cz, seg[k:k + 1], 0, c)[0] - reach < ceiling + c[7]:
+                    near[n] = seg[k]
+                    n += 1
+            use = near[:n]
+        for i in range(points.shape[1]):
+            if use.shape[0] == 0:
+                out[f, i] = ceiling
+            else:
+                out[f, i] = min(_nearest(points[f, i, 0], points[f, i, 1], points[f, i, 2],
+                                         use, 0, c)[0], ceiling)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_point(x, y, ceiling, c, out):  # pragma: no cover - compiled
+    """out (L, M): each point of x (L, M, 3)'s distance to the nearest of y (L, P, 3), values
+    above ``ceiling`` read as it (a point farther than it from the sphere bounding y's points
+    is not measured against them)."""
     for f in range(x.shape[0]):
+        pruned = ceiling < c[6]
+        if pruned:
+            cx, cy, cz, reach = _sphere(y, f)
         for i in range(x.shape[1]):
-            best = np.inf
+            if pruned:
+                dx, dy, dz = x[f, i, 0] - cx, x[f, i, 1] - cy, x[f, i, 2] - cz
+                if np.sqrt(dx * dx + dy * dy + dz * dz) - reach >= ceiling + c[7]:
+                    out[f, i] = ceiling
+                    continue
+            best = c[6]
             for j in range(y.shape[1]):
                 dx, dy, dz = x[f, i, 0] - y[f, j, 0], x[f, i, 1] - y[f, j, 1], \
                     x[f, i, 2] - y[f, j, 2]
                 best = min(best, dx * dx + dy * dy + dz * dz)
-            out[f, i] = np.sqrt(best)
+            out[f, i] = min(np.sqrt(best), ceiling)
 
 
-def union_sdf(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, points: torch.Tensor
-              ) -> torch.Tensor:
+def union_sdf(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, points: torch.Tensor,
+              ceiling: float = math.inf) -> torch.Tensor:
     """``model.body.capsule_sdf`` as one loop: capsules a, b (..., K, 3), r (..., K), points
-    (..., N, 3) -> (..., N)."""
+    (..., N, 3) -> (..., N); with a ``ceiling`` (m), ``capsule_sdf_below``: min(SDF, ceiling),
+    only the capsules that come that near each set of points measured."""
     lead = torch.broadcast_shapes(a.shape[:-2], points.shape[:-2])
     k, n, dtype = a.shape[-2], points.shape[-2], points.dtype
     pts = _rows(points, lead, (n, 3), dtype)
     out = np.empty(pts.shape[:2], dtype=pts.dtype)
+    c = np.array(_CONSTANTS, dtype=pts.dtype)
     _union_sdf(_rows(a, lead, (k, 3), dtype), _rows(b, lead, (k, 3), dtype),
-               _rows(r, lead, (k,), dtype), pts, np.array(_CONSTANTS, dtype=pts.dtype), out)
+               _rows(r, lead, (k,), dtype), pts, c[0] + ceiling, c, out)
     return torch.from_numpy(out).reshape(*lead, n)
 
 
-def nearest_point_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def nearest_point_distance(x: torch.Tensor, y: torch.Tensor, ceiling: float = math.inf
+                           ) -> torch.Tensor:
     """Each point of x (..., M, 3)'s distance to the nearest point of y (..., P, 3) ->
-    (..., M): ``torch.cdist(x, y).amin(-1)`` as one loop."""
+    (..., M): ``torch.cdist(x, y).amin(-1)`` as one loop; with a ``ceiling`` (m), that
+    clipped from above (``.clamp(max=ceiling)``), the points of x farther than it from y's
+    bounding sphere not measured."""
     lead = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
     m, p = x.shape[-2], y.shape[-2]
     dtype = torch.promote_types(x.dtype, y.dtype)
     xs, ys = _rows(x, lead, (m, 3), dtype), _rows(y, lead, (p, 3), dtype)
     out = np.empty(xs.shape[:2], dtype=xs.dtype)
-    _nearest_point(xs, ys, out)
+    c = np.array(_CONSTANTS, dtype=xs.dtype)
+    _nearest_point(xs, ys, c[0] + ceiling, c, out)
     return torch.from_numpy(out).reshape(*lead, m)

@@ -20,7 +20,13 @@ from typing import Protocol
 import torch
 
 from model import rotations
-from model.body import HAND_MARKERS, MARKER_NAMES, NUM_MARKERS, CapsuleBody, Capsules
+from model.body import (
+    HAND_MARKERS,
+    MARKER_NAMES,
+    CapsuleBody,
+    Capsules,
+    capsule_sdf_below,
+)
 from model.diffusion.sampling import Hooked, StepInfo
 from model.diffusion.schedule import Schedule
 from model.geometry import marker_object_distance, object_points_world
@@ -37,10 +43,25 @@ HOOK_POINTS = 64
 
 @dataclass(frozen=True)
 class Frames:
-    """Reference systems over a window: origins (B, N, T, 3), rotations (B, N, T, 3, 3)."""
+    """Reference systems over a window: each node's origin (B, N, T, 3) and the heading turn
+    (B, T, 3, 3) that every marker's system shares (the ground's, node 0, is not turned)."""
 
     origin: torch.Tensor
-    rotation: torch.Tensor
+    turn: torch.Tensor
+
+    def frames(self, t: slice) -> Frames:
+        return Frames(self.origin[:, :, t], self.turn[:, t])
+
+    def rotation(self, nodes: torch.Tensor | None = None) -> torch.Tensor:
+        """Every node's rotation (B, N, T, 3, 3); with ``nodes`` (B,), each row's one
+        (B, T, 3, 3)."""
+        b, t = self.turn.shape[:2]
+        eye = torch.eye(3, dtype=self.turn.dtype)
+        if nodes is not None:
+            return torch.where((nodes > 0)[:, None, None, None], self.turn, eye)
+        markers = self.origin.shape[1] - 1
+        return torch.cat([eye.expand(b, 1, t, 3, 3),
+                          self.turn[:, None].expand(b, markers, t, 3, 3)], 1)
 
 
 def reference_frames(joints: torch.Tensor, body: CapsuleBody,
@@ -52,25 +73,31 @@ def reference_frames(joints: torch.Tensor, body: CapsuleBody,
     b, t = joints.shape[:2]
     markers = (body.markers(joints) if markers is None else markers).transpose(1, 2)
     origin = torch.cat([markers.new_zeros(b, 1, t, 3), markers], 1)
-    turn = rotations.rot_z(heading(joints))  # (B, T, 3, 3)
-    eye = torch.eye(3, dtype=joints.dtype).expand(b, 1, t, 3, 3)
-    rot = torch.cat([eye, turn[:, None].expand(b, NUM_MARKERS, t, 3, 3)], 1)
-    return Frames(origin, rot)
+    return Frames(origin, rotations.rot_z(heading(joints)))
 
 
 def to_reference(rot: torch.Tensor, trans: torch.Tensor, f: Frames
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Object pose (B, T, 3, 3), (B, T, 3) -> in every reference (B, N, T, 3, 3), (B, N, T, 3)."""
-    rt = f.rotation.transpose(-1, -2)
-    rel_rot = rt @ rot[:, None]
-    rel_trans = (rt @ (trans[:, None] - f.origin)[..., None])[..., 0]
+    """Object pose (B, T, 3, 3), (B, T, 3) -> in every reference (B, N, T, 3, 3), (B, N, T, 3).
+
+    The markers' systems share one rotation, so the object's rotation in them is computed
+    once (the nodes' rotations are an expanded view of it)."""
+    back = f.turn.transpose(-1, -2)
+    turned = back @ rot  # (B, T, 3, 3): the rotation in every marker's system
+    markers = f.origin.shape[1] - 1
+    rel_rot = torch.cat([rot[:, None], turned[:, None].expand(-1, markers, -1, -1, -1)], 1)
+    d = trans[:, None] - f.origin  # (B, N, T, 3)
+    rel_trans = torch.cat([d[:, :1], (back[:, None] @ d[:, 1:, ..., None])[..., 0]], 1)
     return rel_rot, rel_trans
 
 
-def from_reference(rel_rot: torch.Tensor, rel_trans: torch.Tensor, f: Frames
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The inverse of ``to_reference``, node by node."""
-    return f.rotation @ rel_rot, (f.rotation @ rel_trans[..., None])[..., 0] + f.origin
+def from_reference(rel_rot: torch.Tensor, rel_trans: torch.Tensor, f: Frames,
+                   nodes: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse of ``to_reference``, node by node; with ``nodes`` (B,), each row's pose
+    (B, T, 3, 3), (B, T, 3) in its one node's system."""
+    rot = f.rotation(nodes)
+    origin = f.origin if nodes is None else f.origin[torch.arange(len(nodes)), nodes]
+    return rot @ rel_rot, (rot @ rel_trans[..., None])[..., 0] + origin
 
 
 class Corrector:
@@ -112,17 +139,15 @@ class Corrector:
         t = joints.shape[1]
         f = reference_frames(joints, self.body, markers)
         h = past_rot.shape[1]
-        past_f = Frames(f.origin[:, :, :h], f.rotation[:, :, :h])
-        rr, rt = to_reference(past_rot, past_trans, past_f)  # (B, N, H, ...)
+        rr, rt = to_reference(past_rot, past_trans, f.frames(slice(None, h)))  # (B, N, H, ...)
         pad = t - h
         rr = torch.cat([rr, rr[:, :, -1:].expand(-1, -1, pad, -1, -1)], 2)
         rt = torch.cat([rt, rt[:, :, -1:].expand(-1, -1, pad, -1)], 2)
         x = torch.cat([rotations.matrix_to_6d(rr), rt], -1)  # (B, N, T, 9)
         y = self._forward(x, f.origin)
         if nodes is not None:
-            rows = torch.arange(y.shape[0])
-            y, f = y[rows, nodes], Frames(f.origin[rows, nodes], f.rotation[rows, nodes])
-        return from_reference(rotations.sixd_to_matrix(y[..., :6]), y[..., 6:], f)
+            y = y[torch.arange(y.shape[0]), nodes]
+        return from_reference(rotations.sixd_to_matrix(y[..., :6]), y[..., 6:], f, nodes)
 
 
 def scheduled_steps(schedule: Schedule, every: int | None = None, until: int | None = None
@@ -169,12 +194,13 @@ def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = 
               capsules: Capsules | None = None, world: torch.Tensor | None = None
               ) -> torch.Tensor:
     """(B,) bool: penetration below eps1 and, in every frame, some marker within eps2.
-    ``markers`` (B, T, M, 3) or their ``distance`` to the object (B, T, M), ``scale`` (B,),
+    ``markers`` (B, T, M, 3) or their ``distance`` to the object (B, T, M; it may read
+    eps2 wherever it is more, ``marker_object_distance``'s ceiling), ``scale`` (B,),
     the body's size, its ``capsules`` and the object's points placed by m (``world``,
     B, T, P, 3): when the caller has them."""
     wp = object_points_world(m, points) if world is None else world
-    depth = (-body.signed_distance(m.joints, wp, scale, capsules=capsules)).clamp(min=0) \
-        .mean((1, 2))
+    c = body.capsules(m.joints, scale) if capsules is None else capsules
+    depth = -capsule_sdf_below(c, wp).mean((1, 2))  # only what lies inside counts
     if distance is None:
         markers = body.markers(m.joints, scale) if markers is None else markers
         distance = marker_object_distance(markers, wp)
@@ -284,7 +310,8 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
         markers = every[:, PAST:]
         capsules = Capsules(capsules.a[:, PAST:], capsules.b[:, PAST:], capsules.r[:, PAST:])
         world = object_points_world(fut, points)
-        distance = marker_object_distance(markers, world)
+        # The gate and the reference choice only ask which markers are within CONTACT.
+        distance = marker_object_distance(markers, world, ceiling=CONTACT)
     with section("correction: gate"):
         todo = ~gate | ~plausible(body, fut, points, scale=scale, distance=distance,
                                   capsules=capsules, world=world)

@@ -5,6 +5,7 @@ Shape letters: B batch, T frames, M markers, P object points.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -34,11 +35,16 @@ def object_points_world(m: Motion, points: torch.Tensor) -> torch.Tensor:
             + m.object_translation[:, :, None])
 
 
-def marker_object_distance(markers: torch.Tensor, object_points: torch.Tensor) -> torch.Tensor:
-    """Each marker's distance to the nearest object point: (B,T,M,3), (B,T,P,3) -> (B,T,M)."""
+def marker_object_distance(markers: torch.Tensor, object_points: torch.Tensor,
+                           ceiling: float | None = None) -> torch.Tensor:
+    """Each marker's distance to the nearest object point: (B,T,M,3), (B,T,P,3) -> (B,T,M);
+    with a ``ceiling`` (m), distances above it read as it (for tests against a threshold no
+    higher: the compiled loop then skips the markers far from the object)."""
     if body_kernels.applies(markers, object_points):
-        return body_kernels.nearest_point_distance(markers, object_points)
-    return torch.cdist(markers, object_points).amin(-1)
+        return body_kernels.nearest_point_distance(
+            markers, object_points, math.inf if ceiling is None else ceiling)
+    d = torch.cdist(markers, object_points).amin(-1)
+    return d if ceiling is None else d.clamp(max=ceiling)
 
 
 def contact_state(body: CapsuleBody, m: Motion, points: torch.Tensor,

@@ -59,10 +59,20 @@ def test_capsule_sdf_matches_brute_force(joints):
     assert np.abs(brute - sdf[outside]).max() < 0.006
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("ceiling", [0.0, 0.01, 0.2])
-def test_capsule_sdf_below_is_the_sdf_clipped_at_its_ceiling(joints, ceiling):
+def test_capsule_sdf_below_is_the_sdf_clipped_at_its_ceiling(joints, ceiling, compiled):
     """Measuring only the capsules near each frame's object gives the plain union SDF
-    wherever it is below the ceiling, and the ceiling elsewhere."""
+    wherever it is below the ceiling, and the ceiling elsewhere (by the compiled loop and by
+    the torch formulas)."""
+    body_kernels.enable(compiled)
+    try:
+        _check_capsule_sdf_below(joints, ceiling)
+    finally:
+        body_kernels.enable(True)
+
+
+def _check_capsule_sdf_below(joints, ceiling):
     c = CapsuleBody().capsules(joints)  # (1, 20, K)
     g = torch.Generator().manual_seed(0)
     box = (torch.rand(300, 3, generator=g) - 0.5) * torch.tensor([0.5, 0.4, 0.3])
@@ -318,3 +328,36 @@ def test_the_compiled_nearest_point_distance_is_the_least_distance():
     one = points[:1, :1]  # broadcast over rows and frames
     torch.testing.assert_close(marker_object_distance(markers, one).double(),
                                direct(markers, one.expand(3, 7, 64, 3)), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_nearest_point_distance_below_a_ceiling_is_the_distance_clipped(compiled):
+    """With a ceiling, each distance is min(distance, ceiling), also where whole frames'
+    points lie far from every marker (the loop skips those markers) or straddle them."""
+    from model.geometry import marker_object_distance
+
+    g = torch.Generator().manual_seed(3)
+    markers = torch.rand(2, 6, 67, 3, generator=g)
+    points = 0.3 * torch.rand(2, 6, 64, 3, generator=g)
+    # Frames with the points moved: beside the markers, at their edge, two metres off.
+    points = points + torch.tensor([[0.0, 0, 0], [0.5, 0.5, 0.5], [1.1, 0, 0],
+                                    [2.0, 2.0, 2.0], [0.9, 0.9, 0.0], [-0.2, 0, 0]])[None, :, None]
+    # And a frame whose points lie on a sphere with markers just outside it, beside them:
+    # outside the points' bounding sphere, yet nearer than the ceiling.
+    on = torch.nn.functional.normalize(torch.randn(64, 3, generator=g), dim=-1)
+    points[:, 5] = 0.2 * on
+    markers[:, 5] = (0.21 + 0.05 * torch.rand(67, 1, generator=g)) * on.repeat(2, 1)[:67]
+    direct = (markers.double()[..., :, None, :] - points.double()[..., None, :, :]) \
+        .norm(dim=-1).amin(-1)
+    assert ((direct[:, 5] < 0.05) & (direct[:, 5] > 0.0)).float().mean() > 0.5
+    body_kernels.enable(compiled)
+    try:
+        for ceiling in (0.0, 0.05, 0.3):
+            got = marker_object_distance(markers, points, ceiling=ceiling)
+            torch.testing.assert_close(got.double(), direct.clamp(max=ceiling),
+                                       atol=3e-5 if not compiled else 1e-6, rtol=0)
+            assert (got <= ceiling).all()
+    finally:
+        body_kernels.enable(True)
+    d = direct.clamp(max=0.05)
+    assert (d < 0.05).any() and (d == 0.05).any() and (direct[:, 3] > 0.05).all()

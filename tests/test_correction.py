@@ -6,6 +6,7 @@ from model.correction import (
     CorrectionHook,
     CorrectionMode,
     Corrector,
+    Frames,
     blend,
     choose_reference,
     contact_counts,
@@ -58,6 +59,24 @@ def test_world_to_marker_frame_and_back_is_identity():
     hand = 1 + MARKER_NAMES.index("l_palm")
     _, rel = to_reference(m.object_rotation, m.object_translation, f)
     assert (rel[0, hand] - rel[0, hand, :1]).norm(dim=-1).max() < 1e-3
+    # Node by node, by the definition: R_n^T rot and R_n^T (trans - o_n), R_0 = I and every
+    # marker's R_n the body's heading turned about +z (here turning through two radians).
+    yaw = torch.linspace(0.0, 2.0, 35)[None]
+    f = Frames(torch.randn(1, 68, 35, 3), rotations.rot_z(yaw))
+    rr, rt = to_reference(rot, trans, f)
+    for n in (0, 1, hand, 67):
+        r_n = torch.eye(3).expand(1, 35, 3, 3) if n == 0 else rotations.rot_z(yaw)
+        torch.testing.assert_close(rr[:, n], r_n.transpose(-1, -2) @ rot, atol=1e-6, rtol=0)
+        want = (r_n.transpose(-1, -2) @ (trans - f.origin[:, n])[..., None])[..., 0]
+        torch.testing.assert_close(rt[:, n], want, atol=1e-6, rtol=0)
+    # One node per row: that node's inverse.
+    many = Frames(f.origin.expand(3, -1, -1, -1), f.turn.expand(3, -1, -1, -1))
+    nodes = torch.tensor([0, hand, 5])
+    rows = torch.arange(3)
+    r3, t3 = (x.expand(3, *x.shape[1:]) for x in (rr, rt))
+    one_r, one_t = from_reference(r3[rows, nodes], t3[rows, nodes], many, nodes)
+    torch.testing.assert_close(one_r, rot.expand(3, -1, -1, -1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(one_t, trans.expand(3, -1, -1), atol=1e-5, rtol=0)
 
 
 def _pts():
