@@ -176,6 +176,19 @@ def _sphere(p, f):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _near(seg, near, points, f, ceiling, c):  # pragma: no cover - compiled
+    """Into near, the capsules of seg that come within ``ceiling`` of the sphere bounding
+    frame f's points (L, N, 3); returns how many."""
+    cx, cy, cz, reach = _sphere(points, f)
+    n = 0
+    for k in range(seg.shape[0]):
+        if _nearest(cx, cy, cz, seg[k:k + 1], 0, c)[0] - reach < ceiling + c[7]:
+            near[n] = seg[k]
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
 def _union_sdf(a, b, r, points, ceiling, c, out):  # pragma: no cover - compiled
     """out (L, N): the union of frame l's capsules (a, b (L, K, 3), r (L, K)) at its points
     (L, N, 3), each capsule measured exactly (the bounding spheres skip the far ones), values
@@ -189,13 +202,7 @@ def _union_sdf(a, b, r, points, ceiling, c, out):  # pragma: no cover - compiled
             _segments(a, b, r, f, k, seg, c)
         use = seg
         if ceiling < c[6]:
-            cx, cy, cz, reach = _sphere(points, f)
-            n = 0
-            for k in range(seg.shape[0]):
-                if _nearest(cx, cy, cz, seg[k:k + 1], 0, c)[0] - reach < ceiling + c[7]:
-                    near[n] = seg[k]
-                    n += 1
-            use = near[:n]
+            use = near[:_near(seg, near, points, f, ceiling, c)]
         for i in range(points.shape[1]):
             if use.shape[0] == 0:
                 out[f, i] = ceiling
@@ -256,3 +263,86 @@ def nearest_point_distance(x: torch.Tensor, y: torch.Tensor, ceiling: float = ma
     c = np.array(_CONSTANTS, dtype=xs.dtype)
     _nearest_point(xs, ys, c[0] + ceiling, c, out)
     return torch.from_numpy(out).reshape(*lead, m)
+
+
+@numba.njit(cache=True, nogil=True)
+def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragma: no cover
+    """out (L, 3): frame l's object translation after up to ``iterations`` damped
+    Gauss-Newton steps that carry its points (L, P, 3, in the object's frame; rotation rot
+    (L, 3, 3), translation trans (L, 3)) out of its capsules to ``margin``, as
+    ``model.guidance.push_out`` does; returns whether any frame moved. The 3 x 3 systems are
+    solved in float64 (Cramer's rule); the step is taken in the inputs' float type."""
+    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
+    near = np.empty((a.shape[1], 9), dtype=a.dtype)
+    world = np.empty((1, points.shape[1], 3), dtype=a.dtype)
+    step = np.empty(3, dtype=a.dtype)
+    moved = False
+    for f in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            _segments(a, b, r, f, k, seg, c)
+        tx, ty, tz = trans[f, 0], trans[f, 1], trans[f, 2]
+        for _ in range(iterations):
+            for i in range(points.shape[1]):
+                px, py, pz = points[f, i, 0], points[f, i, 1], points[f, i, 2]
+                world[0, i, 0] = rot[f, 0, 0] * px + rot[f, 0, 1] * py + rot[f, 0, 2] * pz + tx
+                world[0, i, 1] = rot[f, 1, 0] * px + rot[f, 1, 1] * py + rot[f, 1, 2] * pz + ty
+                world[0, i, 2] = rot[f, 2, 0] * px + rot[f, 2, 1] * py + rot[f, 2, 2] * pz + tz
+            n = _near(seg, near, world, 0, margin, c)
+            if n == 0:
+                break
+            # J^T J and J^T r over the points nearer than the margin, each along its normal.
+            xx = xy = xz = yy = yz = zz = gx = gy = gz = most = 0.0
+            for i in range(points.shape[1]):
+                d, ox, oy, oz = _nearest(world[0, i, 0], world[0, i, 1], world[0, i, 2],
+                                         near[:n], 0, c)
+                short = margin - d
+                if not short > c[0]:
+                    continue
+                length = max(np.sqrt(ox * ox + oy * oy + oz * oz), c[5])
+                nx, ny, nz = ox / length, oy / length, oz / length
+                xx += nx * nx
+                xy += nx * ny
+                xz += nx * nz
+                yy += ny * ny
+                yz += ny * nz
+                zz += nz * nz
+                gx += short * nx
+                gy += short * ny
+                gz += short * nz
+                most = max(most, short)
+            if most == 0.0:
+                break
+            damp = 1e-2 * (xx + yy + zz) / 3 + 1e-6
+            xx, yy, zz = xx + damp, yy + damp, zz + damp
+            det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz)
+            sx = (gx * (yy * zz - yz * yz) - xy * (gy * zz - yz * gz)
+                  + xz * (gy * yz - yy * gz)) / det
+            sy = (xx * (gy * zz - yz * gz) - gx * (xy * zz - yz * xz)
+                  + xz * (xy * gz - gy * xz)) / det
+            sz = (xx * (yy * gz - gy * yz) - xy * (xy * gz - gy * xz)
+                  + gx * (xy * yz - yy * xz)) / det
+            # No step longer than the deepest point's shortfall.
+            scale = min(most / max(np.sqrt(sx * sx + sy * sy + sz * sz), 1e-12), 1.0)
+            step[0], step[1], step[2] = sx * scale, sy * scale, sz * scale  # to the float type
+            tx, ty, tz = tx + step[0], ty + step[1], tz + step[2]
+            moved = True
+        out[f, 0], out[f, 1], out[f, 2] = tx, ty, tz
+    return moved
+
+
+def push_out(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.Tensor,
+             translation: torch.Tensor, points: torch.Tensor, margin: float, iterations: int
+             ) -> torch.Tensor | None:
+    """``model.guidance.push_out``'s translations as one loop: capsules a, b (..., K, 3), r
+    (..., K), the object's pose (..., 3, 3), (..., 3) and its points (..., P, 3) -> the new
+    translations (..., 3), or None where no frame moved."""
+    lead = torch.broadcast_shapes(a.shape[:-2], translation.shape[:-1])
+    k, p, dtype = a.shape[-2], points.shape[-2], translation.dtype
+    out = np.empty((math.prod(lead), 3), dtype=np.float32 if dtype == torch.float32
+                   else np.float64)
+    c = np.array(_CONSTANTS, dtype=out.dtype)
+    moved = _push_out(_rows(a, lead, (k, 3), dtype), _rows(b, lead, (k, 3), dtype),
+                      _rows(r, lead, (k,), dtype), _rows(rotation, lead, (3, 3), dtype),
+                      _rows(translation, lead, (3,), dtype), _rows(points, lead, (p, 3), dtype),
+                      c[0] + margin, iterations, c, out)
+    return torch.from_numpy(out).reshape(*lead, 3) if moved else None

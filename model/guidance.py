@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import torch
 
+from model import body_kernels
 from model.body import (
     BONE,
     END_SEGMENTS,
@@ -254,6 +255,12 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
     returned. The body is not moved: the pose the forecast gives the hands and arms stays."""
     c = body.capsules(m.joints, scale)
     t = m.object_translation
+    if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, t, points):
+        # The same steps as one compiled loop (``model.body_kernels``).
+        pts = (points if points.ndim == 3 else points[None])[:, None]  # (B, 1, P, 3)
+        pushed = body_kernels.push_out(c.a, c.b, c.r, m.object_rotation, t, pts, margin,
+                                       iterations)
+        return m if pushed is None else Motion(m.joints, m.object_rotation, pushed)
     moved = False
     eye = torch.eye(3, dtype=t.dtype)
     for _ in range(iterations):

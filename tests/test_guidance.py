@@ -9,6 +9,7 @@ import pytest
 import torch
 import trimesh
 
+from model import rotations
 from model.body import BONE, SURFACE_PER_CAPSULE, BodyConfig, CapsuleBody
 from model.correction import CONTACT, scheduled_steps
 from model.data import procedural
@@ -591,6 +592,47 @@ def test_push_out_carries_the_object_out_of_the_chest_to_the_margin_and_moves_no
     assert push_out(BODY, clear, points, margin=0.01) is clear  # nothing inside: itself
 
 
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_push_out_is_the_torch_steps(dtype):
+    """The compiled loop (``body_kernels.push_out``) takes the torch code's steps: a walk
+    with a turning 20 cm box placed through the chest, between the hands, at a hand within
+    the margin, on a shin and far off, frame by frame, over two rows of one batch."""
+    from model import body_kernels
+
+    seq = procedural.untouched(frames=12)
+    j = Motion.from_sequences([seq, seq]).joints.to(dtype)
+    j[1] += torch.tensor([0.3, -0.2, 0.0], dtype=dtype)
+    c = BODY.capsules(j)
+    g = torch.Generator().manual_seed(4)
+    points = torch.from_numpy(procedural.box_points((0.2, 0.2, 0.2), count=64)).to(dtype)
+    points = torch.stack([points, 0.7 * points])  # (2, P, 3): one object per row
+    chest = 0.5 * (c.a[..., BONE["chest"], :] + c.b[..., BONE["chest"], :])
+    hands = 0.5 * (c.b[..., BONE["l_hand"], :] + c.b[..., BONE["r_hand"], :])
+    shin = c.a[..., BONE["l_shank"], :]
+    places = [chest + torch.tensor([0.12, 0.0, 0.0], dtype=dtype), hands,
+              c.b[..., BONE["l_hand"], :] + torch.tensor([0.0, 0.0, 0.105], dtype=dtype),
+              shin, chest + 5.0]
+    trans = torch.stack([places[f % 5][:, f] for f in range(12)], 1)  # (2, 12, 3)
+    yaw = torch.rand(2, 12, generator=g, dtype=dtype) * 6.0
+    rot = rotations.rot_z(yaw)
+    m = Motion(j, rot, trans)
+    assert body_kernels.applies(j, rot, trans, points)
+    fast = push_out(BODY, m, points, margin=0.01, iterations=3)
+    body_kernels.enable(False)
+    try:
+        slow = push_out(BODY, m, points, margin=0.01, iterations=3)
+    finally:
+        body_kernels.enable(True)
+    moved = (slow.object_translation - trans).norm(dim=-1)
+    assert (moved[:, 4::5] == 0).all() and (moved > 0.01).sum() >= 12  # far off: not moved
+    atol = 2e-5 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(fast.object_translation, slow.object_translation, atol=atol,
+                               rtol=0)
+    assert fast.joints is m.joints and fast.object_rotation is m.object_rotation
+    clear = Motion(j, rot, chest + 5.0)
+    assert push_out(BODY, clear, points, margin=0.01) is clear  # nothing near: itself
 
 def test_carried_hands_move_with_the_pushed_object_and_keep_their_hold():
     """A 10 cm cube on the left hand's fingertips, pushed 6 cm along the hand in frame 0 (as
