@@ -413,8 +413,6 @@ def capsule_sdf_below(c: Capsules, points: torch.Tensor, ceiling: float = 0.0) -
     farther than ``ceiling`` from every point, so it cannot decide a value below it. No
     gradient is meant to flow (the measures are diagnostics).
     """
-    if body_kernels.applies(c.a, c.b, c.r, points):
-        return body_kernels.union_sdf(c.a, c.b, c.r, points, ceiling)
     return capsule_sdf_below_and_capsule(c, points, ceiling)[0]
 
 
@@ -422,6 +420,8 @@ def capsule_sdf_below_and_capsule(c: Capsules, points: torch.Tensor, ceiling: fl
                                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """``capsule_sdf_below``'s values (..., N) and, for each, the index (..., N) into the K
     capsules of the capsule that decides it (any where the value is ``ceiling``)."""
+    if body_kernels.applies(c.a, c.b, c.r, points):
+        return body_kernels.union_sdf_and_capsule(c.a, c.b, c.r, points, ceiling)
     lead, n = points.shape[:-2], points.shape[-2]
     near = _near_capsules(c, points, ceiling)
     if near is None:

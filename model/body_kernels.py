@@ -72,11 +72,13 @@ def _segments(a, b, r, f, k, seg, c):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _nearest(px, py, pz, seg, first, c):  # pragma: no cover - compiled
-    """The union of the capsules in seg at a point: its signed distance and the offset from
-    the deciding capsule's segment to the point. Capsule ``first`` is measured first; a
+    """The union of the capsules in seg at a point: its signed distance, the offset from
+    the deciding capsule's segment to the point and that capsule's index in seg (the first
+    measured of several at the same distance). Capsule ``first`` is measured first; a
     capsule whose bounding sphere lies beyond the best so far is skipped."""
     best = c[6]
     ox = oy = oz = c[0]
+    which = first
     n = seg.shape[0]
     for j in range(n + 1):
         k = first if j == 0 else j - 1
@@ -93,8 +95,8 @@ def _nearest(px, py, pz, seg, first, c):  # pragma: no cover - compiled
         fx, fy, fz = apx - t * abx, apy - t * aby, apz - t * abz
         d = np.sqrt(fx * fx + fy * fy + fz * fz) - seg[k, 8]
         if d < best:
-            best, ox, oy, oz = d, fx, fy, fz
-    return best, ox, oy, oz
+            best, ox, oy, oz, which = d, fx, fy, fz, k
+    return best, ox, oy, oz, which
 
 
 @numba.njit(cache=True, nogil=True)
@@ -129,7 +131,7 @@ def _place(a, b, r, cos, sin, bone, s, local, moved, c, out):  # pragma: no cove
             # Inside a neighbouring capsule: onto its surface along its normal, and once more
             # if that moved it by more than ``moved`` (as ``CapsuleBody.markers``).
             for _ in range(2):
-                depth, ox, oy, oz = _nearest(px, py, pz, seg, k, c)
+                depth, ox, oy, oz, _ = _nearest(px, py, pz, seg, k, c)
                 if depth >= c[0]:
                     break
                 n = max(np.sqrt(ox * ox + oy * oy + oz * oz), c[5])
@@ -176,39 +178,43 @@ def _sphere(p, f):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _near(seg, near, points, f, ceiling, c):  # pragma: no cover - compiled
+def _near(seg, near, pick, points, f, ceiling, c):  # pragma: no cover - compiled
     """Into near, the capsules of seg that come within ``ceiling`` of the sphere bounding
-    frame f's points (L, N, 3); returns how many."""
+    frame f's points (L, N, 3), and into pick their indices in seg; returns how many."""
     cx, cy, cz, reach = _sphere(points, f)
     n = 0
     for k in range(seg.shape[0]):
         if _nearest(cx, cy, cz, seg[k:k + 1], 0, c)[0] - reach < ceiling + c[7]:
             near[n] = seg[k]
+            pick[n] = k
             n += 1
     return n
 
 
 @numba.njit(cache=True, nogil=True)
-def _union_sdf(a, b, r, points, ceiling, c, out):  # pragma: no cover - compiled
+def _union_sdf(a, b, r, points, ceiling, c, out, which):  # pragma: no cover - compiled
     """out (L, N): the union of frame l's capsules (a, b (L, K, 3), r (L, K)) at its points
     (L, N, 3), each capsule measured exactly (the bounding spheres skip the far ones), values
-    above ``ceiling`` read as it. Below an infinite ceiling, a capsule that lies farther than
-    the ceiling from the sphere bounding the frame's points is not measured: it cannot decide
-    a value below it."""
+    above ``ceiling`` read as it; which (L, N): the index of the capsule that decides each (0
+    where none comes below the ceiling). Below an infinite ceiling, a capsule that lies
+    farther than the ceiling from the sphere bounding the frame's points is not measured: it
+    cannot decide a value below it."""
     seg = np.empty((a.shape[1], 9), dtype=a.dtype)
     near = np.empty((a.shape[1], 9), dtype=a.dtype)
+    pick = np.arange(a.shape[1])
     for f in range(a.shape[0]):
         for k in range(a.shape[1]):
             _segments(a, b, r, f, k, seg, c)
         use = seg
         if ceiling < c[6]:
-            use = near[:_near(seg, near, points, f, ceiling, c)]
+            use = near[:_near(seg, near, pick, points, f, ceiling, c)]
         for i in range(points.shape[1]):
             if use.shape[0] == 0:
-                out[f, i] = ceiling
+                out[f, i], which[f, i] = ceiling, 0
             else:
-                out[f, i] = min(_nearest(points[f, i, 0], points[f, i, 1], points[f, i, 2],
-                                         use, 0, c)[0], ceiling)
+                d, _, _, _, k = _nearest(points[f, i, 0], points[f, i, 1], points[f, i, 2],
+                                         use, 0, c)
+                out[f, i], which[f, i] = min(d, ceiling), pick[k] if d < ceiling else 0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -239,14 +245,23 @@ def union_sdf(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, points: torch.T
     """``model.body.capsule_sdf`` as one loop: capsules a, b (..., K, 3), r (..., K), points
     (..., N, 3) -> (..., N); with a ``ceiling`` (m), ``capsule_sdf_below``: min(SDF, ceiling),
     only the capsules that come that near each set of points measured."""
+    return union_sdf_and_capsule(a, b, r, points, ceiling)[0]
+
+
+def union_sdf_and_capsule(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor,
+                          points: torch.Tensor, ceiling: float = math.inf
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``union_sdf``'s values (..., N) and the index (..., N) into the K capsules of the one
+    that decides each (0 where the value is the ceiling): ``capsule_sdf_below_and_capsule``."""
     lead = torch.broadcast_shapes(a.shape[:-2], points.shape[:-2])
     k, n, dtype = a.shape[-2], points.shape[-2], points.dtype
     pts = _rows(points, lead, (n, 3), dtype)
     out = np.empty(pts.shape[:2], dtype=pts.dtype)
+    which = np.empty(pts.shape[:2], dtype=np.int64)
     c = np.array(_CONSTANTS, dtype=pts.dtype)
     _union_sdf(_rows(a, lead, (k, 3), dtype), _rows(b, lead, (k, 3), dtype),
-               _rows(r, lead, (k,), dtype), pts, c[0] + ceiling, c, out)
-    return torch.from_numpy(out).reshape(*lead, n)
+               _rows(r, lead, (k,), dtype), pts, c[0] + ceiling, c, out, which)
+    return torch.from_numpy(out).reshape(*lead, n), torch.from_numpy(which).reshape(*lead, n)
 
 
 def nearest_point_distance(x: torch.Tensor, y: torch.Tensor, ceiling: float = math.inf
@@ -265,6 +280,36 @@ def nearest_point_distance(x: torch.Tensor, y: torch.Tensor, ceiling: float = ma
     return torch.from_numpy(out).reshape(*lead, m)
 
 
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_pair(x, y, out, which):  # pragma: no cover - compiled
+    """out (L,): the least distance between a point of x (L, M, 3) and one of y (L, P, 3);
+    which (L,): that pair's index m * P + p, the first in that order of several as near."""
+    for f in range(x.shape[0]):
+        best, at = np.inf, 0
+        for i in range(x.shape[1]):
+            for j in range(y.shape[1]):
+                dx, dy, dz = x[f, i, 0] - y[f, j, 0], x[f, i, 1] - y[f, j, 1], \
+                    x[f, i, 2] - y[f, j, 2]
+                d = dx * dx + dy * dy + dz * dz
+                if d < best:
+                    best, at = d, i * y.shape[1] + j
+        out[f], which[f] = np.sqrt(best), at
+
+
+def nearest_pair(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest pair of points between x (..., M, 3) and y (..., P, 3): its distance (...)
+    and its index (...) into the M x P flattened, as ``torch.cdist(x, y).flatten(-2).min(-1)``
+    gives them (measured directly, not by cdist's expansion)."""
+    lead = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    m, p = x.shape[-2], y.shape[-2]
+    dtype = torch.promote_types(x.dtype, y.dtype)
+    xs, ys = _rows(x, lead, (m, 3), dtype), _rows(y, lead, (p, 3), dtype)
+    out = np.empty(xs.shape[0], dtype=xs.dtype)
+    which = np.empty(xs.shape[0], dtype=np.int64)
+    _nearest_pair(xs, ys, out, which)
+    return torch.from_numpy(out).reshape(lead), torch.from_numpy(which).reshape(lead)
+
 @numba.njit(cache=True, nogil=True)
 def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragma: no cover
     """out (L, 3): frame l's object translation after up to ``iterations`` damped
@@ -275,6 +320,7 @@ def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragm
     seg = np.empty((a.shape[1], 9), dtype=a.dtype)
     near = np.empty((a.shape[1], 9), dtype=a.dtype)
     world = np.empty((1, points.shape[1], 3), dtype=a.dtype)
+    pick = np.empty(a.shape[1], dtype=np.int64)
     step = np.empty(3, dtype=a.dtype)
     moved = False
     for f in range(a.shape[0]):
@@ -287,13 +333,13 @@ def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragm
                 world[0, i, 0] = rot[f, 0, 0] * px + rot[f, 0, 1] * py + rot[f, 0, 2] * pz + tx
                 world[0, i, 1] = rot[f, 1, 0] * px + rot[f, 1, 1] * py + rot[f, 1, 2] * pz + ty
                 world[0, i, 2] = rot[f, 2, 0] * px + rot[f, 2, 1] * py + rot[f, 2, 2] * pz + tz
-            n = _near(seg, near, world, 0, margin, c)
+            n = _near(seg, near, pick, world, 0, margin, c)
             if n == 0:
                 break
             # J^T J and J^T r over the points nearer than the margin, each along its normal.
             xx = xy = xz = yy = yz = zz = gx = gy = gz = most = 0.0
             for i in range(points.shape[1]):
-                d, ox, oy, oz = _nearest(world[0, i, 0], world[0, i, 1], world[0, i, 2],
+                d, ox, oy, oz, _ = _nearest(world[0, i, 0], world[0, i, 1], world[0, i, 2],
                                          near[:n], 0, c)
                 short = margin - d
                 if not short > c[0]:

@@ -172,7 +172,8 @@ def _hand_gap(hands: torch.Tensor, wp: torch.Tensor, holding: torch.Tensor, gap:
     distance is measured with it."""
     b, f, p = hands.shape[0], hands.shape[1], wp.shape[2]
     with torch.no_grad():
-        near, pair = _nearest_pair(torch.cdist(hands, wp))  # (B, F)
+        near, pair = (body_kernels.nearest_pair(hands, wp) if body_kernels.applies(hands, wp)
+                      else _nearest_pair(torch.cdist(hands, wp)))  # (B, F)
         frames = torch.maximum(holding[:, None], (near < reach).to(holding.dtype))
         on = (frames > 0).nonzero(as_tuple=True)  # (row, frame)
     hand, point = pair[on] // p, pair[on] % p

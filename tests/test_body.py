@@ -89,6 +89,42 @@ def _check_capsule_sdf_below(joints, ceiling):
     assert (far == ceiling).all()
 
 
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_capsule_below_the_ceiling_is_the_one_that_decides_the_distance(joints, compiled):
+    """``capsule_sdf_below_and_capsule``: wherever the value is below the ceiling, the named
+    capsule's own distance is that value (by the compiled loop and by the torch formulas),
+    on the crossed bodies with points all around them."""
+    from model.body import capsule_sdf_below_and_capsule
+
+    body = CapsuleBody()
+    j = _crossed(joints)
+    g = torch.Generator().manual_seed(6)
+    near = j[:, :, torch.randint(0, 22, (200,), generator=g)]
+    points = near + 0.15 * (2 * torch.rand(near.shape, generator=g) - 1)
+    # Every other frame, the points in a 16 cm box at the left hand instead (most capsules
+    # then lie beyond the ceiling of the whole set and go unmeasured).
+    hand = j[:, 1::2, JOINT["l_wrist"]][:, :, None]
+    points[:, 1::2] = hand + 0.08 * (2 * torch.rand(points[:, 1::2].shape, generator=g) - 1)
+    c = body.capsules(j)
+    body_kernels.enable(compiled)
+    try:
+        d, k = capsule_sdf_below_and_capsule(c, points, 0.02)
+    finally:
+        body_kernels.enable(True)
+    below = d < 0.02
+    assert below.float().mean() > 0.2 and (d < 0).any() and (~below).any()
+    own = Capsules(c.a[..., None, :, :].expand(*k.shape, -1, -1).gather(
+                       -2, k[..., None, None].expand(*k.shape, 1, 3)),
+                   c.b[..., None, :, :].expand(*k.shape, -1, -1).gather(
+                       -2, k[..., None, None].expand(*k.shape, 1, 3)),
+                   c.r[..., None, :].expand(*k.shape, -1).gather(-1, k[..., None]))
+    mine = capsule_sdf(Capsules(own.a.double(), own.b.double(), own.r.double()),
+                       points.double()[..., None, :])[..., 0]  # each point to its capsule
+    torch.testing.assert_close(mine[below], d[below].double(), atol=2e-5, rtol=0)
+    exact = capsule_sdf(body.capsules(j.double()), points.double())
+    torch.testing.assert_close(d.double(), exact.clamp(max=0.02), atol=2e-5, rtol=0)
+
 def _direct_sdf_and_normal(c, pts):
     """The least distance and its capsule's outward normal, by each capsule's offset from
     the point (the direct formula; capsules (..., K), points (..., N, 3))."""

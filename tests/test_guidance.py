@@ -225,6 +225,25 @@ def test_the_nearest_hand_object_pair_is_the_first_least_of_all_pairs():
     assert (ties.flatten(-2) == 0).sum(-1).min() > 1  # the tie case does have ties
 
 
+def test_the_compiled_nearest_pair_is_the_least_of_all_pairs():
+    """``body_kernels.nearest_pair`` (what ``_hand_gap`` uses where no gradient is asked
+    for) gives the least distance over all hand x object point pairs and that pair's flat
+    index, against the direct float64 distances; on a grid with repeated distances, the
+    first pair of several as near."""
+    from model import body_kernels
+
+    g = torch.Generator().manual_seed(1)
+    hands, points = torch.rand(3, 5, 84, 3, generator=g), torch.rand(3, 5, 64, 3, generator=g)
+    d = (hands.double()[..., :, None, :] - points.double()[..., None, :, :]).norm(dim=-1)
+    value, index = body_kernels.nearest_pair(hands, points)
+    want_value, want_index = d.flatten(-2).min(-1)
+    torch.testing.assert_close(value.double(), want_value, atol=1e-6, rtol=0)
+    assert torch.equal(index, want_index)
+    grid = torch.arange(4.0)[:, None].expand(4, 3)[None]  # points at 0, 1, 2, 3 on a line
+    value, index = body_kernels.nearest_pair(grid + 0.5, grid)  # each 0.5 from two points
+    assert float(value) == pytest.approx(0.5 * 3 ** 0.5) and int(index) == 0
+
+
 def test_skating_energy_counts_a_planted_foot_sliding_past_the_threshold_only():
     fast = SKATE_SPEED / FPS + 0.02  # 2 cm a frame over the threshold
     j, m = _walk(fast, height=0.03)
