@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import grpc
 import httpx
@@ -146,10 +147,13 @@ def test_no_worker_outlives_a_killed_supervisor(tmp_path):
     while time.monotonic() < end and any(_running(pid) for pid in kids):
         time.sleep(0.2)
     left = [pid for pid in kids if _running(pid)]
+    for pid in left:  # where a worker that did not stop was: its threads' stacks, to the log
+        os.kill(pid, signal.SIGUSR1)
+    time.sleep(1 if left else 0)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     s.stop()
-    assert not left
+    assert not left, Path(s.log.name).read_text()[-8000:]
 
 
 def _running(pid: int) -> bool:
