@@ -175,7 +175,7 @@ def contact_counts(body: CapsuleBody, m: Motion, points: torch.Tensor,
     ``markers`` (B, T, M, 3), or their ``distance`` to the object (B, T, M): when known."""
     if distance is None:
         markers = body.markers(m.joints) if markers is None else markers
-        distance = marker_object_distance(markers, object_points_world(m, points))
+        distance = marker_object_distance(markers, object_points_world(m, points), CONTACT)
     return (distance < CONTACT).sum(1)
 
 
@@ -203,7 +203,7 @@ def plausible(body: CapsuleBody, m: Motion, points: torch.Tensor, eps1: float = 
     depth = -capsule_sdf_below(c, wp).mean((1, 2))  # only what lies inside counts
     if distance is None:
         markers = body.markers(m.joints, scale) if markers is None else markers
-        distance = marker_object_distance(markers, wp)
+        distance = marker_object_distance(markers, wp, eps2)
     return (depth < eps1) & (distance.amin(-1) < eps2).all(1)
 
 

@@ -75,7 +75,7 @@ def hand_object_distance(m: Motion, points: torch.Tensor) -> torch.Tensor:
     """(B, T) frames and (B, P, 3) object points -> (B, T, 2): each wrist's distance to the
     nearest object surface point, clipped at HAND_REACH (the denoiser's contact input)."""
     wrists = m.joints[:, :, [JOINT[j] for j in HAND_JOINTS]]  # (B, T, 2, 3)
-    return marker_object_distance(wrists, object_points_world(m, points)).clamp(max=HAND_REACH)
+    return marker_object_distance(wrists, object_points_world(m, points), HAND_REACH)
 
 
 def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radius: float,
@@ -246,7 +246,8 @@ def plausibility(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: SDFGri
     body_depth, _, hand_inside = body_into_object(body, m, sdf, capsules=c)
     object_depth, object_inside = object_into_body(body, m, points, capsules=c, world=world)
     hand = list(HAND_MARKERS)
-    d = marker_object_distance(body.markers(m.joints, capsules=c, only=hand), world)  # (S, F, H)
+    d = marker_object_distance(body.markers(m.joints, capsules=c, only=hand), world,
+                               contact)  # (S, F, H), only what lies within ``contact`` counts
     frames = (d < contact).sum(1)  # (S, H): frames in contact per hand marker
     best = frames.argmax(-1)
     marker = torch.where(frames.amax(-1) > 0, torch.tensor(hand)[best], -1)

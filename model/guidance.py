@@ -216,7 +216,8 @@ def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
     if not bool((lift > 0).any()):
         return m
     hands = body.surface_grid(m.joints, scale, only=GUIDED_CAPSULES[:2])
-    touching = marker_object_distance(hands, object_points_world(m, points)).amin(-1) < CONTACT
+    touching = marker_object_distance(hands, object_points_world(m, points), CONTACT) \
+        .amin(-1) < CONTACT
     up = torch.zeros_like(m.object_translation)
     up[..., 2] = 1.0
     return Motion(m.joints + (lift[..., None, None] * up[:, :, None]),
@@ -297,7 +298,8 @@ def carry_hands(body: CapsuleBody, before: Motion, after: Motion, points: torch.
     pushed object takes the hands that hold it along (the hand past the wrist follows its
     wrist). ``after`` itself where no touching hand's object moved."""
     hands = body.surface_grid(before.joints, scale, only=GUIDED_CAPSULES[:2])  # (B, F, 2S, 3)
-    near = marker_object_distance(hands, object_points_world(before, points))  # (B, F, 2S)
+    near = marker_object_distance(hands, object_points_world(before, points),
+                                  CONTACT)  # (B, F, 2S)
     touching = near.unflatten(-1, (2, -1)).amin(-1) < CONTACT  # (B, F, 2): left, right
     move = after.object_translation - before.object_translation  # (B, F, 3)
     if not bool((touching & (move != 0).any(-1, keepdim=True)).any()):
