@@ -71,12 +71,14 @@ def _segments(a, b, r, f, k, seg, c):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _nearest(px, py, pz, seg, first, c):  # pragma: no cover - compiled
-    """The union of the capsules in seg at a point: its signed distance, the offset from
-    the deciding capsule's segment to the point and that capsule's index in seg (the first
-    measured of several at the same distance). Capsule ``first`` is measured first; a
-    capsule whose bounding sphere lies beyond the best so far is skipped."""
-    best = c[6]
+def _nearest(px, py, pz, seg, first, c, below):  # pragma: no cover - compiled
+    """The union of the capsules in seg at a point, where it is below ``below`` (inf:
+    anywhere): its signed distance, the offset from the deciding capsule's segment to the
+    point and that capsule's index in seg (the first measured of several at the same
+    distance); ``below``, no offset and ``first`` where no capsule comes that near. Capsule
+    ``first`` is measured first; a capsule whose bounding sphere lies beyond the best so far
+    (at first ``below``) is skipped."""
+    best = below
     ox = oy = oz = c[0]
     which = first
     n = seg.shape[0]
@@ -86,11 +88,11 @@ def _nearest(px, py, pz, seg, first, c):  # pragma: no cover - compiled
             continue
         apx, apy, apz = px - seg[k, 0], py - seg[k, 1], pz - seg[k, 2]
         abx, aby, abz = seg[k, 3], seg[k, 4], seg[k, 5]
-        if j > 0:  # the centre's distance less the reach bounds this capsule's distance
-            cx, cy, cz = apx - c[1] * abx, apy - c[1] * aby, apz - c[1] * abz
-            bound = best + seg[k, 7]
-            if bound > c[0] and cx * cx + cy * cy + cz * cz >= bound * bound:
-                continue
+        # The centre's distance less the reach bounds this capsule's distance from below.
+        cx, cy, cz = apx - c[1] * abx, apy - c[1] * aby, apz - c[1] * abz
+        bound = best + seg[k, 7]
+        if bound > c[0] and cx * cx + cy * cy + cz * cz >= bound * bound:
+            continue
         t = min(max((apx * abx + apy * aby + apz * abz) / seg[k, 6], c[0]), c[2])
         fx, fy, fz = apx - t * abx, apy - t * aby, apz - t * abz
         d = np.sqrt(fx * fx + fy * fy + fz * fz) - seg[k, 8]
@@ -131,7 +133,7 @@ def _place(a, b, r, cos, sin, bone, s, local, moved, c, out):  # pragma: no cove
             # Inside a neighbouring capsule: onto its surface along its normal, and once more
             # if that moved it by more than ``moved`` (as ``CapsuleBody.markers``).
             for _ in range(2):
-                depth, ox, oy, oz, _ = _nearest(px, py, pz, seg, k, c)
+                depth, ox, oy, oz, _ = _nearest(px, py, pz, seg, k, c, c[6])
                 if depth >= c[0]:
                     break
                 n = max(np.sqrt(ox * ox + oy * oy + oz * oz), c[5])
@@ -184,7 +186,7 @@ def _near(seg, near, pick, points, f, ceiling, c):  # pragma: no cover - compile
     cx, cy, cz, reach = _sphere(points, f)
     n = 0
     for k in range(seg.shape[0]):
-        if _nearest(cx, cy, cz, seg[k:k + 1], 0, c)[0] - reach < ceiling + c[7]:
+        if _nearest(cx, cy, cz, seg[k:k + 1], 0, c, c[6])[0] - reach < ceiling + c[7]:
             near[n] = seg[k]
             pick[n] = k
             n += 1
@@ -213,7 +215,7 @@ def _union_sdf(a, b, r, points, ceiling, c, out, which):  # pragma: no cover - c
                 out[f, i], which[f, i] = ceiling, 0
             else:
                 d, _, _, _, k = _nearest(points[f, i, 0], points[f, i, 1], points[f, i, 2],
-                                         use, 0, c)
+                                         use, 0, c, ceiling)
                 out[f, i], which[f, i] = min(d, ceiling), pick[k] if d < ceiling else 0
 
 
@@ -340,7 +342,7 @@ def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragm
             xx = xy = xz = yy = yz = zz = gx = gy = gz = most = 0.0
             for i in range(points.shape[1]):
                 d, ox, oy, oz, _ = _nearest(world[0, i, 0], world[0, i, 1], world[0, i, 2],
-                                         near[:n], 0, c)
+                                            near[:n], 0, c, margin)
                 short = margin - d
                 if not short > c[0]:
                     continue
