@@ -305,6 +305,7 @@ class Streams:
         self.url, self.n = url, n
         self.body = body or {"object_id": object_id, "past": past(), "horizon": 20, "steps": 5}
         self.ok = 0
+        self.started = 0  # predictions whose first line has arrived
         self.failed: list[str] = []
         self.truncated = 0
         self._stop = threading.Event()
@@ -323,6 +324,9 @@ class Streams:
                     raise RuntimeError(f"status {r.status_code}: {r.read()[:200]!r}")
                 last = None
                 for line in r.iter_lines():
+                    if last is None:
+                        with self._lock:
+                            self.started += 1
                     last = json.loads(line)
                     if last["type"] == "error":
                         raise RuntimeError(f"in-band error: {last}")
@@ -384,7 +388,7 @@ def sigterm_row(tmp: Path, tiny: bool, streams_n: int) -> Row:
     s = start(tmp, None, tiny, INTERDIFF_SHUTDOWN_GRACE_S="120")
     c = httpx.Client(base_url=s.url, timeout=60, headers=AUTH)
     oid = register_box(c)
-    body = long_body(oid, tiny)
+    body = {**long_body(oid, tiny), "horizon": 100}  # four windows: three left at SIGTERM
     done: list[Streams] = []
     threads = []
     for _ in range(streams_n):
@@ -394,7 +398,11 @@ def sigterm_row(tmp: Path, tiny: bool, streams_n: int) -> Row:
             base_url=s.url, timeout=300, headers=AUTH),), daemon=True))
     for t in threads:
         t.start()
-    time.sleep(1.0)
+    # SIGTERM once every stream is under way (its first window arrived), however fast the
+    # machine: a fixed wait let short forecasts end before it.
+    end = time.monotonic() + 120
+    while sum(st.started for st in done) < streams_n and time.monotonic() < end:
+        time.sleep(0.02)
     s.proc.send_signal(signal.SIGTERM)
     ready_codes: list[str] = []
     while any(t.is_alive() for t in threads):
