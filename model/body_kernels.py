@@ -14,12 +14,13 @@ exactly, where the torch code ranks the capsules by dot products first and measu
 two exactly.
 
 numba compiles each loop at its first call (1-3 s; cached on disk in ``__pycache__`` or
-``NUMBA_CACHE_DIR``), which the service's warm-up does before readiness.
+``NUMBA_CACHE_DIR``); the service calls ``warm`` as it loads, before readiness.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numba
 import numpy as np
@@ -394,3 +395,21 @@ def push_out(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.
                       _rows(translation, lead, (3,), dtype), _rows(points, lead, (p, 3), dtype),
                       c[0] + margin, iterations, c, out)
     return torch.from_numpy(out).reshape(*lead, 3) if moved else None
+
+
+def warm() -> float:
+    """Compile every loop for float32 inputs, as served (or load it from numba's cache), so
+    that no request pays for it: each one called once on a tiny body and object. Returns the
+    seconds it took."""
+    t0 = time.perf_counter()
+    a, b = torch.zeros(1, 2, 3), torch.tensor([[[0.0, 0.0, 0.5], [0.0, 0.3, 0.5]]])
+    r = torch.full((1, 2), 0.05)
+    points = torch.tensor([[[0.0, 0.0, 0.2], [0.0, 0.1, 0.4], [0.5, 0.5, 0.5]]])
+    place_markers(a, b, r, torch.zeros(1), torch.tensor([0, 1]), torch.tensor([0.5, 1.2]),
+                  torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), 0.01)
+    for ceiling in (math.inf, 0.0):
+        union_sdf_and_capsule(a, b, r, points, ceiling)
+        nearest_point_distance(points, points, ceiling)
+    nearest_pair(points, points)
+    push_out(a, b, r, torch.eye(3)[None], torch.zeros(1, 3), points, 0.01, 2)
+    return time.perf_counter() - t0

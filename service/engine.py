@@ -245,6 +245,8 @@ class Engine:
             if s.torch_threads:
                 torch.set_num_threads(s.torch_threads)
             body_kernels.enable(s.geometry_kernels)
+            if s.geometry_kernels:  # compiled (or read from numba's cache) before any request
+                log.info("geometry loops compiled in %.1f s", body_kernels.warm())
             t0 = time.perf_counter()
             direct = s.horizon_checkpoint if s.horizon_checkpoint is not None and \
                 s.horizon_checkpoint.exists() else None

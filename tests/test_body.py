@@ -397,3 +397,19 @@ def test_the_nearest_point_distance_below_a_ceiling_is_the_distance_clipped(comp
         body_kernels.enable(True)
     d = direct.clamp(max=0.05)
     assert (d < 0.05).any() and (d == 0.05).any() and (direct[:, 3] > 0.05).all()
+
+
+def test_warm_compiles_every_loop_for_float32():
+    """In a fresh process, ``body_kernels.warm`` leaves every compiled loop with a float32
+    signature, so the service's first request compiles nothing."""
+    import subprocess
+    import sys
+
+    code = ("import numba\nfrom model import body_kernels as k\nk.warm()\n"
+            "loops = [v for v in vars(k).values() if hasattr(v, 'signatures')]\n"
+            "cold = [f.__name__ for f in loops if not any("
+            "numba.float32[:, :, ::1] in s or numba.float32[:, ::1] in s for s in f.signatures)]\n"
+            "print(len(loops), cold)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, check=True).stdout.split(maxsplit=1)
+    assert int(out[0]) >= 5 and out[1].strip() == "[]", out
