@@ -44,6 +44,10 @@ COPY service ./service
 RUN useradd --create-home --uid 10001 interdiff && mkdir -p /app/var/objects \
     && chown -R interdiff /app/var
 USER interdiff
+# The geometry loops compiled here, into NUMBA_CACHE_DIR, so that a container's start (each
+# worker's) reads them from the cache instead of compiling them (8-10 s cold on 2 cores
+# against about 1 s read; numba compiles afresh where the CPU differs from the builder's).
+RUN python -c "from model import body_kernels; body_kernels.warm()"
 EXPOSE 8000 50051
 # Readiness on whatever port the settings give.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

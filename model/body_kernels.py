@@ -4,10 +4,13 @@ The torch formulas in ``model.body`` run a few hundred small operations a call; 
 served correction's 35 frames x 67 markers x 24 capsules cost far less than the operations'
 own overhead (``docs/profile.md``, sections 16 and 17). These loops compute the same
 quantities in one pass each. ``CapsuleBody.markers``, ``capsule_sdf``, ``capsule_sdf_below``
-and ``marker_object_distance`` use them when they may (``applies``: CPU float tensors that
-need no gradient, and the loops not turned off by ``enable``); below a ceiling (what the gate,
-the contact tests and the diagnostics ask for) they skip whatever lies beyond it from the
-sphere bounding a frame's points. ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch
+(and ``..._and_capsule``: which capsule decides each distance), ``marker_object_distance``
+and guidance's searches (``guidance._hand_gap``'s nearest pair, ``guidance.push_out``'s
+damped Gauss-Newton steps) use them when they may (``applies``: CPU float tensors that need
+no gradient, and the loops not turned off by ``enable``); below a ceiling (what the gate, the
+contact tests and the diagnostics ask for) they skip whatever lies beyond it from the sphere
+bounding a frame's points. Guidance's energy, which is differentiated, keeps the torch
+formulas. ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch
 formulas.
 The two agree to float32 rounding (``tests/test_body.py``): these loops measure each capsule
 exactly, where the torch code ranks the capsules by dot products first and measures the best

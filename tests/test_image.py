@@ -72,6 +72,10 @@ def test_image_is_lean_non_root_and_labelled(image):
                  "| tail -1").stdout
     assert "gcc" not in tools and "make" not in tools
     assert "No module named 'grpc_tools'" in tools  # no code generator at run time
+    # The geometry loops were compiled at build time into the service user's numba cache.
+    cached = _run("docker", "run", "--rm", "--entrypoint", "sh", image, "-c",
+                  "ls \"$NUMBA_CACHE_DIR\"/*/*.nbi 2>/dev/null | wc -l").stdout
+    assert int(cached.strip()) >= 6, cached
 
 
 def test_compose_serves_and_stops_cleanly(image, data_root):
