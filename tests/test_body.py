@@ -399,9 +399,12 @@ def test_the_nearest_point_distance_below_a_ceiling_is_the_distance_clipped(comp
     assert (d < 0.05).any() and (d == 0.05).any() and (direct[:, 3] > 0.05).all()
 
 
-def test_warm_compiles_every_loop_for_float32():
+def test_warm_compiles_every_loop_for_float32(tmp_path):
     """In a fresh process, ``body_kernels.warm`` leaves every compiled loop with a float32
-    signature, so the service's first request compiles nothing."""
+    signature, so the service's first request compiles nothing. With an empty numba cache
+    (its own ``NUMBA_CACHE_DIR``): loops read from a cache leave the helpers that only other
+    loops call without signatures of their own (the callers' code holds them)."""
+    import os
     import subprocess
     import sys
 
@@ -410,6 +413,7 @@ def test_warm_compiles_every_loop_for_float32():
             "cold = [f.__name__ for f in loops if not any("
             "numba.float32[:, :, ::1] in s or numba.float32[:, ::1] in s for s in f.signatures)]\n"
             "print(len(loops), cold)\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300, check=True).stdout.split(maxsplit=1)
+                         timeout=300, check=True, env=env).stdout.split(maxsplit=1)
     assert int(out[0]) >= 5 and out[1].strip() == "[]", out
