@@ -122,9 +122,10 @@ _RING_T = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])
 _RING_ANGLES = torch.arange(8) * (2 * torch.pi / 8)
 SURFACE_PER_CAPSULE = len(_RING_T) * len(_RING_ANGLES) + 2
 # Each ring point's place along the segment and its angle's cosine and sine (R,): ring by
-# ring, as ``surface_grid`` lays them out (computed once, not at every call).
-_RING_POINTS = (_RING_T.double()[:, None].expand(-1, len(_RING_ANGLES)).reshape(-1),
-                *(f(_RING_ANGLES.double()).repeat(len(_RING_T)) for f in (torch.cos, torch.sin)))
+# ring, as ``surface_grid`` lays them out (computed once, not at every call; guidance's
+# compiled energy lays them out the same).
+RING_POINTS = (_RING_T.double()[:, None].expand(-1, len(_RING_ANGLES)).reshape(-1),
+               *(f(_RING_ANGLES.double()).repeat(len(_RING_T)) for f in (torch.cos, torch.sin)))
 MARKER_NAMES = tuple(m[0] for m in MARKERS)
 NUM_MARKERS = len(MARKERS)
 assert NUM_MARKERS == 67, NUM_MARKERS
@@ -296,7 +297,7 @@ class CapsuleBody:
         v = torch.linalg.cross(u, ref)
         v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         w = torch.linalg.cross(u, v)
-        t, cos, sin = (x.to(joints) for x in _RING_POINTS)  # (R,)
+        t, cos, sin = (x.to(joints) for x in RING_POINTS)  # (R,)
         radial = cos[:, None] * v[..., None, :] + sin[:, None] * w[..., None, :]
         rings = (c.a[..., None, :] + t[:, None] * axis[..., None, :]
                  + c.r[..., None, None] * radial)  # (B, T, K, R, 3)

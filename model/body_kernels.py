@@ -9,21 +9,24 @@ and guidance's searches (``guidance._hand_gap``'s nearest pair, ``guidance.push_
 damped Gauss-Newton steps) use them when they may (``applies``: CPU float tensors that need
 no gradient, and the loops not turned off by ``enable``); below a ceiling (what the gate, the
 contact tests and the diagnostics ask for) they skip whatever lies beyond it from the sphere
-bounding a frame's points. Guidance's energy, which is differentiated, keeps the torch
-formulas. ``INTERDIFF_GEOMETRY_KERNELS=false`` serves the torch
-formulas.
+bounding a frame's points. Guidance's energy, which is differentiated, is one loop that
+computes its gradient with it (``guidance_energy``, checked against autograd's gradient of
+the torch formulas in ``tests/test_guidance.py``). ``INTERDIFF_GEOMETRY_KERNELS=false``
+serves the torch formulas.
 The two agree to float32 rounding (``tests/test_body.py``): these loops measure each capsule
 exactly, where the torch code ranks the capsules by dot products first and measures the best
 two exactly.
 
-numba compiles each loop at its first call (1-3 s; cached on disk in ``__pycache__`` or
-``NUMBA_CACHE_DIR``); the service calls ``warm`` as it loads, before readiness.
+numba compiles each loop at its first call (all of them 8-16 s cold on 2 cores, about 1 s
+read from its cache in ``__pycache__`` or ``NUMBA_CACHE_DIR``); the service calls ``warm`` as
+it loads, before readiness, and the image compiles them as it is built.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 
 import numba
 import numpy as np
@@ -46,6 +49,13 @@ def applies(*tensors: torch.Tensor) -> bool:
     grad = torch.is_grad_enabled()
     return all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
                and not (grad and t.requires_grad) for t in tensors)
+
+
+def compiled(*tensors: torch.Tensor) -> bool:
+    """Whether a loop that computes its own gradient (``guidance_energy``) may stand in for
+    torch: enabled, and every tensor a CPU float32 or float64 tensor, tracked or not."""
+    return _ENABLED and all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+                            for t in tensors)
 
 
 def _rows(x: torch.Tensor, lead: tuple[int, ...], shape: tuple[int, ...], dtype: torch.dtype
@@ -400,6 +410,345 @@ def push_out(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.
     return torch.from_numpy(out).reshape(*lead, 3) if moved else None
 
 
+@numba.njit(cache=True, nogil=True)
+def _query(vals, lo, hi, x, y, z, c):  # pragma: no cover - compiled
+    """``SDFGrid.query`` at one object-frame point: the trilinear value of vals (R, R, R) over
+    [lo, hi] at the point clamped into it, plus the distance to it, and that value's gradient
+    in the point (as autograd gives it for the torch formula: the clamp passes half at a tie)."""
+    p = (x, y, z)
+    n = vals.shape[0]
+    pix = np.empty(3, dtype=vals.dtype)
+    pass_ = np.empty(3, dtype=vals.dtype)
+    off = np.empty(3, dtype=vals.dtype)
+    out2 = c[0]
+    for i in range(3):
+        low = max(p[i], lo[i])
+        cl = min(low, hi[i])
+        pass_[i] = ((c[2] if p[i] > lo[i] else c[1] if p[i] == lo[i] else c[0])
+                    * (c[2] if low < hi[i] else c[1] if low == hi[i] else c[0]))
+        off[i] = p[i] - cl
+        out2 += off[i] * off[i]
+        uvw = 2 * (cl - lo[i]) / (hi[i] - lo[i]) - c[2]
+        pix[i] = ((uvw + c[2]) / 2) * (n - 1)
+    i0 = np.empty(3, dtype=np.int64)
+    f = np.empty(3, dtype=vals.dtype)
+    for i in range(3):
+        i0[i] = min(max(int(np.floor(pix[i])), 0), n - 2)
+        f[i] = pix[i] - i0[i]
+    v = c[0]
+    gx = gy = gz = c[0]
+    for dx in range(2):
+        wx = f[0] if dx else c[2] - f[0]
+        sx = c[2] if dx else -c[2]
+        for dy in range(2):
+            wy = f[1] if dy else c[2] - f[1]
+            sy = c[2] if dy else -c[2]
+            for dz in range(2):
+                wz = f[2] if dz else c[2] - f[2]
+                sz = c[2] if dz else -c[2]
+                node = vals[i0[0] + dx, i0[1] + dy, i0[2] + dz]
+                v += wx * wy * wz * node
+                gx += sx * wy * wz * node
+                gy += wx * sy * wz * node
+                gz += wx * wy * sz * node
+    outside = np.sqrt(out2)
+    g = (gx, gy, gz)
+    grad = np.empty(3, dtype=vals.dtype)
+    for i in range(3):
+        grad[i] = pass_[i] * g[i] * (n - 1) / (hi[i] - lo[i])
+        if outside > c[0]:
+            grad[i] += off[i] / outside
+    return v + outside, grad
+
+
+@numba.njit(cache=True, nogil=True)
+def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, grid_of, holding,
+            w, margin, gap, reach, contact, c, e, ga, gb, gr, grot, gtrans
+            ):  # pragma: no cover - compiled
+    """``model.guidance.energy``'s four terms and their gradient in the capsules (a, b (L, K,
+    3), r (L, K)) and the object's pose (rot (L, 3, 3), trans (L, 3)) of L = B x ``frames``
+    frames: the energy of each of the B rows into e, the gradients into ga, gb, gr, grot and
+    gtrans. points (B, P, 3): each row's object points; only (A,): the capsules whose surface
+    points (``ring``'s (R, 3) t, cos, sin, then the two poles) are kept out of the object, the
+    two hands first; vals, lo, hi: the object grids (G, n, n, n), (G, 3), (G, 3), row b's
+    grid_of[b] (-1: none); holding (B,); w: the weights of body into object, object into body,
+    ground, contact; ``contact``: whether the contact term is measured at all."""
+    nl, nk = a.shape[0], a.shape[1]
+    np_ = points.shape[1]
+    nr = ring.shape[0]
+    ns = nr + 2
+    na = only.shape[0]
+    nn = na * ns
+    dt = a.dtype
+    seg = np.empty((nk, 9), dtype=dt)
+    near = np.empty((nk, 9), dtype=dt)
+    pick = np.arange(nk)
+    wp = np.empty((1, np_, 3), dtype=dt)
+    arm = np.empty((nn, 3), dtype=dt)
+    garm = np.empty((nn, 3), dtype=dt)
+    frame = np.empty((na, 15), dtype=dt)  # axis, length, u, v, w, |u x ref|, ref is x (0/1)
+    gq = np.empty(3, dtype=dt)
+    for fi in range(nl):
+        row = fi // frames
+        # The object's points posed (``object_points_world``).
+        for i in range(np_):
+            for j in range(3):
+                wp[0, i, j] = (rot[fi, j, 0] * points[row, i, 0] + rot[fi, j, 1] * points[row, i, 1]
+                               + rot[fi, j, 2] * points[row, i, 2]) + trans[fi, j]
+        # Ground: each capsule's depth below the floor.
+        if w[2] != c[0]:
+            for k in range(nk):
+                za, zb = a[fi, k, 2], b[fi, k, 2]
+                below = r[fi, k] - min(za, zb)
+                if below > c[0]:
+                    e[row] += w[2] * below * below / (frames * nk)
+                    h = 2 * w[2] * below / (frames * nk)
+                    gr[fi, k] += h
+                    if za < zb:
+                        ga[fi, k, 2] -= h
+                    elif zb < za:
+                        gb[fi, k, 2] -= h
+                    else:
+                        ga[fi, k, 2] -= h / 2
+                        gb[fi, k, 2] -= h / 2
+        # The arms' surface points (``CapsuleBody.surface_grid``).
+        for ai in range(na):
+            k = only[ai]
+            ax, ay, az = (b[fi, k, 0] - a[fi, k, 0], b[fi, k, 1] - a[fi, k, 1],
+                          b[fi, k, 2] - a[fi, k, 2])
+            length = max(np.sqrt(ax * ax + ay * ay + az * az), c[5])
+            ux, uy, uz = ax / length, ay / length, az / length
+            ref_x = abs(uz) > 0.9
+            # u x ref, ref = (0, 0, 1) or (1, 0, 0)
+            if ref_x:
+                vx, vy, vz = c[0], uz, -uy
+            else:
+                vx, vy, vz = uy, -ux, c[0]
+            vn = max(np.sqrt(vx * vx + vy * vy + vz * vz), c[5])
+            vx, vy, vz = vx / vn, vy / vn, vz / vn
+            wx, wy, wz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+            fr = frame[ai]
+            fr[0], fr[1], fr[2], fr[3] = ax, ay, az, length
+            fr[4], fr[5], fr[6] = ux, uy, uz
+            fr[7], fr[8], fr[9] = vx, vy, vz
+            fr[10], fr[11], fr[12] = wx, wy, wz
+            fr[13], fr[14] = vn, c[2] if ref_x else c[0]
+            rk = r[fi, k]
+            for s in range(ns):
+                n = ai * ns + s
+                if s < nr:
+                    t, co, si = ring[s, 0], ring[s, 1], ring[s, 2]
+                    arm[n, 0] = (a[fi, k, 0] + t * ax) + rk * (co * vx + si * wx)
+                    arm[n, 1] = (a[fi, k, 1] + t * ay) + rk * (co * vy + si * wy)
+                    arm[n, 2] = (a[fi, k, 2] + t * az) + rk * (co * vz + si * wz)
+                elif s == nr:
+                    arm[n, 0], arm[n, 1], arm[n, 2] = (a[fi, k, 0] - rk * ux, a[fi, k, 1] - rk * uy,
+                                                       a[fi, k, 2] - rk * uz)
+                else:
+                    arm[n, 0], arm[n, 1], arm[n, 2] = (b[fi, k, 0] + rk * ux, b[fi, k, 1] + rk * uy,
+                                                       b[fi, k, 2] + rk * uz)
+                garm[n, 0] = garm[n, 1] = garm[n, 2] = c[0]
+        # Body into object: the arms' points inside the object by its grid.
+        g = grid_of[row]
+        if w[0] != c[0] and g >= 0:
+            for n in range(nn):
+                dx, dy, dz = arm[n, 0] - trans[fi, 0], arm[n, 1] - trans[fi, 1], \
+                    arm[n, 2] - trans[fi, 2]
+                lx = rot[fi, 0, 0] * dx + rot[fi, 1, 0] * dy + rot[fi, 2, 0] * dz
+                ly = rot[fi, 0, 1] * dx + rot[fi, 1, 1] * dy + rot[fi, 2, 1] * dz
+                lz = rot[fi, 0, 2] * dx + rot[fi, 1, 2] * dy + rot[fi, 2, 2] * dz
+                q, dq = _query(vals[g], lo[g], hi[g], lx, ly, lz, c)
+                if q < c[0]:
+                    e[row] += w[0] * q * q / (frames * nn)
+                    h = 2 * w[0] * q / (frames * nn)  # dE/dq
+                    gl = (h * dq[0], h * dq[1], h * dq[2])
+                    d = (dx, dy, dz)
+                    for j in range(3):
+                        back = rot[fi, j, 0] * gl[0] + rot[fi, j, 1] * gl[1] + rot[fi, j, 2] * gl[2]
+                        garm[n, j] += back
+                        gtrans[fi, j] -= back
+                        for i in range(3):
+                            grot[fi, j, i] += d[j] * gl[i]
+        # Object into body: the object's points within ``margin`` of the capsules.
+        if w[1] != c[0]:
+            for k in range(nk):
+                _segments(a, b, r, fi, k, seg, c)
+            use = near[:_near(seg, near, pick, wp, 0, margin, c)]
+            if use.shape[0]:
+                for i in range(np_):
+                    d, fx, fy, fz, kk = _nearest(wp[0, i, 0], wp[0, i, 1], wp[0, i, 2], use, 0,
+                                                 c, margin)
+                    if not d < margin:
+                        continue
+                    k = pick[kk]
+                    sq = fx * fx + fy * fy + fz * fz
+                    dist = np.sqrt(max(sq, c[3])) - r[fi, k]
+                    gap_ = margin - dist
+                    if not gap_ > c[0]:
+                        continue
+                    e[row] += w[1] * gap_ * gap_ / (frames * np_)
+                    h = 2 * w[1] * gap_ / (frames * np_)  # -dE/d dist
+                    gr[fi, k] += h
+                    if sq > c[3]:
+                        nd = np.sqrt(sq)
+                        apx, apy, apz = (wp[0, i, 0] - a[fi, k, 0], wp[0, i, 1] - a[fi, k, 1],
+                                         wp[0, i, 2] - a[fi, k, 2])
+                        ab = (b[fi, k, 0] - a[fi, k, 0], b[fi, k, 1] - a[fi, k, 1],
+                              b[fi, k, 2] - a[fi, k, 2])
+                        t = min(max((apx * ab[0] + apy * ab[1] + apz * ab[2])
+                                    / max(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2], c[3]),
+                                    c[0]), c[2])
+                        fv = (fx, fy, fz)
+                        for j in range(3):
+                            gf = -h * fv[j] / nd
+                            ga[fi, k, j] -= (c[2] - t) * gf
+                            gb[fi, k, j] -= t * gf
+                            gq[j] = gf
+                        for j in range(3):
+                            gtrans[fi, j] += gq[j]
+                            for m in range(3):
+                                grot[fi, j, m] += gq[j] * points[row, i, m]
+        # Contact: the hands' nearest point to the object, pulled within ``gap``.
+        if contact:
+            best, hi_, pj = c[6], 0, 0
+            for hn in range(2 * ns):
+                for j in range(np_):
+                    dx, dy, dz = arm[hn, 0] - wp[0, j, 0], arm[hn, 1] - wp[0, j, 1], \
+                        arm[hn, 2] - wp[0, j, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < best:
+                        best, hi_, pj = d2, hn, j
+            weight = max(holding[row], c[2] if np.sqrt(best) < reach else c[0])
+            if weight > c[0]:
+                dx, dy, dz = arm[hi_, 0] - wp[0, pj, 0], arm[hi_, 1] - wp[0, pj, 1], \
+                    arm[hi_, 2] - wp[0, pj, 2]
+                sq = dx * dx + dy * dy + dz * dz
+                dist = np.sqrt(max(sq, c[3]))
+                beyond = max(dist - gap, c[0])
+                e[row] += w[3] * beyond * beyond * weight / frames
+                if beyond > c[0] and sq > c[3]:
+                    h = 2 * w[3] * beyond * weight / frames
+                    dv = (dx, dy, dz)
+                    for j in range(3):
+                        gh = h * dv[j] / dist
+                        garm[hi_, j] += gh
+                        gtrans[fi, j] -= gh
+                        for m in range(3):
+                            grot[fi, j, m] -= gh * points[row, pj, m]
+        # Back through the surface points to their capsules.
+        for ai in range(na):
+            k = only[ai]
+            fr = frame[ai]
+            ux, uy, uz = fr[4], fr[5], fr[6]
+            vx, vy, vz = fr[7], fr[8], fr[9]
+            wx, wy, wz = fr[10], fr[11], fr[12]
+            rk = r[fi, k]
+            gux = guy = guz = gvx = gvy = gvz = gwx = gwy = gwz = c[0]
+            for s in range(ns):
+                n = ai * ns + s
+                g0, g1, g2 = garm[n, 0], garm[n, 1], garm[n, 2]
+                if g0 == c[0] and g1 == c[0] and g2 == c[0]:
+                    continue
+                if s < nr:
+                    t, co, si = ring[s, 0], ring[s, 1], ring[s, 2]
+                    ga[fi, k, 0] += (c[2] - t) * g0
+                    ga[fi, k, 1] += (c[2] - t) * g1
+                    ga[fi, k, 2] += (c[2] - t) * g2
+                    gb[fi, k, 0] += t * g0
+                    gb[fi, k, 1] += t * g1
+                    gb[fi, k, 2] += t * g2
+                    gr[fi, k] += (g0 * (co * vx + si * wx) + g1 * (co * vy + si * wy)
+                                 + g2 * (co * vz + si * wz))
+                    gvx += rk * co * g0
+                    gvy += rk * co * g1
+                    gvz += rk * co * g2
+                    gwx += rk * si * g0
+                    gwy += rk * si * g1
+                    gwz += rk * si * g2
+                else:
+                    sign = -c[2] if s == nr else c[2]
+                    if s == nr:
+                        ga[fi, k, 0] += g0
+                        ga[fi, k, 1] += g1
+                        ga[fi, k, 2] += g2
+                    else:
+                        gb[fi, k, 0] += g0
+                        gb[fi, k, 1] += g1
+                        gb[fi, k, 2] += g2
+                    gr[fi, k] += sign * (g0 * ux + g1 * uy + g2 * uz)
+                    gux += sign * rk * g0
+                    guy += sign * rk * g1
+                    guz += sign * rk * g2
+            # w = u x v
+            gux += vy * gwz - vz * gwy
+            guy += vz * gwx - vx * gwz
+            guz += vx * gwy - vy * gwx
+            gvx += gwy * uz - gwz * uy
+            gvy += gwz * ux - gwx * uz
+            gvz += gwx * uy - gwy * ux
+            # v = (u x ref) / |u x ref|
+            vn = fr[13]
+            proj = vx * gvx + vy * gvy + vz * gvz if vn > c[5] else c[0]
+            grx, gry, grz = (gvx - vx * proj) / vn, (gvy - vy * proj) / vn, (gvz - vz * proj) / vn
+            if fr[14] > c[0]:  # ref = (1, 0, 0): ref x g = (0, -g_z, g_y)
+                guy -= grz
+                guz += gry
+            else:  # ref = (0, 0, 1): ref x g = (-g_y, g_x, 0)
+                gux -= gry
+                guy += grx
+            # u = axis / |axis|
+            length = fr[3]
+            proj = ux * gux + uy * guy + uz * guz if length > c[5] else c[0]
+            gax, gay, gaz = (gux - ux * proj) / length, (guy - uy * proj) / length, \
+                (guz - uz * proj) / length
+            ga[fi, k, 0] -= gax
+            ga[fi, k, 1] -= gay
+            ga[fi, k, 2] -= gaz
+            gb[fi, k, 0] += gax
+            gb[fi, k, 1] += gay
+            gb[fi, k, 2] += gaz
+
+
+def guidance_energy(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.Tensor,
+                    translation: torch.Tensor, points: torch.Tensor, only: Sequence[int],
+                    ring: torch.Tensor, grids: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                    grid_of: Sequence[int], holding: torch.Tensor, weights: Sequence[float],
+                    margin: float, gap: float, reach: float, contact: bool
+                    ) -> tuple[torch.Tensor, ...]:
+    """``model.guidance.energy``'s body-into-object, object-into-body, ground and contact
+    terms as one loop, with their gradient: capsules a, b (B, F, K, 3), r (B, F, K), the
+    object's pose (B, F, 3, 3), (B, F, 3), its points (B, P, 3), the capsules ``only`` whose
+    surface points (``ring`` (R, 3), then the poles) are kept out of the object (the hands
+    first), the object grids (values (n, n, n), lo, hi; one resolution) and each row's,
+    ``holding`` (B,), the four weights -> the energy (B,) and its gradient in a, b, r, the
+    rotation and the translation (each of its input's shape)."""
+    bsz, f, k = a.shape[:3]
+    dtype = translation.dtype
+    nd = np.float32 if dtype == torch.float32 else np.float64
+
+    def arr(x: torch.Tensor, *shape: int) -> np.ndarray:
+        return x.detach().to(dtype).reshape(*shape).contiguous().numpy()
+
+    vals = np.stack([g[0] for g in grids]).astype(nd) if grids else np.zeros((1, 2, 2, 2), nd)
+    lo = np.stack([g[1] for g in grids]).astype(nd) if grids else np.zeros((1, 3), nd)
+    hi = np.stack([g[2] for g in grids]).astype(nd) if grids else np.ones((1, 3), nd)
+    c = np.array(_CONSTANTS, dtype=nd)
+    e = np.zeros(bsz, dtype=nd)
+    ga, gb = np.zeros((bsz * f, k, 3), dtype=nd), np.zeros((bsz * f, k, 3), dtype=nd)
+    gr = np.zeros((bsz * f, k), dtype=nd)
+    grot, gtrans = np.zeros((bsz * f, 3, 3), dtype=nd), np.zeros((bsz * f, 3), dtype=nd)
+    _energy(arr(a, -1, k, 3), arr(b, -1, k, 3), arr(r, -1, k), arr(rotation, -1, 3, 3),
+            arr(translation, -1, 3), arr(points, bsz, -1, 3), f,
+            np.asarray(only, dtype=np.int64), arr(ring, -1, 3), vals, lo, hi,
+            np.asarray(grid_of, dtype=np.int64), arr(holding, bsz),
+            np.asarray(weights, dtype=nd), c[0] + margin, c[0] + gap, c[0] + reach,
+            bool(contact), c, e, ga, gb, gr, grot, gtrans)
+    return (torch.from_numpy(e), torch.from_numpy(ga).reshape(a.shape),
+            torch.from_numpy(gb).reshape(b.shape), torch.from_numpy(gr).reshape(r.shape),
+            torch.from_numpy(grot).reshape(rotation.shape),
+            torch.from_numpy(gtrans).reshape(translation.shape))
+
+
 def warm() -> float:
     """Compile every loop for float32 inputs, as served (or load it from numba's cache), so
     that no request pays for it: each one called once on a tiny body and object. Returns the
@@ -415,4 +764,8 @@ def warm() -> float:
         nearest_point_distance(points, points, ceiling)
     nearest_pair(points, points)
     push_out(a, b, r, torch.eye(3)[None], torch.zeros(1, 3), points, 0.01, 2)
+    grid = (np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 2, 2), np.zeros(3), np.ones(3))
+    guidance_energy(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
+                    torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), [grid], [0],
+                    torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
     return time.perf_counter() - t0

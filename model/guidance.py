@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 
 from model import body_kernels
@@ -27,6 +28,7 @@ from model.body import (
     BONE,
     END_SEGMENTS,
     HAND_MARKERS,
+    RING_POINTS,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
     Capsules,
@@ -102,10 +104,26 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     it (``_inside_object``, ``_inside_body``, ``_hand_gap``); the rest add nothing to the
     energy nor to its gradient, so it is the same energy and gradient as measuring every
     point, to rounding, for a fraction of the work. (With none found, a term is still a
-    zero that autograd differentiates: to a zero gradient.)"""
+    zero that autograd differentiates: to a zero gradient.) On the CPU (``body_kernels``
+    on, the grids of one resolution) the four geometric terms and their gradient are one
+    compiled loop (``_CompiledEnergy``): the same energy and gradient to float rounding."""
+    c = body.capsules(m.joints, scale)  # one capsule set for every term
+    grids = _stacked_grids(sdf, m.joints.shape[0])
+    if grids is not None and body_kernels.compiled(m.joints, m.object_rotation, points):
+        total = _CompiledEnergy.apply(
+            c.a, c.b, c.r, m.object_rotation, m.object_translation,
+            (points.expand(m.joints.shape[0], -1, -1) if points.ndim == 3 else
+             points[None].expand(m.joints.shape[0], -1, -1),
+             WHOLE_BODY if whole_body else GUIDED_CAPSULES,
+             torch.stack(RING_POINTS, -1), *grids, holding,
+             (weights.body_into_object, weights.object_into_body, weights.ground,
+              weights.contact), margin, gap, reach,
+             bool(weights.contact) and (reach > 0 or bool(holding.any()))))
+        if weights.skating:
+            total = total + weights.skating * skating_energy(m)
+        return total
     total = m.joints.new_zeros(m.joints.shape[0])
     wp = object_points_world(m, points)  # (B, F, P, 3)
-    c = body.capsules(m.joints, scale)  # one capsule set for every term
     arms = body.surface_grid(m.joints, only=WHOLE_BODY if whole_body else GUIDED_CAPSULES,
                              capsules=c)  # (B, F, N, 3)
     if weights.body_into_object:
@@ -123,6 +141,42 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     if weights.skating:
         total = total + weights.skating * skating_energy(m)
     return total
+
+
+class _CompiledEnergy(torch.autograd.Function):
+    """``energy``'s four geometric terms by one compiled loop (``body_kernels.guidance_energy``),
+    which computes their gradient with them: in the capsules and the object's pose, from
+    which autograd takes it on to the features (through the capsules' construction from the
+    joints and the rotation's from its 6D). The same energy and gradient as the torch
+    formulas to float rounding (``tests/test_guidance.py``), in a few dozen operations where
+    those take several hundred."""
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, b: torch.Tensor, r: torch.Tensor,  # type: ignore[override]
+                rotation: torch.Tensor, translation: torch.Tensor, rest: tuple) -> torch.Tensor:
+        e, *grads = body_kernels.guidance_energy(a, b, r, rotation, translation, *rest)
+        ctx.save_for_backward(*grads)
+        return e.to(translation.dtype)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
+        ga, gb, gr, grot, gtrans = ctx.saved_tensors
+        g3, g4 = g[:, None, None], g[:, None, None, None]
+        return ga * g4, gb * g4, gr * g3, grot * g4, gtrans * g3, None
+
+
+def _stacked_grids(sdf: Grids, rows: int
+                   ) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], list[int]] | None:
+    """The object grids as the compiled energy takes them (values, lo, hi) and each of the
+    ``rows`` rows' index into them; None where they differ in resolution."""
+    groups = [(sdf, None)] if isinstance(sdf, SDFGrid) else list(sdf)
+    if len({g.values.shape for g, _ in groups}) > 1:
+        return None
+    grid_of = [-1] * rows
+    for k, (_, members) in enumerate(groups):
+        for i in (range(rows) if members is None else members.tolist()):
+            grid_of[i] = k
+    return [(g.values, g.lo, g.hi) for g, _ in groups], grid_of
 
 
 def _inside_object(sdf: Grids, local: torch.Tensor) -> torch.Tensor:

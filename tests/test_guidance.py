@@ -200,6 +200,75 @@ def test_energy_measuring_only_the_points_that_count_is_the_energy_of_every_poin
             assert alone[row] > 0, term
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("whole_body", [False, True])
+def test_the_compiled_energy_is_the_torch_formulas(cube, dtype, whole_body):
+    """The compiled energy and its hand-written gradient (``body_kernels.guidance_energy``,
+    what ``energy`` runs on the CPU) are the torch formulas' and autograd's, to float64 and
+    float32 rounding: in the joints, the object's 6D rotation and translation and the body's
+    size, every term weighted (skating too), two rows of two objects' grids (one holding),
+    a body whose size scales its capsules, each term met in some frame."""
+    from model import body_kernels
+
+    body = CapsuleBody()
+    small = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((HALF, 1.5 * HALF, HALF))),
+                     resolution=40)
+    j0 = _still(6).double()
+    c = body.capsules(j0)
+    hand = c.b[0, 0, BONE["l_hand"]]
+    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
+    off = torch.tensor([HALF - 0.03, 0.0, 0.0], dtype=torch.float64)
+    centres = torch.stack([hand + torch.tensor([0.05, 0.03, 0.0], dtype=torch.float64),
+                           chest + torch.tensor([HALF + 0.05, 0.0, 0.0], dtype=torch.float64),
+                           hand + off + torch.tensor([0.06, 0.0, 0.0], dtype=torch.float64),
+                           hand + off + torch.tensor([0.14, 0.0, 0.0], dtype=torch.float64),
+                           torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64),
+                           torch.tensor([5.0, 5.0, 1.0], dtype=torch.float64)])
+    j = torch.cat([j0, j0])
+    j[:, 4, :, 2] -= 0.2
+    g = torch.Generator().manual_seed(5)
+    joints = (j + 0.01 * torch.randn(j.shape, generator=g, dtype=torch.float64)).to(dtype)
+    t = (centres.expand(2, -1, -1)
+         + 0.01 * torch.randn(2, 6, 3, generator=g, dtype=torch.float64)).to(dtype)
+    sixd = (rotations.matrix_to_6d(torch.eye(3, dtype=torch.float64).expand(2, 6, 3, 3))
+            + 0.3 * torch.randn(2, 6, 6, generator=g, dtype=torch.float64)).to(dtype)
+    scale = torch.tensor([1.0, 1.1], dtype=dtype)
+    points = _cube_points().to(dtype).expand(2, -1, -1)
+    holding = torch.tensor([1.0, 0.0], dtype=dtype)
+    grids = [(cube, torch.tensor([0])), (small, torch.tensor([1]))]
+    weights = Weights(1.0, 16.0, 1.0, 4.0, 0.5)
+
+    def measured(compiled: bool) -> list[torch.Tensor]:
+        leaves = [x.clone().requires_grad_(True) for x in (joints, sixd, t, scale)]
+        m = Motion(leaves[0], rotations.sixd_to_matrix(leaves[1]), leaves[2])
+        assert body_kernels.compiled(m.joints) == compiled
+        e = energy(body, m, points, grids, holding, weights, leaves[3], gap=0.0,
+                   margin=0.01, reach=0.05, whole_body=whole_body)
+        return [e.detach(), *torch.autograd.grad(e.sum(), leaves)]
+
+    got = measured(True)
+    body_kernels.enable(False)
+    try:
+        want = measured(False)
+    finally:
+        body_kernels.enable(True)
+    tight = dtype == torch.float64
+    torch.testing.assert_close(got[0], want[0], rtol=1e-9 if tight else 1e-4, atol=0)
+    for name, a, b in zip(("joints", "rotation", "translation", "scale"), got[1:], want[1:],
+                          strict=True):
+        scale_of = float(b.abs().max())
+        assert scale_of > 0, name  # each input's gradient is measured, not zero
+        torch.testing.assert_close(a, b, rtol=0, atol=(1e-9 if tight else 2e-4) * scale_of,
+                                   msg=lambda m, name=name: f"{name}: {m}")
+    # Each term is met: alone, it is above zero in both rows' sum.
+    with torch.no_grad():
+        m = Motion(joints, rotations.sixd_to_matrix(sixd), t)
+        for term in ("body_into_object", "object_into_body", "ground", "contact"):
+            alone = energy(body, m, points, grids, holding, _only(**{term: 1.0}), scale,
+                           gap=0.0, margin=0.01, reach=0.05, whole_body=whole_body)
+            assert float(alone.sum()) > 0, term
+
+
 def _walk(step: float, height: float) -> tuple[torch.Tensor, Motion]:
     """A still body, 3 frames, its left foot at ``height`` sliding ``step`` (m) along x each
     frame; the joints a leaf to differentiate."""
