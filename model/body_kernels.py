@@ -411,68 +411,62 @@ def push_out(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.
 
 
 @numba.njit(cache=True, nogil=True)
-def _query(vals, lo, hi, x, y, z, c):  # pragma: no cover - compiled
-    """``SDFGrid.query`` at one object-frame point: the trilinear value of vals (R, R, R) over
-    [lo, hi] at the point clamped into it, plus the distance to it, and that value's gradient
-    in the point (as autograd gives it for the torch formula: the clamp passes half at a tie)."""
-    p = (x, y, z)
-    n = vals.shape[0]
-    pix = np.empty(3, dtype=vals.dtype)
-    pass_ = np.empty(3, dtype=vals.dtype)
-    off = np.empty(3, dtype=vals.dtype)
-    out2 = c[0]
-    for i in range(3):
-        low = max(p[i], lo[i])
-        cl = min(low, hi[i])
-        pass_[i] = ((c[2] if p[i] > lo[i] else c[1] if p[i] == lo[i] else c[0])
-                    * (c[2] if low < hi[i] else c[1] if low == hi[i] else c[0]))
-        off[i] = p[i] - cl
-        out2 += off[i] * off[i]
-        uvw = 2 * (cl - lo[i]) / (hi[i] - lo[i]) - c[2]
-        pix[i] = ((uvw + c[2]) / 2) * (n - 1)
-    i0 = np.empty(3, dtype=np.int64)
-    f = np.empty(3, dtype=vals.dtype)
-    for i in range(3):
-        i0[i] = min(max(int(np.floor(pix[i])), 0), n - 2)
-        f[i] = pix[i] - i0[i]
-    v = c[0]
-    gx = gy = gz = c[0]
-    for dx in range(2):
-        wx = f[0] if dx else c[2] - f[0]
-        sx = c[2] if dx else -c[2]
-        for dy in range(2):
-            wy = f[1] if dy else c[2] - f[1]
-            sy = c[2] if dy else -c[2]
-            for dz in range(2):
-                wz = f[2] if dz else c[2] - f[2]
-                sz = c[2] if dz else -c[2]
-                node = vals[i0[0] + dx, i0[1] + dy, i0[2] + dz]
-                v += wx * wy * wz * node
-                gx += sx * wy * wz * node
-                gy += wx * sy * wz * node
-                gz += wx * wy * sz * node
-    outside = np.sqrt(out2)
-    g = (gx, gy, gz)
-    grad = np.empty(3, dtype=vals.dtype)
-    for i in range(3):
-        grad[i] = pass_[i] * g[i] * (n - 1) / (hi[i] - lo[i])
-        if outside > c[0]:
-            grad[i] += off[i] / outside
-    return v + outside, grad
+def _axis(p, lo, hi, n, c):  # pragma: no cover - compiled
+    """One coordinate of ``SDFGrid.query``'s lookup: the share of the gradient its clamp into
+    [lo, hi] passes (half at a tie, as autograd's), the offset beyond it, the cell and the
+    place in it of the clamped coordinate on the grid's n nodes."""
+    low = max(p, lo)
+    cl = min(low, hi)
+    share = ((c[2] if p > lo else c[1] if p == lo else c[0])
+             * (c[2] if low < hi else c[1] if low == hi else c[0]))
+    uvw = 2 * (cl - lo) / (hi - lo) - c[2]
+    pix = ((uvw + c[2]) / 2) * (n - 1)
+    i0 = min(max(int(np.floor(pix)), 0), n - 2)
+    return share, p - cl, i0, pix - i0
 
 
 @numba.njit(cache=True, nogil=True)
-def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, grid_of, holding,
-            w, margin, gap, reach, contact, c, e, ga, gb, gr, grot, gtrans
+def _query(vals, lo, hi, x, y, z, c):  # pragma: no cover - compiled
+    """``SDFGrid.query`` at one object-frame point: the trilinear value of vals (n, n, n) over
+    [lo, hi] at the point clamped into it, plus the distance to it, and that value's gradient
+    in the point (as autograd gives it for the torch formula)."""
+    n = vals.shape[0]
+    sx, ox, ix, fx = _axis(x, lo[0], hi[0], n, c)
+    sy, oy, iy, fy = _axis(y, lo[1], hi[1], n, c)
+    sz, oz, iz, fz = _axis(z, lo[2], hi[2], n, c)
+    v = gx = gy = gz = c[0]
+    for dx in range(2):
+        wx, ex = (fx, c[2]) if dx else (c[2] - fx, -c[2])
+        for dy in range(2):
+            wy, ey = (fy, c[2]) if dy else (c[2] - fy, -c[2])
+            for dz in range(2):
+                wz, ez = (fz, c[2]) if dz else (c[2] - fz, -c[2])
+                node = vals[ix + dx, iy + dy, iz + dz]
+                v += wx * wy * wz * node
+                gx += ex * wy * wz * node
+                gy += wx * ey * wz * node
+                gz += wx * wy * ez * node
+    outside = np.sqrt(ox * ox + oy * oy + oz * oz)
+    gx, gy, gz = (sx * gx * (n - 1) / (hi[0] - lo[0]), sy * gy * (n - 1) / (hi[1] - lo[1]),
+                  sz * gz * (n - 1) / (hi[2] - lo[2]))
+    if outside > c[0]:
+        gx, gy, gz = gx + ox / outside, gy + oy / outside, gz + oz / outside
+    return v + outside, gx, gy, gz
+
+
+@numba.njit(cache=True, nogil=True)
+def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, grid_of,
+            holding, w, margin, gap, reach, contact, c, e, ga, gb, gr, grot, gtrans
             ):  # pragma: no cover - compiled
     """``model.guidance.energy``'s four terms and their gradient in the capsules (a, b (L, K,
     3), r (L, K)) and the object's pose (rot (L, 3, 3), trans (L, 3)) of L = B x ``frames``
     frames: the energy of each of the B rows into e, the gradients into ga, gb, gr, grot and
     gtrans. points (B, P, 3): each row's object points; only (A,): the capsules whose surface
     points (``ring``'s (R, 3) t, cos, sin, then the two poles) are kept out of the object, the
-    two hands first; vals, lo, hi: the object grids (G, n, n, n), (G, 3), (G, 3), row b's
-    grid_of[b] (-1: none); holding (B,); w: the weights of body into object, object into body,
-    ground, contact; ``contact``: whether the contact term is measured at all."""
+    two hands first; vals, lo, hi: the object grids (G, n, n, n), (G, 3), (G, 3); box (G, 2,
+    3): each one's negative box (lo above hi: none below zero); row b's grid grid_of[b] (-1:
+    none); holding (B,); w: the weights of body into object, object into body, ground,
+    contact; ``contact``: whether the contact term is measured at all."""
     nl, nk = a.shape[0], a.shape[1]
     np_ = points.shape[1]
     nr = ring.shape[0]
@@ -550,18 +544,27 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, grid_
                 garm[n, 0] = garm[n, 1] = garm[n, 2] = c[0]
         # Body into object: the arms' points inside the object by its grid.
         g = grid_of[row]
-        if w[0] != c[0] and g >= 0:
+        if w[0] != c[0] and g >= 0 and box[g, 0, 0] <= box[g, 1, 0]:
             for n in range(nn):
                 dx, dy, dz = arm[n, 0] - trans[fi, 0], arm[n, 1] - trans[fi, 1], \
                     arm[n, 2] - trans[fi, 2]
                 lx = rot[fi, 0, 0] * dx + rot[fi, 1, 0] * dy + rot[fi, 2, 0] * dz
                 ly = rot[fi, 0, 1] * dx + rot[fi, 1, 1] * dy + rot[fi, 2, 1] * dz
                 lz = rot[fi, 0, 2] * dx + rot[fi, 1, 2] * dy + rot[fi, 2, 2] * dz
-                q, dq = _query(vals[g], lo[g], hi[g], lx, ly, lz, c)
+                # Only a point whose clamped place lies in the grid's negative box can read
+                # below zero (``SDFGrid.negative_box``).
+                lp = (lx, ly, lz)
+                inside = True
+                for i in range(3):
+                    cl = min(max(lp[i], lo[g, i]), hi[g, i])
+                    inside = inside and box[g, 0, i] <= cl <= box[g, 1, i]
+                if not inside:
+                    continue
+                q, qx, qy, qz = _query(vals[g], lo[g], hi[g], lx, ly, lz, c)
                 if q < c[0]:
                     e[row] += w[0] * q * q / (frames * nn)
                     h = 2 * w[0] * q / (frames * nn)  # dE/dq
-                    gl = (h * dq[0], h * dq[1], h * dq[2])
+                    gl = (h * qx, h * qy, h * qz)
                     d = (dx, dy, dz)
                     for j in range(3):
                         back = rot[fi, j, 0] * gl[0] + rot[fi, j, 1] * gl[1] + rot[fi, j, 2] * gl[2]
@@ -611,7 +614,14 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, grid_
         # Contact: the hands' nearest point to the object, pulled within ``gap``.
         if contact:
             best, hi_, pj = c[6], 0, 0
+            # A hand point whose distance to the sphere bounding the object's points is
+            # beyond the best pair so far (with a margin over rounding) has no nearer pair.
+            cx, cy, cz, reach_p = _sphere(wp, 0)
             for hn in range(2 * ns):
+                dx, dy, dz = arm[hn, 0] - cx, arm[hn, 1] - cy, arm[hn, 2] - cz
+                bound = np.sqrt(dx * dx + dy * dy + dz * dz) - reach_p - c[7]
+                if bound > c[0] and bound * bound >= best:
+                    continue
                 for j in range(np_):
                     dx, dy, dz = arm[hn, 0] - wp[0, j, 0], arm[hn, 1] - wp[0, j, 1], \
                         arm[hn, 2] - wp[0, j, 2]
@@ -711,7 +721,7 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, grid_
 
 def guidance_energy(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.Tensor,
                     translation: torch.Tensor, points: torch.Tensor, only: Sequence[int],
-                    ring: torch.Tensor, grids: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                    ring: torch.Tensor, grids: Sequence[tuple[np.ndarray, ...]],
                     grid_of: Sequence[int], holding: torch.Tensor, weights: Sequence[float],
                     margin: float, gap: float, reach: float, contact: bool
                     ) -> tuple[torch.Tensor, ...]:
@@ -719,7 +729,8 @@ def guidance_energy(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation:
     terms as one loop, with their gradient: capsules a, b (B, F, K, 3), r (B, F, K), the
     object's pose (B, F, 3, 3), (B, F, 3), its points (B, P, 3), the capsules ``only`` whose
     surface points (``ring`` (R, 3), then the poles) are kept out of the object (the hands
-    first), the object grids (values (n, n, n), lo, hi; one resolution) and each row's,
+    first), the object grids (values (n, n, n), lo, hi, the negative box (2, 3) or an empty one;
+    one resolution) and each row's index into them,
     ``holding`` (B,), the four weights -> the energy (B,) and its gradient in a, b, r, the
     rotation and the translation (each of its input's shape)."""
     bsz, f, k = a.shape[:3]
@@ -729,9 +740,9 @@ def guidance_energy(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation:
     def arr(x: torch.Tensor, *shape: int) -> np.ndarray:
         return x.detach().to(dtype).reshape(*shape).contiguous().numpy()
 
-    vals = np.stack([g[0] for g in grids]).astype(nd) if grids else np.zeros((1, 2, 2, 2), nd)
-    lo = np.stack([g[1] for g in grids]).astype(nd) if grids else np.zeros((1, 3), nd)
-    hi = np.stack([g[2] for g in grids]).astype(nd) if grids else np.ones((1, 3), nd)
+    # One grid (the common case) is viewed, not copied.
+    vals, lo, hi, box = (np.asarray(grids[0][i], dtype=nd)[None] if len(grids) == 1 else
+                         np.stack([g[i] for g in grids]).astype(nd) for i in range(4))
     c = np.array(_CONSTANTS, dtype=nd)
     e = np.zeros(bsz, dtype=nd)
     ga, gb = np.zeros((bsz * f, k, 3), dtype=nd), np.zeros((bsz * f, k, 3), dtype=nd)
@@ -739,7 +750,7 @@ def guidance_energy(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation:
     grot, gtrans = np.zeros((bsz * f, 3, 3), dtype=nd), np.zeros((bsz * f, 3), dtype=nd)
     _energy(arr(a, -1, k, 3), arr(b, -1, k, 3), arr(r, -1, k), arr(rotation, -1, 3, 3),
             arr(translation, -1, 3), arr(points, bsz, -1, 3), f,
-            np.asarray(only, dtype=np.int64), arr(ring, -1, 3), vals, lo, hi,
+            np.asarray(only, dtype=np.int64), arr(ring, -1, 3), vals, lo, hi, box,
             np.asarray(grid_of, dtype=np.int64), arr(holding, bsz),
             np.asarray(weights, dtype=nd), c[0] + margin, c[0] + gap, c[0] + reach,
             bool(contact), c, e, ga, gb, gr, grot, gtrans)
@@ -764,7 +775,8 @@ def warm() -> float:
         nearest_point_distance(points, points, ceiling)
     nearest_pair(points, points)
     push_out(a, b, r, torch.eye(3)[None], torch.zeros(1, 3), points, 0.01, 2)
-    grid = (np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 2, 2), np.zeros(3), np.ones(3))
+    grid = (np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 2, 2), np.zeros(3), np.ones(3),
+            np.array([[0.0] * 3, [1.0] * 3]))
     guidance_energy(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
                     torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), [grid], [0],
                     torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)

@@ -115,7 +115,7 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
             (points.expand(m.joints.shape[0], -1, -1) if points.ndim == 3 else
              points[None].expand(m.joints.shape[0], -1, -1),
              WHOLE_BODY if whole_body else GUIDED_CAPSULES,
-             torch.stack(RING_POINTS, -1), *grids, holding,
+             _RING, *grids, holding,
              (weights.body_into_object, weights.object_into_body, weights.ground,
               weights.contact), margin, gap, reach,
              bool(weights.contact) and (reach > 0 or bool(holding.any()))))
@@ -143,6 +143,9 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     return total
 
 
+_RING = torch.stack(RING_POINTS, -1)  # (R, 3): each ring point's t, cos, sin
+
+
 class _CompiledEnergy(torch.autograd.Function):
     """``energy``'s four geometric terms by one compiled loop (``body_kernels.guidance_energy``),
     which computes their gradient with them: in the capsules and the object's pose, from
@@ -166,9 +169,10 @@ class _CompiledEnergy(torch.autograd.Function):
 
 
 def _stacked_grids(sdf: Grids, rows: int
-                   ) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], list[int]] | None:
-    """The object grids as the compiled energy takes them (values, lo, hi) and each of the
-    ``rows`` rows' index into them; None where they differ in resolution."""
+                   ) -> tuple[list[tuple[np.ndarray, ...]], list[int]] | None:
+    """The object grids as the compiled energy takes them (values, lo, hi, the negative box
+    (2, 3), empty where no node is below zero) and each of the ``rows`` rows' index into
+    them; None where they differ in resolution."""
     groups = [(sdf, None)] if isinstance(sdf, SDFGrid) else list(sdf)
     if len({g.values.shape for g, _ in groups}) > 1:
         return None
@@ -176,7 +180,9 @@ def _stacked_grids(sdf: Grids, rows: int
     for k, (_, members) in enumerate(groups):
         for i in (range(rows) if members is None else members.tolist()):
             grid_of[i] = k
-    return [(g.values, g.lo, g.hi) for g, _ in groups], grid_of
+    empty = np.array([[np.inf] * 3, [-np.inf] * 3])
+    return [(g.values, g.lo, g.hi, empty if g.negative_box is None else
+             np.stack(g.negative_box[:2])) for g, _ in groups], grid_of
 
 
 def _inside_object(sdf: Grids, local: torch.Tensor) -> torch.Tensor:

@@ -411,7 +411,8 @@ def test_warm_compiles_every_loop_for_float32(tmp_path):
     code = ("import numba\nfrom model import body_kernels as k\nk.warm()\n"
             "loops = [v for v in vars(k).values() if hasattr(v, 'signatures')]\n"
             "cold = [f.__name__ for f in loops if not any("
-            "numba.float32[:, :, ::1] in s or numba.float32[:, ::1] in s for s in f.signatures)]\n"
+            "numba.float32[:, :, ::1] in s or numba.float32[:, ::1] in s or numba.float32[::1] in s"
+            " for s in f.signatures)]\n"
             "print(len(loops), cold)\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
