@@ -149,15 +149,15 @@ def _every_point_energy(m: Motion, points: torch.Tensor, sdf, holding: torch.Ten
     return into_object + into_body + (below ** 2).mean((1, 2)) + (near ** 2 * frames).mean(1)
 
 
-def test_energy_measuring_only_the_points_that_count_is_the_energy_of_every_point(cube):
-    """The energy finds the points inside and the nearest pair without gradient and measures
-    only those: its value and gradient are the every-point definition's (float64)."""
+def _six_frame_scene(body: CapsuleBody) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two rows (to be one holding, one not) of a still body over six frames, float64, the
+    fifth frame lowered 20 cm, and the cube's centre in each frame: around the hand, through
+    the chest, 3 cm off the hand (within reach), 11 cm off it, on the floor under the lowered
+    body, far away."""
     j = _still(6).double()
-    c = BODY.capsules(j)
+    c = body.capsules(j)
     hand = c.b[0, 0, BONE["l_hand"]]
     chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
-    # The cube around the hand, through the chest, 3 cm off the hand (within reach), 11 cm
-    # off it, sunk to the floor under a lowered body, far away.
     off = torch.tensor([HALF - 0.03, 0.0, 0.0], dtype=torch.float64)
     centres = torch.stack([hand + torch.tensor([0.05, 0.03, 0.0], dtype=torch.float64),
                            chest + torch.tensor([HALF + 0.05, 0.0, 0.0], dtype=torch.float64),
@@ -165,8 +165,15 @@ def test_energy_measuring_only_the_points_that_count_is_the_energy_of_every_poin
                            hand + off + torch.tensor([0.14, 0.0, 0.0], dtype=torch.float64),
                            torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64),
                            torch.tensor([5.0, 5.0, 1.0], dtype=torch.float64)])
-    j = torch.cat([j, j])  # two rows: one holding, one not
+    j = torch.cat([j, j])
     j[:, 4, :, 2] -= 0.2
+    return j, centres
+
+
+def test_energy_measuring_only_the_points_that_count_is_the_energy_of_every_point(cube):
+    """The energy finds the points inside and the nearest pair without gradient and measures
+    only those: its value and gradient are the every-point definition's (float64)."""
+    j, centres = _six_frame_scene(BODY)
     g = torch.Generator().manual_seed(3)
     joints = (j + 0.01 * torch.randn(j.shape, generator=g, dtype=torch.float64)
               ).requires_grad_(True)
@@ -213,19 +220,7 @@ def test_the_compiled_energy_is_the_torch_formulas(cube, dtype, whole_body):
     body = CapsuleBody()
     small = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((HALF, 1.5 * HALF, HALF))),
                      resolution=40)
-    j0 = _still(6).double()
-    c = body.capsules(j0)
-    hand = c.b[0, 0, BONE["l_hand"]]
-    chest = 0.5 * (c.a[0, 0, BONE["chest"]] + c.b[0, 0, BONE["chest"]])
-    off = torch.tensor([HALF - 0.03, 0.0, 0.0], dtype=torch.float64)
-    centres = torch.stack([hand + torch.tensor([0.05, 0.03, 0.0], dtype=torch.float64),
-                           chest + torch.tensor([HALF + 0.05, 0.0, 0.0], dtype=torch.float64),
-                           hand + off + torch.tensor([0.06, 0.0, 0.0], dtype=torch.float64),
-                           hand + off + torch.tensor([0.14, 0.0, 0.0], dtype=torch.float64),
-                           torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64),
-                           torch.tensor([5.0, 5.0, 1.0], dtype=torch.float64)])
-    j = torch.cat([j0, j0])
-    j[:, 4, :, 2] -= 0.2
+    j, centres = _six_frame_scene(body)
     g = torch.Generator().manual_seed(5)
     joints = (j + 0.01 * torch.randn(j.shape, generator=g, dtype=torch.float64)).to(dtype)
     t = (centres.expand(2, -1, -1)
