@@ -11,7 +11,7 @@ The service's own threads, in this process: the engine with its batcher on the m
 ``--correction`` names (default ``both``, the served default), 1 and 5 samples) and
 encodes each window as the HTTP stream does (``orjson.dumps``). The code's named sections
 (``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
-markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy``, ``gradient``,
+markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy and gradient``,
 ``floor``, ``push out``, ``carry``; ``sampler update``; ``window: prepare`` / ``finish``;
 ``frames to lists``; ``plausibility``, the window's diagnostics) are timed on the torch
 thread; "hand-offs and waits" is the request's wall time less all of those and the JSON: the
@@ -43,8 +43,8 @@ from service.server import freeze_heap
 from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
-          "correction: corrector", "correction: blend", "guidance: energy",
-          "guidance: gradient", "guidance: floor", "guidance: push out",
+          "correction: corrector", "correction: blend", "guidance: energy and gradient",
+          "guidance: floor", "guidance: push out",
           "guidance: carry", "sampler update", "window: prepare",
           "window: finish", "frames to lists", "plausibility")
 TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",

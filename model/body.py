@@ -136,13 +136,26 @@ HAND_MARKERS = tuple(i for i, m in enumerate(MARKERS)
 
 def skeleton_size(joints: torch.Tensor) -> torch.Tensor:
     """(B, T, J, 3) -> (B,): trunk (pelvis to head) plus mean leg length, mean over frames."""
-    def chain(names: tuple[str, ...]) -> torch.Tensor:
-        idx = [JOINT[n] for n in names]
-        return (joints[..., idx[1:], :] - joints[..., idx[:-1], :]).norm(dim=-1).sum(-1)
+    def chain(links: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        child, parent = links
+        return (joints.index_select(-2, child) - joints.index_select(-2, parent)
+                ).norm(dim=-1).sum(-1)
 
-    trunk = chain(("pelvis", "spine1", "spine2", "spine3", "neck", "head"))
-    legs = 0.5 * (chain(("l_hip", "l_knee", "l_ankle")) + chain(("r_hip", "r_knee", "r_ankle")))
+    trunk = chain(_CHAINS[0])
+    legs = 0.5 * (chain(_CHAINS[1]) + chain(_CHAINS[2]))
     return (trunk + legs).mean(-1)
+
+
+def _links(*names: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """A chain of joints as the index tensors of its links' ends (child, parent)."""
+    idx = torch.tensor([JOINT[n] for n in names])
+    return idx[1:], idx[:-1]
+
+
+# ``skeleton_size``'s chains: the trunk, the left leg, the right leg. (Index tensors made
+# once: indexing by a list converts it at every call, a tenth of a forecast's guidance.)
+_CHAINS = (_links("pelvis", "spine1", "spine2", "spine3", "neck", "head"),
+           _links("l_hip", "l_knee", "l_ankle"), _links("r_hip", "r_knee", "r_ankle"))
 
 
 @dataclass(frozen=True)
@@ -176,6 +189,16 @@ class CapsuleBody:
         self._tip_root = [JOINT[root] for root, _, _ in END_SEGMENTS.values()]
         self._tip_towards = [JOINT[towards] for _, towards, _ in END_SEGMENTS.values()]
         self._tip_length = torch.tensor([length for _, _, length in END_SEGMENTS.values()])
+        # The same as index tensors, for ``capsules`` (made once, not at every call).
+        self._start_idx, self._end_idx, self._tip_root_idx, self._tip_towards_idx = (
+            torch.tensor(i) for i in (self._start, self._end, self._tip_root,
+                                      self._tip_towards))
+        # The capsules' construction as arrays, for the compiled loops that build them
+        # (``body_kernels.guidance_energy_features``): start, end, tip root, tip towards, tip
+        # length, radius at the reference size.
+        self.tables = (*(np.asarray(i, dtype=np.int64) for i in (
+            self._start, self._end, self._tip_root, self._tip_towards)),
+            self._tip_length.numpy(), self._radii.numpy())
         # The marker table as tensors: each marker's bone, place along it, direction.
         self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
         self._marker_s = torch.tensor([m[2] for m in MARKERS])
@@ -204,13 +227,14 @@ class CapsuleBody:
         assert joints.ndim == 4 and joints.shape[-2:] == (22, 3), joints.shape
         rows, frames = joints.shape[:2]
         scale = (self.scale(joints) if scale is None else scale)[:, None].expand(rows, frames)
-        root = joints[..., self._tip_root, :]
-        d = root - joints[..., self._tip_towards, :]
+        root = joints.index_select(-2, self._tip_root_idx)
+        d = root - joints.index_select(-2, self._tip_towards_idx)
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         tips = root + d * (self._tip_length.to(joints) * scale[..., None])[..., None]
         ends = torch.cat([joints, tips], -2)
         r = self._radii.to(joints) * scale[..., None]
-        return Capsules(joints[..., self._start, :], ends[..., self._end, :], r)
+        return Capsules(joints.index_select(-2, self._start_idx),
+                        ends.index_select(-2, self._end_idx), r)
 
     def joint_floor(self, scale: torch.Tensor) -> torch.Tensor:
         """(B,) body sizes -> (B, J): the lowest height of each joint at which no capsule

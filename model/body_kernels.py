@@ -64,6 +64,11 @@ def _rows(x: torch.Tensor, lead: tuple[int, ...], shape: tuple[int, ...], dtype:
     return x.detach().to(dtype).expand(*lead, *shape).reshape(-1, *shape).contiguous().numpy()
 
 
+def _flat(x: torch.Tensor, dtype: torch.dtype, *shape: int) -> np.ndarray:
+    """x reshaped to ``shape``, as a contiguous array of that float type."""
+    return x.detach().to(dtype).reshape(*shape).contiguous().numpy()
+
+
 # The loops' constants, passed in the inputs' float type so that float32 stays float32 (the
 # torch formulas' own rounding): 0, 1/2, 1, the clamps of |b - a|^2, of the directions' and
 # of the normals' lengths, infinity, and the margin (m) by which a capsule or a point must lie
@@ -455,6 +460,100 @@ def _query(vals, lo, hi, x, y, z, c):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _surface(a, b, r, fi, k, ring, c, fr, out, first):  # pragma: no cover - compiled
+    """Frame fi's capsule k's surface points (``CapsuleBody.surface_grid``'s pattern: ``ring``'s
+    (R, 3) t, cos, sin, then the two poles) into out[first:first + R + 2], and its ring frame
+    into fr (15,): the axis, its length, u, v, w, |u x ref| and whether ref is x (1) or z (0)."""
+    ax, ay, az = (b[fi, k, 0] - a[fi, k, 0], b[fi, k, 1] - a[fi, k, 1],
+                  b[fi, k, 2] - a[fi, k, 2])
+    length = max(np.sqrt(ax * ax + ay * ay + az * az), c[5])
+    ux, uy, uz = ax / length, ay / length, az / length
+    ref_x = abs(uz) > 0.9
+    # u x ref, ref = (0, 0, 1) or (1, 0, 0)
+    if ref_x:
+        vx, vy, vz = c[0], uz, -uy
+    else:
+        vx, vy, vz = uy, -ux, c[0]
+    vn = max(np.sqrt(vx * vx + vy * vy + vz * vz), c[5])
+    vx, vy, vz = vx / vn, vy / vn, vz / vn
+    wx, wy, wz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    fr[0], fr[1], fr[2], fr[3] = ax, ay, az, length
+    fr[4], fr[5], fr[6] = ux, uy, uz
+    fr[7], fr[8], fr[9] = vx, vy, vz
+    fr[10], fr[11], fr[12] = wx, wy, wz
+    fr[13], fr[14] = vn, c[2] if ref_x else c[0]
+    rk = r[fi, k]
+    nr = ring.shape[0]
+    for s in range(nr):
+        t, co, si = ring[s, 0], ring[s, 1], ring[s, 2]
+        out[first + s, 0] = (a[fi, k, 0] + t * ax) + rk * (co * vx + si * wx)
+        out[first + s, 1] = (a[fi, k, 1] + t * ay) + rk * (co * vy + si * wy)
+        out[first + s, 2] = (a[fi, k, 2] + t * az) + rk * (co * vz + si * wz)
+    out[first + nr, 0], out[first + nr, 1], out[first + nr, 2] = (
+        a[fi, k, 0] - rk * ux, a[fi, k, 1] - rk * uy, a[fi, k, 2] - rk * uz)
+    out[first + nr + 1, 0], out[first + nr + 1, 1], out[first + nr + 1, 2] = (
+        b[fi, k, 0] + rk * ux, b[fi, k, 1] + rk * uy, b[fi, k, 2] + rk * uz)
+
+
+@numba.njit(cache=True, nogil=True)
+def _surface_distance(a, b, r, rot, trans, points, frames, only, ring, ceiling, c, out
+                      ):  # pragma: no cover - compiled
+    """out (L, A): for each of L = B x ``frames`` frames and each capsule of ``only`` (A,),
+    the least distance from its surface points (``_surface``) to the object's points (B, P, 3)
+    posed by rot (L, 3, 3), trans (L, 3), values above ``ceiling`` read as it (a capsule
+    farther than it from the sphere bounding the posed points is not measured)."""
+    np_, ns = points.shape[1], ring.shape[0] + 2
+    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
+    wp = np.empty((1, np_, 3), dtype=a.dtype)
+    pts = np.empty((ns, 3), dtype=a.dtype)
+    fr = np.empty(15, dtype=a.dtype)
+    for fi in range(a.shape[0]):
+        row = fi // frames
+        for i in range(np_):
+            for j in range(3):
+                wp[0, i, j] = (rot[fi, j, 0] * points[row, i, 0] + rot[fi, j, 1] * points[row, i, 1]
+                               + rot[fi, j, 2] * points[row, i, 2]) + trans[fi, j]
+        cx, cy, cz, reach = _sphere(wp, 0)
+        for ai in range(only.shape[0]):
+            k = only[ai]
+            out[fi, ai] = ceiling
+            _segments(a, b, r, fi, k, seg, c)
+            if _nearest(cx, cy, cz, seg[k:k + 1], 0, c, c[6])[0] - reach >= ceiling + c[7]:
+                continue
+            _surface(a, b, r, fi, k, ring, c, fr, pts, 0)
+            best = c[6]
+            for s in range(ns):
+                for j in range(np_):
+                    dx, dy, dz = pts[s, 0] - wp[0, j, 0], pts[s, 1] - wp[0, j, 1], \
+                        pts[s, 2] - wp[0, j, 2]
+                    best = min(best, dx * dx + dy * dy + dz * dz)
+            out[fi, ai] = min(np.sqrt(best), ceiling)
+
+
+def surface_object_distance(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor,
+                            rotation: torch.Tensor, translation: torch.Tensor,
+                            points: torch.Tensor, only: Sequence[int], ring: torch.Tensor,
+                            ceiling: float = math.inf) -> torch.Tensor:
+    """The least distance (B, F, A) from each capsule of ``only``'s surface points
+    (``CapsuleBody.surface_grid``'s, ``ring`` (R, 3) then the poles) to the object's points
+    (B, P, 3) posed by rotation (B, F, 3, 3) and translation (B, F, 3), for capsules a, b
+    (B, F, K, 3), r (B, F, K): ``marker_object_distance`` of each capsule's surface grid,
+    least over its points, without the grid; with a ``ceiling`` (m), clipped from above
+    there, the capsules farther than it from the object's bounding sphere not measured."""
+    bsz, f, k = a.shape[:3]
+    dtype = translation.dtype
+    c = np.array(_CONSTANTS, dtype=np.float32 if dtype == torch.float32 else np.float64)
+    out = np.empty((bsz * f, len(only)), dtype=c.dtype)
+    _surface_distance(_flat(a, dtype, -1, k, 3), _flat(b, dtype, -1, k, 3),
+                      _flat(r, dtype, -1, k), _flat(rotation, dtype, -1, 3, 3),
+                      _flat(translation, dtype, -1, 3),
+                      _flat(points.expand(bsz, -1, -1), dtype, bsz, -1, 3), f,
+                      np.asarray(only, dtype=np.int64), _flat(ring, dtype, -1, 3),
+                      c[0] + ceiling, c, out)
+    return torch.from_numpy(out).reshape(bsz, f, len(only))
+
+
+@numba.njit(cache=True, nogil=True)
 def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, grid_of,
             holding, w, margin, gap, reach, contact, c, e, ga, gb, gr, grot, gtrans
             ):  # pragma: no cover - compiled
@@ -507,41 +606,8 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, 
                         gb[fi, k, 2] -= h / 2
         # The arms' surface points (``CapsuleBody.surface_grid``).
         for ai in range(na):
-            k = only[ai]
-            ax, ay, az = (b[fi, k, 0] - a[fi, k, 0], b[fi, k, 1] - a[fi, k, 1],
-                          b[fi, k, 2] - a[fi, k, 2])
-            length = max(np.sqrt(ax * ax + ay * ay + az * az), c[5])
-            ux, uy, uz = ax / length, ay / length, az / length
-            ref_x = abs(uz) > 0.9
-            # u x ref, ref = (0, 0, 1) or (1, 0, 0)
-            if ref_x:
-                vx, vy, vz = c[0], uz, -uy
-            else:
-                vx, vy, vz = uy, -ux, c[0]
-            vn = max(np.sqrt(vx * vx + vy * vy + vz * vz), c[5])
-            vx, vy, vz = vx / vn, vy / vn, vz / vn
-            wx, wy, wz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
-            fr = frame[ai]
-            fr[0], fr[1], fr[2], fr[3] = ax, ay, az, length
-            fr[4], fr[5], fr[6] = ux, uy, uz
-            fr[7], fr[8], fr[9] = vx, vy, vz
-            fr[10], fr[11], fr[12] = wx, wy, wz
-            fr[13], fr[14] = vn, c[2] if ref_x else c[0]
-            rk = r[fi, k]
-            for s in range(ns):
-                n = ai * ns + s
-                if s < nr:
-                    t, co, si = ring[s, 0], ring[s, 1], ring[s, 2]
-                    arm[n, 0] = (a[fi, k, 0] + t * ax) + rk * (co * vx + si * wx)
-                    arm[n, 1] = (a[fi, k, 1] + t * ay) + rk * (co * vy + si * wy)
-                    arm[n, 2] = (a[fi, k, 2] + t * az) + rk * (co * vz + si * wz)
-                elif s == nr:
-                    arm[n, 0], arm[n, 1], arm[n, 2] = (a[fi, k, 0] - rk * ux, a[fi, k, 1] - rk * uy,
-                                                       a[fi, k, 2] - rk * uz)
-                else:
-                    arm[n, 0], arm[n, 1], arm[n, 2] = (b[fi, k, 0] + rk * ux, b[fi, k, 1] + rk * uy,
-                                                       b[fi, k, 2] + rk * uz)
-                garm[n, 0] = garm[n, 1] = garm[n, 2] = c[0]
+            _surface(a, b, r, fi, only[ai], ring, c, frame[ai], arm, ai * ns)
+        garm[:] = c[0]
         # Body into object: the arms' points inside the object by its grid.
         g = grid_of[row]
         if w[0] != c[0] and g >= 0 and box[g, 0, 0] <= box[g, 1, 0]:
@@ -735,29 +801,196 @@ def guidance_energy(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation:
     rotation and the translation (each of its input's shape)."""
     bsz, f, k = a.shape[:3]
     dtype = translation.dtype
-    nd = np.float32 if dtype == torch.float32 else np.float64
+    pose = tuple(_flat(x, dtype, -1, *shape) for x, shape in (
+        (a, (k, 3)), (b, (k, 3)), (r, (k,)), (rotation, (3, 3)), (translation, (3,))))
+    e, grads = _energy_arrays(pose, bsz, f, points, only, ring, grids, grid_of, holding,
+                              weights, margin, gap, reach, contact)
+    return (torch.from_numpy(e), *(torch.from_numpy(g).reshape(x.shape) for g, x in
+                                   zip(grads, (a, b, r, rotation, translation), strict=True)))
 
-    def arr(x: torch.Tensor, *shape: int) -> np.ndarray:
-        return x.detach().to(dtype).reshape(*shape).contiguous().numpy()
 
+def _energy_arrays(pose: tuple[np.ndarray, ...], bsz: int, f: int, points: torch.Tensor,
+                   only: Sequence[int], ring: torch.Tensor,
+                   grids: Sequence[tuple[np.ndarray, ...]], grid_of: Sequence[int],
+                   holding: torch.Tensor, weights: Sequence[float], margin: float, gap: float,
+                   reach: float, contact: bool
+                   ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """``guidance_energy`` on the capsules and pose as arrays (a, b (L, K, 3), r (L, K),
+    rotation (L, 3, 3), translation (L, 3), L = B x F): the energy (B,) and its gradient in
+    each, as arrays of the same shapes."""
+    a = pose[0]
+    k, nd = a.shape[1], a.dtype
+    dtype = torch.float32 if nd == np.float32 else torch.float64
     # One grid (the common case) is viewed, not copied.
     vals, lo, hi, box = (np.asarray(grids[0][i], dtype=nd)[None] if len(grids) == 1 else
                          np.stack([g[i] for g in grids]).astype(nd) for i in range(4))
     c = np.array(_CONSTANTS, dtype=nd)
     e = np.zeros(bsz, dtype=nd)
-    ga, gb = np.zeros((bsz * f, k, 3), dtype=nd), np.zeros((bsz * f, k, 3), dtype=nd)
-    gr = np.zeros((bsz * f, k), dtype=nd)
-    grot, gtrans = np.zeros((bsz * f, 3, 3), dtype=nd), np.zeros((bsz * f, 3), dtype=nd)
-    _energy(arr(a, -1, k, 3), arr(b, -1, k, 3), arr(r, -1, k), arr(rotation, -1, 3, 3),
-            arr(translation, -1, 3), arr(points, bsz, -1, 3), f,
-            np.asarray(only, dtype=np.int64), arr(ring, -1, 3), vals, lo, hi, box,
-            np.asarray(grid_of, dtype=np.int64), arr(holding, bsz),
+    grads = (np.zeros((bsz * f, k, 3), dtype=nd), np.zeros((bsz * f, k, 3), dtype=nd),
+             np.zeros((bsz * f, k), dtype=nd), np.zeros((bsz * f, 3, 3), dtype=nd),
+             np.zeros((bsz * f, 3), dtype=nd))
+    ga, gb, gr, grot, gtrans = grads
+    _energy(a, pose[1], pose[2], pose[3], pose[4], _flat(points, dtype, bsz, -1, 3), f,
+            np.asarray(only, dtype=np.int64), _flat(ring, dtype, -1, 3), vals, lo, hi, box,
+            np.asarray(grid_of, dtype=np.int64), _flat(holding, dtype, bsz),
             np.asarray(weights, dtype=nd), c[0] + margin, c[0] + gap, c[0] + reach,
             bool(contact), c, e, ga, gb, gr, grot, gtrans)
-    return (torch.from_numpy(e), torch.from_numpy(ga).reshape(a.shape),
-            torch.from_numpy(gb).reshape(b.shape), torch.from_numpy(gr).reshape(r.shape),
-            torch.from_numpy(grot).reshape(rotation.shape),
-            torch.from_numpy(gtrans).reshape(translation.shape))
+    return e, grads
+
+
+@numba.njit(cache=True, nogil=True)
+def _pose(x, frames, scale, start, end, tip_root, tip_towards, tip_length, radii, c, a, b, r,
+          rot, trans, tip):  # pragma: no cover - compiled
+    """The capsules and the object's pose of L = B x ``frames`` frames of features x (L, D)
+    (the 22 joints, the object's 6D rotation, its translation; ``model.hoi.Motion``), as
+    ``CapsuleBody.capsules`` builds them for bodies of sizes scale (B,) (a capsule k runs
+    from joint start[k] to end[k], a joint or, from 22 on, the tip of end segment
+    end[k] - 22: tip_length[i] x the size beyond its root joint tip_root[i], away from
+    tip_towards[i]) and ``rotations.sixd_to_matrix`` (Gram-Schmidt) the rotation: into a, b
+    (L, K, 3), r (L, K), rot (L, 3, 3), trans (L, 3); tip (L, T, 4): each tip's direction
+    and the length it was divided by, for ``_pose_backward``."""
+    nj = 22
+    for fi in range(x.shape[0]):
+        s = scale[fi // frames]
+        for ti in range(tip_root.shape[0]):
+            p, q = 3 * tip_root[ti], 3 * tip_towards[ti]
+            dx, dy, dz = (x[fi, p] - x[fi, q], x[fi, p + 1] - x[fi, q + 1],
+                          x[fi, p + 2] - x[fi, q + 2])
+            n = max(np.sqrt(dx * dx + dy * dy + dz * dz), c[4])
+            tip[fi, ti, 0], tip[fi, ti, 1], tip[fi, ti, 2] = dx / n, dy / n, dz / n
+            tip[fi, ti, 3] = n
+        for k in range(start.shape[0]):
+            e = end[k]
+            for i in range(3):
+                a[fi, k, i] = x[fi, 3 * start[k] + i]
+                if e < nj:
+                    b[fi, k, i] = x[fi, 3 * e + i]
+                else:
+                    ti = e - nj
+                    b[fi, k, i] = x[fi, 3 * tip_root[ti] + i] + tip[fi, ti, i] * (
+                        tip_length[ti] * s)
+            r[fi, k] = radii[k] * s
+        o = 3 * nj
+        x1, y1, z1 = x[fi, o], x[fi, o + 1], x[fi, o + 2]
+        n1 = np.sqrt(x1 * x1 + y1 * y1 + z1 * z1)
+        x1, y1, z1 = x1 / n1, y1 / n1, z1 / n1
+        x2, y2, z2 = x[fi, o + 3], x[fi, o + 4], x[fi, o + 5]
+        dot = x1 * x2 + y1 * y2 + z1 * z2
+        x2, y2, z2 = x2 - dot * x1, y2 - dot * y1, z2 - dot * z1
+        n2 = np.sqrt(x2 * x2 + y2 * y2 + z2 * z2)
+        x2, y2, z2 = x2 / n2, y2 / n2, z2 / n2
+        col = ((x1, y1, z1), (x2, y2, z2),
+               (y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2))
+        for j in range(3):
+            for i in range(3):
+                rot[fi, i, j] = col[j][i]
+            trans[fi, j] = x[fi, o + 6 + j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _pose_backward(x, frames, scale, start, end, tip_root, tip_towards, tip_length, c, rot,
+                   tip, ga, gb, grot, gtrans, gx):  # pragma: no cover - compiled
+    """The gradient in the features gx (L, D) of one whose gradients in the capsules' ends
+    ga, gb (L, K, 3) and the object's pose grot (L, 3, 3), gtrans (L, 3) are given, back
+    through ``_pose`` (the radii depend on the sizes only, which are not differentiated)."""
+    nj = 22
+    nt = tip_root.shape[0]
+    gt = np.empty((nt, 3), dtype=x.dtype)
+    for fi in range(x.shape[0]):
+        s = scale[fi // frames]
+        gx[fi, :] = c[0]
+        gt[:] = c[0]
+        for k in range(start.shape[0]):
+            e = end[k]
+            for i in range(3):
+                gx[fi, 3 * start[k] + i] += ga[fi, k, i]
+                if e < nj:
+                    gx[fi, 3 * e + i] += gb[fi, k, i]
+                else:
+                    gt[e - nj, i] += gb[fi, k, i]
+        for ti in range(nt):
+            p, q = 3 * tip_root[ti], 3 * tip_towards[ti]
+            m = tip_length[ti] * s
+            ux, uy, uz, n = tip[fi, ti, 0], tip[fi, ti, 1], tip[fi, ti, 2], tip[fi, ti, 3]
+            gux, guy, guz = m * gt[ti, 0], m * gt[ti, 1], m * gt[ti, 2]
+            # d / max(|d|, eps): the normalisation's Jacobian, or a plain division when clamped
+            proj = ux * gux + uy * guy + uz * guz if n > c[4] else c[0]
+            gd = ((gux - ux * proj) / n, (guy - uy * proj) / n, (guz - uz * proj) / n)
+            for i in range(3):
+                gx[fi, p + i] += gt[ti, i] + gd[i]
+                gx[fi, q + i] -= gd[i]
+        # Gram-Schmidt: x = a1 / |a1|, y = (a2 - (x.a2) x) / |.|, z = x cross y.
+        o = 3 * nj
+        x1, y1, z1 = rot[fi, 0, 0], rot[fi, 1, 0], rot[fi, 2, 0]
+        x2, y2, z2 = rot[fi, 0, 1], rot[fi, 1, 1], rot[fi, 2, 1]
+        gz = (grot[fi, 0, 2], grot[fi, 1, 2], grot[fi, 2, 2])
+        # z = u x v: du += v x gz, dv += gz x u
+        g1 = [grot[fi, 0, 0] + (y2 * gz[2] - z2 * gz[1]),
+              grot[fi, 1, 0] + (z2 * gz[0] - x2 * gz[2]),
+              grot[fi, 2, 0] + (x2 * gz[1] - y2 * gz[0])]
+        g2 = (grot[fi, 0, 1] + (gz[1] * z1 - gz[2] * y1),
+              grot[fi, 1, 1] + (gz[2] * x1 - gz[0] * z1),
+              grot[fi, 2, 1] + (gz[0] * y1 - gz[1] * x1))
+        a1x, a1y, a1z = x[fi, o], x[fi, o + 1], x[fi, o + 2]
+        a2x, a2y, a2z = x[fi, o + 3], x[fi, o + 4], x[fi, o + 5]
+        n1 = np.sqrt(a1x * a1x + a1y * a1y + a1z * a1z)
+        dot = x1 * a2x + y1 * a2y + z1 * a2z
+        px, py, pz = a2x - dot * x1, a2y - dot * y1, a2z - dot * z1
+        n2 = np.sqrt(px * px + py * py + pz * pz)
+        # y = p / |p|
+        proj = x2 * g2[0] + y2 * g2[1] + z2 * g2[2]
+        gp = ((g2[0] - x2 * proj) / n2, (g2[1] - y2 * proj) / n2, (g2[2] - z2 * proj) / n2)
+        # p = a2 - (x.a2) x
+        xp = x1 * gp[0] + y1 * gp[1] + z1 * gp[2]
+        gx[fi, o + 3], gx[fi, o + 4], gx[fi, o + 5] = (gp[0] - x1 * xp, gp[1] - y1 * xp,
+                                                       gp[2] - z1 * xp)
+        g1[0] -= dot * gp[0] + xp * a2x
+        g1[1] -= dot * gp[1] + xp * a2y
+        g1[2] -= dot * gp[2] + xp * a2z
+        # x = a1 / |a1|
+        proj = x1 * g1[0] + y1 * g1[1] + z1 * g1[2]
+        gx[fi, o], gx[fi, o + 1], gx[fi, o + 2] = ((g1[0] - x1 * proj) / n1,
+                                                   (g1[1] - y1 * proj) / n1,
+                                                   (g1[2] - z1 * proj) / n1)
+        for j in range(3):
+            gx[fi, o + 6 + j] = gtrans[fi, j]
+
+
+def guidance_energy_features(features: torch.Tensor, scale: torch.Tensor,
+                             body: tuple[np.ndarray, ...], points: torch.Tensor,
+                             only: Sequence[int], ring: torch.Tensor,
+                             grids: Sequence[tuple[np.ndarray, ...]], grid_of: Sequence[int],
+                             holding: torch.Tensor, weights: Sequence[float], margin: float,
+                             gap: float, reach: float, contact: bool
+                             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``guidance_energy`` of future frames given as features (B, F, D) (the 22 joints, the
+    object's 6D rotation, its translation) of bodies of sizes ``scale`` (B,), and its
+    gradient in those features, with no torch operation between: the capsules and the
+    rotation built by one loop (``_pose``), the energy's, and the gradient taken back
+    through the first by a third (``_pose_backward``). ``body``: the capsule body's tables
+    (``model.body.CapsuleBody.tables``: start, end, tip root, tip towards, tip length,
+    radii). -> the energy (B,), its gradient (B, F, D)."""
+    bsz, f, d = features.shape
+    dtype = features.dtype
+    nd = np.float32 if dtype == torch.float32 else np.float64
+    start, end, tip_root, tip_towards, tip_length, radii = body
+    k, nt, n = start.shape[0], tip_root.shape[0], bsz * f
+    x = _flat(features, dtype, n, d)
+    s = _flat(scale, dtype, bsz)
+    c = np.array(_CONSTANTS, dtype=nd)
+    tl, rad = tip_length.astype(nd), radii.astype(nd)
+    pose = (np.empty((n, k, 3), nd), np.empty((n, k, 3), nd), np.empty((n, k), nd),
+            np.empty((n, 3, 3), nd), np.empty((n, 3), nd))
+    tip = np.empty((n, nt, 4), nd)
+    _pose(x, f, s, start, end, tip_root, tip_towards, tl, rad, c, pose[0], pose[1], pose[2],
+          pose[3], pose[4], tip)
+    e, (ga, gb, _, grot, gtrans) = _energy_arrays(pose, bsz, f, points, only, ring, grids,
+                                                  grid_of, holding, weights, margin, gap,
+                                                  reach, contact)
+    gx = np.empty_like(x)
+    _pose_backward(x, f, s, start, end, tip_root, tip_towards, tl, c, pose[3], tip, ga, gb,
+                   grot, gtrans, gx)
+    return torch.from_numpy(e), torch.from_numpy(gx).reshape(bsz, f, d)
 
 
 def warm() -> float:
@@ -774,10 +1007,19 @@ def warm() -> float:
         union_sdf_and_capsule(a, b, r, points, ceiling)
         nearest_point_distance(points, points, ceiling)
     nearest_pair(points, points)
+    surface_object_distance(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
+                            torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), 0.05)
     push_out(a, b, r, torch.eye(3)[None], torch.zeros(1, 3), points, 0.01, 2)
     grid = (np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 2, 2), np.zeros(3), np.ones(3),
             np.array([[0.0] * 3, [1.0] * 3]))
     guidance_energy(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
                     torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), [grid], [0],
                     torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
+    features = torch.zeros(1, 1, 75)
+    features[..., 66:72] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    tables = (np.array([0, 1]), np.array([1, 22]), np.array([1]), np.array([0]),
+              np.array([0.1], dtype=np.float32), np.array([0.05, 0.05], dtype=np.float32))
+    guidance_energy_features(features, torch.ones(1), tables, points, [0, 1],
+                             torch.zeros(1, 3), [grid], [0], torch.ones(1),
+                             (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
     return time.perf_counter() - t0

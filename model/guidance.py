@@ -146,6 +146,39 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
 _RING = torch.stack(RING_POINTS, -1)  # (R, 3): each ring point's t, cos, sin
 
 
+def energy_and_gradient(body: CapsuleBody, features: torch.Tensor, points: torch.Tensor,
+                        sdf: Grids, holding: torch.Tensor, weights: Weights,
+                        scale: torch.Tensor, gap: float = CONTACT, margin: float = 0.0,
+                        reach: float = 0.0, whole_body: bool = False
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``energy`` (B,) of future frames given as canonical features (B, F, D) of bodies of
+    the sizes ``scale`` (B,) (the arguments as ``energy``'s) and its gradient in those
+    features (B, F, D). On the CPU (``body_kernels`` on, the grids of one resolution, no
+    skating term) the capsules, the rotation, the four terms and the gradient back to the
+    features are compiled loops with no torch operation between
+    (``body_kernels.guidance_energy_features``); otherwise autograd's gradient of
+    ``energy``. The same energy and gradient to float rounding
+    (``tests/test_guidance.py``)."""
+    grids = _stacked_grids(sdf, features.shape[0])
+    if grids is not None and not weights.skating and body_kernels.compiled(features, points):
+        return body_kernels.guidance_energy_features(
+            features, scale, body.tables,
+            points.expand(features.shape[0], -1, -1) if points.ndim == 3 else
+            points[None].expand(features.shape[0], -1, -1),
+            WHOLE_BODY if whole_body else GUIDED_CAPSULES, _RING, *grids, holding,
+            (weights.body_into_object, weights.object_into_body, weights.ground,
+             weights.contact), margin, gap, reach,
+            bool(weights.contact) and (reach > 0 or bool(holding.any())))
+    with torch.enable_grad():
+        leaf = features.detach().requires_grad_(True)
+        e = energy(body, Motion.from_features(leaf), points, sdf, holding, weights, scale,
+                   gap, margin, reach, whole_body)
+        if not bool((e > 0).any()):  # nothing to lower: no gradient needed
+            return e.detach(), torch.zeros_like(features)
+        (grad,) = torch.autograd.grad(e.sum(), leaf)
+    return e.detach(), grad
+
+
 class _CompiledEnergy(torch.autograd.Function):
     """``energy``'s four geometric terms by one compiled loop (``body_kernels.guidance_energy``),
     which computes their gradient with them: in the capsules and the object's pose, from
@@ -263,6 +296,24 @@ def skating_energy(m: Motion) -> torch.Tensor:
     return ((slide - SKATE_SPEED / FPS).clamp(min=0) ** 2 * down.to(slide.dtype)).mean((1, 2))
 
 
+def hands_touching(body: CapsuleBody, m: Motion, points: torch.Tensor,
+                   scale: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, F, 2) bool: whether each hand's surface (left, right: its capsule's surface grid)
+    comes within CONTACT of the object's points (B, P, 3) in each frame of m (B, F). On the
+    CPU without gradient, one loop (``body_kernels.surface_object_distance``) that builds no
+    grid and skips a hand farther than CONTACT from the object's bounding sphere."""
+    hands = GUIDED_CAPSULES[:2]
+    c = body.capsules(m.joints, scale)
+    if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, m.object_translation, points):
+        pts = points if points.ndim == 3 else points[None]
+        return body_kernels.surface_object_distance(
+            c.a, c.b, c.r, m.object_rotation, m.object_translation, pts, hands, _RING,
+            CONTACT) < CONTACT
+    grid = body.surface_grid(m.joints, only=hands, capsules=c)  # (B, F, 2S, 3)
+    near = marker_object_distance(grid, object_points_world(m, points), CONTACT)
+    return near.unflatten(-1, (2, -1)).amin(-1) < CONTACT
+
+
 def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
                scale: torch.Tensor | None = None, hold: bool = False) -> Motion:
     """m (B, F) with each frame's body raised just onto the floor where its lowest capsule
@@ -275,9 +326,7 @@ def floor_lift(body: CapsuleBody, m: Motion, points: torch.Tensor,
         lift = lift.cummax(1).values
     if not bool((lift > 0).any()):
         return m
-    hands = body.surface_grid(m.joints, scale, only=GUIDED_CAPSULES[:2])
-    touching = marker_object_distance(hands, object_points_world(m, points), CONTACT) \
-        .amin(-1) < CONTACT
+    touching = hands_touching(body, m, points, scale).any(-1)
     up = torch.zeros_like(m.object_translation)
     up[..., 2] = 1.0
     return Motion(m.joints + (lift[..., None, None] * up[:, :, None]),
@@ -357,10 +406,7 @@ def carry_hands(body: CapsuleBody, before: Motion, after: Motion, points: torch.
     CONTACT of the object's points (B, P, 3)) moved as the object moved in that frame, so a
     pushed object takes the hands that hold it along (the hand past the wrist follows its
     wrist). ``after`` itself where no touching hand's object moved."""
-    hands = body.surface_grid(before.joints, scale, only=GUIDED_CAPSULES[:2])  # (B, F, 2S, 3)
-    near = marker_object_distance(hands, object_points_world(before, points),
-                                  CONTACT)  # (B, F, 2S)
-    touching = near.unflatten(-1, (2, -1)).amin(-1) < CONTACT  # (B, F, 2): left, right
+    touching = hands_touching(body, before, points, scale)  # (B, F, 2): left, right
     move = after.object_translation - before.object_translation  # (B, F, 3)
     if not bool((touching & (move != 0).any(-1, keepdim=True)).any()):
         return after
@@ -602,21 +648,16 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     feats = torch.cat([h.normalize.denormalize(x0) for h, x0, _ in calls])
     fut = feats[:, PAST:].detach()
     moved = torch.zeros(feats.shape[0], dtype=torch.bool)
-    with torch.enable_grad():
-        for _ in range(c.iterations if c.weights.any() else 0):
-            fut = fut.requires_grad_(True)
-            with section("guidance: energy"):
-                e = energy(first.body, Motion.from_features(fut), points, sdf, holding,
-                           c.weights, scale, c.gap, c.margin, c.reach,
-                           bool(c.whole_body))  # (B,)
-            if not bool((e > 0).any()):  # nothing to lower: no gradient needed
-                fut = fut.detach()
-                break
-            with section("guidance: gradient"):
-                (grad,) = torch.autograd.grad(e.sum(), fut)
-            size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
-            moved |= size > 0
-            fut = (fut - (share * size)[:, None, None] * grad).detach()
+    for _ in range(c.iterations if c.weights.any() else 0):
+        with section("guidance: energy and gradient"):
+            e, grad = energy_and_gradient(first.body, fut, points, sdf, holding, c.weights,
+                                          scale, c.gap, c.margin, c.reach,
+                                          bool(c.whole_body))  # (B,), (B, F, D)
+        if not bool((e > 0).any()):  # nothing to lower
+            break
+        size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
+        moved |= size > 0
+        fut = fut - (share * size)[:, None, None] * grad
     if bool(lift.any()):
         with section("guidance: floor"):
             m = Motion.from_features(fut)

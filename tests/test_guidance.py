@@ -207,6 +207,25 @@ def test_energy_measuring_only_the_points_that_count_is_the_energy_of_every_poin
             assert alone[row] > 0, term
 
 
+def _two_object_scene(body: CapsuleBody, cube, dtype: torch.dtype) -> tuple:
+    """The six-frame scene's two rows perturbed (joints, the object's 6D rotation and
+    translation), the bodies' sizes (1 and 1.1), the cube's points, which row holds (the
+    first), and two objects' grids (the cube for the first row, a smaller box for the
+    second), in ``dtype``."""
+    small = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((HALF, 1.5 * HALF, HALF))),
+                     resolution=40)
+    j, centres = _six_frame_scene(body)
+    g = torch.Generator().manual_seed(5)
+    joints = (j + 0.01 * torch.randn(j.shape, generator=g, dtype=torch.float64)).to(dtype)
+    t = (centres.expand(2, -1, -1)
+         + 0.01 * torch.randn(2, 6, 3, generator=g, dtype=torch.float64)).to(dtype)
+    sixd = (rotations.matrix_to_6d(torch.eye(3, dtype=torch.float64).expand(2, 6, 3, 3))
+            + 0.3 * torch.randn(2, 6, 6, generator=g, dtype=torch.float64)).to(dtype)
+    return (joints, sixd, t, torch.tensor([1.0, 1.1], dtype=dtype),
+            _cube_points().to(dtype).expand(2, -1, -1), torch.tensor([1.0, 0.0], dtype=dtype),
+            [(cube, torch.tensor([0])), (small, torch.tensor([1]))])
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("whole_body", [False, True])
 def test_the_compiled_energy_is_the_torch_formulas(cube, dtype, whole_body):
@@ -218,19 +237,7 @@ def test_the_compiled_energy_is_the_torch_formulas(cube, dtype, whole_body):
     from model import body_kernels
 
     body = CapsuleBody()
-    small = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.box((HALF, 1.5 * HALF, HALF))),
-                     resolution=40)
-    j, centres = _six_frame_scene(body)
-    g = torch.Generator().manual_seed(5)
-    joints = (j + 0.01 * torch.randn(j.shape, generator=g, dtype=torch.float64)).to(dtype)
-    t = (centres.expand(2, -1, -1)
-         + 0.01 * torch.randn(2, 6, 3, generator=g, dtype=torch.float64)).to(dtype)
-    sixd = (rotations.matrix_to_6d(torch.eye(3, dtype=torch.float64).expand(2, 6, 3, 3))
-            + 0.3 * torch.randn(2, 6, 6, generator=g, dtype=torch.float64)).to(dtype)
-    scale = torch.tensor([1.0, 1.1], dtype=dtype)
-    points = _cube_points().to(dtype).expand(2, -1, -1)
-    holding = torch.tensor([1.0, 0.0], dtype=dtype)
-    grids = [(cube, torch.tensor([0])), (small, torch.tensor([1]))]
+    joints, sixd, t, scale, points, holding, grids = _two_object_scene(body, cube, dtype)
     weights = Weights(1.0, 16.0, 1.0, 4.0, 0.5)
 
     def measured(compiled: bool) -> list[torch.Tensor]:
@@ -262,6 +269,49 @@ def test_the_compiled_energy_is_the_torch_formulas(cube, dtype, whole_body):
             alone = energy(body, m, points, grids, holding, _only(**{term: 1.0}), scale,
                            gap=0.0, margin=0.01, reach=0.05, whole_body=whole_body)
             assert float(alone.sum()) > 0, term
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("whole_body", [False, True])
+def test_the_energy_s_gradient_in_the_features_is_autograds(cube, dtype, whole_body):
+    """``energy_and_gradient`` (what guidance's steps call): on the CPU the capsules, the
+    rotation (Gram-Schmidt), the energy and the gradient back to the features are compiled
+    loops (``body_kernels.guidance_energy_features``); they give the torch formulas' energy
+    and autograd's gradient in the features, to float64 and float32 rounding, in each
+    block of them (the joints, the 6D rotation, the translation), on the scene where every
+    term is met, with a tip's direction (the hands past the wrists) moved by the gradient."""
+    from model import body_kernels
+    from model.guidance import energy_and_gradient
+    from model.hoi import HUMAN_DIMS, ROTATION_FEATURES, TRANSLATION_FEATURES
+
+    body = CapsuleBody()
+    joints, sixd, t, scale, points, holding, grids = _two_object_scene(body, cube, dtype)
+    features = torch.cat([joints.flatten(2), sixd, t], -1)
+    weights = Weights(1.0, 16.0, 1.0, 4.0)
+
+    def measured() -> tuple[torch.Tensor, torch.Tensor]:
+        return energy_and_gradient(body, features, points, grids, holding, weights, scale,
+                                   gap=0.0, margin=0.01, reach=0.05, whole_body=whole_body)
+
+    got = measured()
+    body_kernels.enable(False)
+    try:
+        want = measured()
+    finally:
+        body_kernels.enable(True)
+    tight = dtype == torch.float64
+    torch.testing.assert_close(got[0], want[0], rtol=1e-9 if tight else 1e-4, atol=0)
+    assert float(want[0].min()) > 0
+    for name, block in (("joints", slice(0, HUMAN_DIMS)), ("rotation", ROTATION_FEATURES),
+                        ("translation", TRANSLATION_FEATURES)):
+        a, b = got[1][..., block], want[1][..., block]
+        scale_of = float(b.abs().max())
+        assert scale_of > 0, name  # each block's gradient is measured, not zero
+        torch.testing.assert_close(a, b, rtol=0, atol=(1e-9 if tight else 2e-4) * scale_of,
+                                   msg=lambda m, name=name: f"{name}: {m}")
+    # The elbows reach the hands' tips only through their direction: their gradient is met.
+    elbows = [3 * JOINT[n] + i for n in ("l_elbow", "r_elbow") for i in range(3)]
+    assert float(want[1][..., elbows].abs().max()) > 0
 
 
 def _walk(step: float, height: float) -> tuple[torch.Tensor, Motion]:
@@ -744,6 +794,47 @@ def test_carried_hands_move_with_the_pushed_object_and_keep_their_hold():
                                   object_points_world(after, points)).amin(-1)
     assert float(held[0, 0]) < 0.01 and float(left[0, 0]) > 0.04  # kept hold; without, lost
     assert carry_hands(BODY, before, before, points) is before  # no move: itself
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_compiled_hand_surface_distance_is_the_grid_s_least_distance(dtype):
+    """``body_kernels.surface_object_distance`` (what ``hands_touching``, and so the carry
+    and the floor lift, use on the CPU) is, for each hand, the least distance from the
+    points of its capsule's surface grid to the posed object's points, measured directly in
+    float64, clipped at each ceiling; the frames near the hand read below CONTACT, the far
+    one at the ceiling; ``hands_touching`` the same with the loops and the torch formulas."""
+    from model import body_kernels
+    from model.guidance import _RING, hands_touching
+
+    body = CapsuleBody()
+    j, centres = _six_frame_scene(body)
+    g = torch.Generator().manual_seed(2)
+    rot = rotations.sixd_to_matrix(
+        rotations.matrix_to_6d(torch.eye(3, dtype=torch.float64).expand(2, 6, 3, 3))
+        + 0.3 * torch.randn(2, 6, 6, generator=g, dtype=torch.float64))
+    m = Motion(j, rot, centres.expand(2, -1, -1).clone())
+    small = torch.from_numpy(procedural.box_points((0.1, 0.1, 0.1), count=64)).double()[None]
+    points = torch.cat([_cube_points().double()[:, :64], small])  # each row its own object
+    grid = body.surface_grid(m.joints, only=GUIDED_CAPSULES[:2])  # (2, 6, 2S, 3)
+    direct = (grid[..., :, None, :] - object_points_world(m, points)[..., None, :, :]
+              ).norm(dim=-1).amin(-1).unflatten(-1, (2, -1)).amin(-1)  # (2, 6, 2)
+    c = body.capsules(m.joints.to(dtype))
+    for ceiling in (float("inf"), CONTACT, 0.0):
+        got = body_kernels.surface_object_distance(
+            c.a, c.b, c.r, m.object_rotation.to(dtype), m.object_translation.to(dtype),
+            points.to(dtype), GUIDED_CAPSULES[:2], _RING, ceiling)
+        assert got.dtype == dtype and got.shape == (2, 6, 2)
+        torch.testing.assert_close(got.double(), direct.clamp(max=ceiling), rtol=0,
+                                   atol=1e-9 if dtype == torch.float64 else 2e-6)
+    assert (direct < CONTACT).any() and (direct[:, 5] > 1.0).all()  # near, and far
+    low = Motion(*(x.to(dtype) for x in (m.joints, m.object_rotation, m.object_translation)))
+    compiled = hands_touching(body, low, points.to(dtype))
+    body_kernels.enable(False)
+    try:
+        formulas = hands_touching(body, low, points.to(dtype))
+    finally:
+        body_kernels.enable(True)
+    assert torch.equal(compiled, formulas) and torch.equal(compiled, direct < CONTACT)
 
 
 def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
