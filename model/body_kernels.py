@@ -496,17 +496,19 @@ def _surface(a, b, r, fi, k, ring, c, fr, out, first):  # pragma: no cover - com
 
 
 @numba.njit(cache=True, nogil=True)
-def _surface_distance(a, b, r, rot, trans, points, frames, only, ring, ceiling, c, out
-                      ):  # pragma: no cover - compiled
+def _surface_within(a, b, r, rot, trans, points, frames, only, ring, distance, c, out
+                    ):  # pragma: no cover - compiled
     """out (L, A): for each of L = B x ``frames`` frames and each capsule of ``only`` (A,),
-    the least distance from its surface points (``_surface``) to the object's points (B, P, 3)
-    posed by rot (L, 3, 3), trans (L, 3), values above ``ceiling`` read as it (a capsule
-    farther than it from the sphere bounding the posed points is not measured)."""
+    whether one of its surface points (``_surface``) lies within ``distance`` of one of the
+    object's points (B, P, 3) posed by rot (L, 3, 3), trans (L, 3): the first such pair
+    ends the search, and a capsule farther than ``distance`` from the sphere bounding the
+    posed points is not searched."""
     np_, ns = points.shape[1], ring.shape[0] + 2
     seg = np.empty((a.shape[1], 9), dtype=a.dtype)
     wp = np.empty((1, np_, 3), dtype=a.dtype)
     pts = np.empty((ns, 3), dtype=a.dtype)
     fr = np.empty(15, dtype=a.dtype)
+    within = distance * distance
     for fi in range(a.shape[0]):
         row = fi // frames
         for i in range(np_):
@@ -516,40 +518,44 @@ def _surface_distance(a, b, r, rot, trans, points, frames, only, ring, ceiling, 
         cx, cy, cz, reach = _sphere(wp, 0)
         for ai in range(only.shape[0]):
             k = only[ai]
-            out[fi, ai] = ceiling
+            out[fi, ai] = False
             _segments(a, b, r, fi, k, seg, c)
-            if _nearest(cx, cy, cz, seg[k:k + 1], 0, c, c[6])[0] - reach >= ceiling + c[7]:
+            if _nearest(cx, cy, cz, seg[k:k + 1], 0, c, c[6])[0] - reach >= distance + c[7]:
                 continue
             _surface(a, b, r, fi, k, ring, c, fr, pts, 0)
-            best = c[6]
             for s in range(ns):
+                dx, dy, dz = pts[s, 0] - cx, pts[s, 1] - cy, pts[s, 2] - cz
+                if np.sqrt(dx * dx + dy * dy + dz * dz) - reach >= distance + c[7]:
+                    continue  # this point is farther than that from every object point
                 for j in range(np_):
                     dx, dy, dz = pts[s, 0] - wp[0, j, 0], pts[s, 1] - wp[0, j, 1], \
                         pts[s, 2] - wp[0, j, 2]
-                    best = min(best, dx * dx + dy * dy + dz * dz)
-            out[fi, ai] = min(np.sqrt(best), ceiling)
+                    if dx * dx + dy * dy + dz * dz < within:
+                        out[fi, ai] = True
+                        break
+                if out[fi, ai]:
+                    break
 
 
-def surface_object_distance(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor,
-                            rotation: torch.Tensor, translation: torch.Tensor,
-                            points: torch.Tensor, only: Sequence[int], ring: torch.Tensor,
-                            ceiling: float = math.inf) -> torch.Tensor:
-    """The least distance (B, F, A) from each capsule of ``only``'s surface points
-    (``CapsuleBody.surface_grid``'s, ``ring`` (R, 3) then the poles) to the object's points
-    (B, P, 3) posed by rotation (B, F, 3, 3) and translation (B, F, 3), for capsules a, b
-    (B, F, K, 3), r (B, F, K): ``marker_object_distance`` of each capsule's surface grid,
-    least over its points, without the grid; with a ``ceiling`` (m), clipped from above
-    there, the capsules farther than it from the object's bounding sphere not measured."""
+def surface_within(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.Tensor,
+                   translation: torch.Tensor, points: torch.Tensor, only: Sequence[int],
+                   ring: torch.Tensor, distance: float) -> torch.Tensor:
+    """Whether (B, F, A) bool some point of each capsule of ``only``'s surface
+    (``CapsuleBody.surface_grid``'s, ``ring`` (R, 3) then the poles) lies within
+    ``distance`` (m) of one of the object's points (B, P, 3) posed by rotation (B, F, 3, 3)
+    and translation (B, F, 3), for capsules a, b (B, F, K, 3), r (B, F, K): what
+    ``marker_object_distance`` of each capsule's surface grid, least over its points, tells
+    against ``distance``, without the grid, the search ended at the first such pair."""
     bsz, f, k = a.shape[:3]
     dtype = translation.dtype
     c = np.array(_CONSTANTS, dtype=np.float32 if dtype == torch.float32 else np.float64)
-    out = np.empty((bsz * f, len(only)), dtype=c.dtype)
-    _surface_distance(_flat(a, dtype, -1, k, 3), _flat(b, dtype, -1, k, 3),
-                      _flat(r, dtype, -1, k), _flat(rotation, dtype, -1, 3, 3),
-                      _flat(translation, dtype, -1, 3),
-                      _flat(points.expand(bsz, -1, -1), dtype, bsz, -1, 3), f,
-                      np.asarray(only, dtype=np.int64), _flat(ring, dtype, -1, 3),
-                      c[0] + ceiling, c, out)
+    out = np.empty((bsz * f, len(only)), dtype=np.bool_)
+    _surface_within(_flat(a, dtype, -1, k, 3), _flat(b, dtype, -1, k, 3),
+                    _flat(r, dtype, -1, k), _flat(rotation, dtype, -1, 3, 3),
+                    _flat(translation, dtype, -1, 3),
+                    _flat(points.expand(bsz, -1, -1), dtype, bsz, -1, 3), f,
+                    np.asarray(only, dtype=np.int64), _flat(ring, dtype, -1, 3),
+                    c[0] + distance, c, out)
     return torch.from_numpy(out).reshape(bsz, f, len(only))
 
 
@@ -1007,8 +1013,8 @@ def warm() -> float:
         union_sdf_and_capsule(a, b, r, points, ceiling)
         nearest_point_distance(points, points, ceiling)
     nearest_pair(points, points)
-    surface_object_distance(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
-                            torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), 0.05)
+    surface_within(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
+                   torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), 0.05)
     push_out(a, b, r, torch.eye(3)[None], torch.zeros(1, 3), points, 0.01, 2)
     grid = (np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 2, 2), np.zeros(3), np.ones(3),
             np.array([[0.0] * 3, [1.0] * 3]))

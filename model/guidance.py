@@ -300,15 +300,15 @@ def hands_touching(body: CapsuleBody, m: Motion, points: torch.Tensor,
                    scale: torch.Tensor | None = None) -> torch.Tensor:
     """(B, F, 2) bool: whether each hand's surface (left, right: its capsule's surface grid)
     comes within CONTACT of the object's points (B, P, 3) in each frame of m (B, F). On the
-    CPU without gradient, one loop (``body_kernels.surface_object_distance``) that builds no
-    grid and skips a hand farther than CONTACT from the object's bounding sphere."""
+    CPU without gradient, one loop (``body_kernels.surface_within``) that builds no grid,
+    skips a hand farther than CONTACT from the object's bounding sphere and ends a hand's
+    search at its first point that near."""
     hands = GUIDED_CAPSULES[:2]
     c = body.capsules(m.joints, scale)
     if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, m.object_translation, points):
         pts = points if points.ndim == 3 else points[None]
-        return body_kernels.surface_object_distance(
-            c.a, c.b, c.r, m.object_rotation, m.object_translation, pts, hands, _RING,
-            CONTACT) < CONTACT
+        return body_kernels.surface_within(c.a, c.b, c.r, m.object_rotation,
+                                           m.object_translation, pts, hands, _RING, CONTACT)
     grid = body.surface_grid(m.joints, only=hands, capsules=c)  # (B, F, 2S, 3)
     near = marker_object_distance(grid, object_points_world(m, points), CONTACT)
     return near.unflatten(-1, (2, -1)).amin(-1) < CONTACT

@@ -797,12 +797,12 @@ def test_carried_hands_move_with_the_pushed_object_and_keep_their_hold():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_the_compiled_hand_surface_distance_is_the_grid_s_least_distance(dtype):
-    """``body_kernels.surface_object_distance`` (what ``hands_touching``, and so the carry
-    and the floor lift, use on the CPU) is, for each hand, the least distance from the
+def test_the_compiled_hand_surface_test_is_the_grid_s_least_distance(dtype):
+    """``body_kernels.surface_within`` (what ``hands_touching``, and so the carry and the
+    floor lift, use on the CPU) says, for each hand, whether the least distance from the
     points of its capsule's surface grid to the posed object's points, measured directly in
-    float64, clipped at each ceiling; the frames near the hand read below CONTACT, the far
-    one at the ceiling; ``hands_touching`` the same with the loops and the torch formulas."""
+    float64, is below each threshold; some frames are and some are not (the far one never);
+    ``hands_touching`` the same with the loops and the torch formulas."""
     from model import body_kernels
     from model.guidance import _RING, hands_touching
 
@@ -819,14 +819,18 @@ def test_the_compiled_hand_surface_distance_is_the_grid_s_least_distance(dtype):
     direct = (grid[..., :, None, :] - object_points_world(m, points)[..., None, :, :]
               ).norm(dim=-1).amin(-1).unflatten(-1, (2, -1)).amin(-1)  # (2, 6, 2)
     c = body.capsules(m.joints.to(dtype))
-    for ceiling in (float("inf"), CONTACT, 0.0):
-        got = body_kernels.surface_object_distance(
+    # Thresholds between the measured distances (none within float32 rounding of one).
+    levels = direct.flatten().sort().values
+    between = [float(x) for x in 0.5 * (levels[1:] + levels[:-1])
+               if float(x) < 1.0 and float((levels - x).abs().min()) > 1e-5]
+    assert len(between) >= 10
+    for distance in between:
+        got = body_kernels.surface_within(
             c.a, c.b, c.r, m.object_rotation.to(dtype), m.object_translation.to(dtype),
-            points.to(dtype), GUIDED_CAPSULES[:2], _RING, ceiling)
-        assert got.dtype == dtype and got.shape == (2, 6, 2)
-        torch.testing.assert_close(got.double(), direct.clamp(max=ceiling), rtol=0,
-                                   atol=1e-9 if dtype == torch.float64 else 2e-6)
-    assert (direct < CONTACT).any() and (direct[:, 5] > 1.0).all()  # near, and far
+            points.to(dtype), GUIDED_CAPSULES[:2], _RING, distance)
+        assert got.dtype == torch.bool and got.shape == (2, 6, 2)
+        assert torch.equal(got, direct < distance), distance
+    assert (direct < CONTACT).any() and (direct >= CONTACT).any() and (direct[:, 5] > 1).all()
     low = Motion(*(x.to(dtype) for x in (m.joints, m.object_rotation, m.object_translation)))
     compiled = hands_touching(body, low, points.to(dtype))
     body_kernels.enable(False)
