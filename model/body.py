@@ -141,6 +141,8 @@ def skeleton_size(joints: torch.Tensor) -> torch.Tensor:
         return (joints.index_select(-2, child) - joints.index_select(-2, parent)
                 ).norm(dim=-1).sum(-1)
 
+    if joints.ndim == 4 and body_kernels.applies(joints):
+        return body_kernels.skeleton_sizes(joints, _LINKS)
     trunk = chain(_CHAINS[0])
     legs = 0.5 * (chain(_CHAINS[1]) + chain(_CHAINS[2]))
     return (trunk + legs).mean(-1)
@@ -156,6 +158,11 @@ def _links(*names: str) -> tuple[torch.Tensor, torch.Tensor]:
 # once: indexing by a list converts it at every call, a tenth of a forecast's guidance.)
 _CHAINS = (_links("pelvis", "spine1", "spine2", "spine3", "neck", "head"),
            _links("l_hip", "l_knee", "l_ankle"), _links("r_hip", "r_knee", "r_ankle"))
+# The same links for the compiled loop (``body_kernels.skeleton_sizes``): child, parent, and
+# each link's weight (the trunk's 1, each leg's a half).
+_LINKS = (torch.cat([c for c, _ in _CHAINS]).numpy(), torch.cat([p for _, p in _CHAINS]).numpy(),
+          np.concatenate([np.full(len(c), w) for (c, _), w in zip(_CHAINS, (1.0, 0.5, 0.5),
+                                                                  strict=True)]))
 
 
 @dataclass(frozen=True)
@@ -226,7 +233,10 @@ class CapsuleBody:
         """
         assert joints.ndim == 4 and joints.shape[-2:] == (22, 3), joints.shape
         rows, frames = joints.shape[:2]
-        scale = (self.scale(joints) if scale is None else scale)[:, None].expand(rows, frames)
+        scale = self.scale(joints) if scale is None else scale
+        if body_kernels.applies(joints, scale):
+            return Capsules(*body_kernels.capsules(joints, scale, self.tables))
+        scale = scale[:, None].expand(rows, frames)
         root = joints.index_select(-2, self._tip_root_idx)
         d = root - joints.index_select(-2, self._tip_towards_idx)
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)

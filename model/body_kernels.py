@@ -845,37 +845,104 @@ def _energy_arrays(pose: tuple[np.ndarray, ...], bsz: int, f: int, points: torch
 
 
 @numba.njit(cache=True, nogil=True)
+def _frame_capsules(x, fi, s, start, end, tip_root, tip_towards, tip_length, radii, c, a, b, r,
+                    tip):  # pragma: no cover - compiled
+    """Frame fi's capsules from its joints x[fi, :66] (22 x 3) as ``CapsuleBody.capsules``
+    builds them for a body of size s (a capsule k runs from joint start[k] to end[k], a
+    joint or, from 22 on, the tip of end segment end[k] - 22: tip_length[i] x the size
+    beyond its root joint tip_root[i], away from tip_towards[i]): into a, b (L, K, 3), r (L,
+    K); tip (L, T, 4): each tip's direction and the length it was divided by."""
+    nj = 22
+    for ti in range(tip_root.shape[0]):
+        p, q = 3 * tip_root[ti], 3 * tip_towards[ti]
+        dx, dy, dz = (x[fi, p] - x[fi, q], x[fi, p + 1] - x[fi, q + 1],
+                      x[fi, p + 2] - x[fi, q + 2])
+        n = max(np.sqrt(dx * dx + dy * dy + dz * dz), c[4])
+        tip[fi, ti, 0], tip[fi, ti, 1], tip[fi, ti, 2] = dx / n, dy / n, dz / n
+        tip[fi, ti, 3] = n
+    for k in range(start.shape[0]):
+        e = end[k]
+        for i in range(3):
+            a[fi, k, i] = x[fi, 3 * start[k] + i]
+            if e < nj:
+                b[fi, k, i] = x[fi, 3 * e + i]
+            else:
+                ti = e - nj
+                b[fi, k, i] = x[fi, 3 * tip_root[ti] + i] + tip[fi, ti, i] * (
+                    tip_length[ti] * s)
+        r[fi, k] = radii[k] * s
+
+
+@numba.njit(cache=True, nogil=True)
+def _capsules(x, frames, scale, start, end, tip_root, tip_towards, tip_length, radii, c, a, b,
+              r, tip):  # pragma: no cover - compiled
+    """``_frame_capsules`` of L = B x ``frames`` frames of joints x (L, 66), bodies of sizes
+    scale (B,)."""
+    for fi in range(x.shape[0]):
+        _frame_capsules(x, fi, scale[fi // frames], start, end, tip_root, tip_towards,
+                        tip_length, radii, c, a, b, r, tip)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sizes(x, frames, child, parent, weight, out):  # pragma: no cover - compiled
+    """out (B,): ``model.body.skeleton_size`` of B bodies of ``frames`` frames of joints x
+    (L, 66): the mean over frames of the links' lengths (from joint parent[i] to child[i]),
+    each times weight[i]."""
+    for row in range(out.shape[0]):
+        total = 0.0
+        for fi in range(row * frames, (row + 1) * frames):
+            size = 0.0
+            for i in range(child.shape[0]):
+                p, q = 3 * child[i], 3 * parent[i]
+                dx, dy, dz = (x[fi, p] - x[fi, q], x[fi, p + 1] - x[fi, q + 1],
+                              x[fi, p + 2] - x[fi, q + 2])
+                size += weight[i] * np.sqrt(dx * dx + dy * dy + dz * dz)
+            total += size
+        out[row] = total / frames
+
+
+def capsules(joints: torch.Tensor, scale: torch.Tensor, tables: tuple[np.ndarray, ...]
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``model.body.CapsuleBody.capsules`` as one loop: joints (B, F, 22, 3), the bodies'
+    sizes (B,) and the body's ``tables`` -> a, b (B, F, K, 3), r (B, F, K)."""
+    bsz, f = joints.shape[:2]
+    dtype = joints.dtype
+    nd = np.float32 if dtype == torch.float32 else np.float64
+    start, end, tip_root, tip_towards, tip_length, radii = tables
+    k, n = start.shape[0], bsz * f
+    a, b, r = np.empty((n, k, 3), nd), np.empty((n, k, 3), nd), np.empty((n, k), nd)
+    _capsules(_flat(joints, dtype, n, 66), f, _flat(scale, dtype, bsz), start, end, tip_root,
+              tip_towards, tip_length.astype(nd), radii.astype(nd),
+              np.array(_CONSTANTS, dtype=nd), a, b, r,
+              np.empty((n, tip_root.shape[0], 4), nd))
+    return (torch.from_numpy(a).reshape(bsz, f, k, 3), torch.from_numpy(b).reshape(bsz, f, k, 3),
+            torch.from_numpy(r).reshape(bsz, f, k))
+
+
+def skeleton_sizes(joints: torch.Tensor, links: tuple[np.ndarray, ...]) -> torch.Tensor:
+    """``model.body.skeleton_size`` as one loop: joints (B, F, 22, 3) and the links (child,
+    parent, weight) -> (B,)."""
+    bsz, f = joints.shape[:2]
+    dtype = joints.dtype
+    out = np.empty(bsz, np.float32 if dtype == torch.float32 else np.float64)
+    child, parent, weight = links
+    _sizes(_flat(joints, dtype, bsz * f, 66), f, child, parent, weight.astype(out.dtype), out)
+    return torch.from_numpy(out)
+
+
+@numba.njit(cache=True, nogil=True)
 def _pose(x, frames, scale, start, end, tip_root, tip_towards, tip_length, radii, c, a, b, r,
           rot, trans, tip):  # pragma: no cover - compiled
-    """The capsules and the object's pose of L = B x ``frames`` frames of features x (L, D)
-    (the 22 joints, the object's 6D rotation, its translation; ``model.hoi.Motion``), as
-    ``CapsuleBody.capsules`` builds them for bodies of sizes scale (B,) (a capsule k runs
-    from joint start[k] to end[k], a joint or, from 22 on, the tip of end segment
-    end[k] - 22: tip_length[i] x the size beyond its root joint tip_root[i], away from
-    tip_towards[i]) and ``rotations.sixd_to_matrix`` (Gram-Schmidt) the rotation: into a, b
-    (L, K, 3), r (L, K), rot (L, 3, 3), trans (L, 3); tip (L, T, 4): each tip's direction
-    and the length it was divided by, for ``_pose_backward``."""
+    """The capsules (``_frame_capsules``) and the object's pose of L = B x ``frames`` frames
+    of features x (L, D) (the 22 joints, the object's 6D rotation, its translation;
+    ``model.hoi.Motion``) of bodies of sizes scale (B,), the rotation by
+    ``rotations.sixd_to_matrix`` (Gram-Schmidt): into a, b (L, K, 3), r (L, K), rot (L, 3,
+    3), trans (L, 3); tip (L, T, 4): each tip's direction and the length it was divided by,
+    for ``_pose_backward``."""
     nj = 22
     for fi in range(x.shape[0]):
-        s = scale[fi // frames]
-        for ti in range(tip_root.shape[0]):
-            p, q = 3 * tip_root[ti], 3 * tip_towards[ti]
-            dx, dy, dz = (x[fi, p] - x[fi, q], x[fi, p + 1] - x[fi, q + 1],
-                          x[fi, p + 2] - x[fi, q + 2])
-            n = max(np.sqrt(dx * dx + dy * dy + dz * dz), c[4])
-            tip[fi, ti, 0], tip[fi, ti, 1], tip[fi, ti, 2] = dx / n, dy / n, dz / n
-            tip[fi, ti, 3] = n
-        for k in range(start.shape[0]):
-            e = end[k]
-            for i in range(3):
-                a[fi, k, i] = x[fi, 3 * start[k] + i]
-                if e < nj:
-                    b[fi, k, i] = x[fi, 3 * e + i]
-                else:
-                    ti = e - nj
-                    b[fi, k, i] = x[fi, 3 * tip_root[ti] + i] + tip[fi, ti, i] * (
-                        tip_length[ti] * s)
-            r[fi, k] = radii[k] * s
+        _frame_capsules(x, fi, scale[fi // frames], start, end, tip_root, tip_towards,
+                        tip_length, radii, c, a, b, r, tip)
         o = 3 * nj
         x1, y1, z1 = x[fi, o], x[fi, o + 1], x[fi, o + 2]
         n1 = np.sqrt(x1 * x1 + y1 * y1 + z1 * z1)
@@ -1016,15 +1083,17 @@ def warm() -> float:
     surface_within(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
                    torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), 0.05)
     push_out(a, b, r, torch.eye(3)[None], torch.zeros(1, 3), points, 0.01, 2)
+    tables = (np.array([0, 1]), np.array([1, 22]), np.array([1]), np.array([0]),
+              np.array([0.1], dtype=np.float32), np.array([0.05, 0.05], dtype=np.float32))
     grid = (np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 2, 2), np.zeros(3), np.ones(3),
             np.array([[0.0] * 3, [1.0] * 3]))
     guidance_energy(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
                     torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), [grid], [0],
                     torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
+    capsules(torch.zeros(1, 1, 22, 3), torch.ones(1), tables)
+    skeleton_sizes(torch.zeros(1, 1, 22, 3), (np.array([1]), np.array([0]), np.ones(1)))
     features = torch.zeros(1, 1, 75)
     features[..., 66:72] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
-    tables = (np.array([0, 1]), np.array([1, 22]), np.array([1]), np.array([0]),
-              np.array([0.1], dtype=np.float32), np.array([0.05, 0.05], dtype=np.float32))
     guidance_energy_features(features, torch.ones(1), tables, points, [0, 1],
                              torch.zeros(1, 3), [grid], [0], torch.ones(1),
                              (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
