@@ -288,6 +288,34 @@ def test_the_compiled_markers_are_the_torch_formulas(joints, dtype):
     torch.testing.assert_close(body.markers(j, only=only), slow[:, :, only], atol=atol, rtol=0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_capsules_and_sizes_are_the_torch_formulas(joints, dtype):
+    """``CapsuleBody.capsules`` and ``scale`` where no gradient is asked for run compiled
+    loops (``body_kernels.capsules``, ``skeleton_sizes``): the torch formulas' ends, radii
+    and sizes to float rounding, for bodies of three sizes, each size given or from the
+    joints, with an end segment whose direction is degenerate (the left wrist on its elbow)."""
+    body = CapsuleBody()
+    j = torch.cat([_crossed(joints), 0.6 * joints]).to(dtype)  # (4, 20, 22, 3)
+    j[3, 0, JOINT["l_wrist"]] = j[3, 0, JOINT["l_elbow"]]  # a hand's direction of length 0
+    given = torch.tensor([1.0, 0.9, 1.2, 0.6], dtype=dtype)
+    got = [(body.scale(j), body.capsules(j), body.capsules(j, given))]
+    body_kernels.enable(False)
+    try:
+        want = [(body.scale(j), body.capsules(j), body.capsules(j, given))]
+    finally:
+        body_kernels.enable(True)
+    atol = 2e-6 if dtype == torch.float32 else 1e-12
+    (size, free, fixed), (size_, free_, fixed_) = got[0], want[0]
+    torch.testing.assert_close(size, size_, atol=atol, rtol=0)
+    assert float((size_[:3] - size_[3]).abs().min()) > 0.1  # the sizes differ
+    for c, c_ in ((free, free_), (fixed, fixed_)):
+        for x, x_ in ((c.a, c_.a), (c.b, c_.b), (c.r, c_.r)):
+            assert x.shape == x_.shape and x.dtype == dtype
+            torch.testing.assert_close(x, x_, atol=atol, rtol=0)
+    torch.testing.assert_close(fixed.r[:, 0], body.capsules(j[:1], given[:1]).r[0, 0] *
+                               given[:, None] / given[0], atol=atol, rtol=0)
+
+
 def test_the_compiled_markers_move_markers_out_of_a_neighbour(joints):
     """The crossed body's left hand lies in its chest: some of the hand's markers leave
     their own capsule's surface (moved out by the loop) and all lie on or outside the union."""
