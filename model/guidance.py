@@ -144,6 +144,8 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
 
 
 _RING = torch.stack(RING_POINTS, -1)  # (R, 3): each ring point's t, cos, sin
+# The default body, built once: its tables took 0.24 ms to build, once a window before.
+DEFAULT_BODY = CapsuleBody()
 
 
 def energy_and_gradient(body: CapsuleBody, features: torch.Tensor, points: torch.Tensor,
@@ -544,7 +546,7 @@ class GuidanceHook:
     sdf: SDFGrid
     steps: frozenset[int]
     config: GuidanceConfig = field(default_factory=GuidanceConfig)
-    body: CapsuleBody = field(default_factory=CapsuleBody)
+    body: CapsuleBody = field(default_factory=lambda: DEFAULT_BODY)
     applied: list[int] = field(default_factory=list)
     _past_state: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
     # (B, P', 3): the points the settle's push sees (``config.settle_points``; None: ``points``)
@@ -584,7 +586,7 @@ class GuidanceHook:
     def batch_key(self) -> tuple:
         """Hooks that guide together: the same body surface and settings
         (``sampling.BatchedX0Hook``); their objects' grids may differ. (The body by its
-        config: each window's hook builds a body of its own.)"""
+        config: hooks may hold bodies of their own.)"""
         return (self.body.config, self.config, self.points.shape[1:])
 
     @classmethod

@@ -560,9 +560,10 @@ def test_guidance_of_several_requests_at_once_equals_each_alone(cube):
 
 
 def test_the_hooks_of_two_windows_guide_together(cube):
-    """Each window's hook builds a body of its own; hooks of the same settings still share a
-    batch key, so that concurrent windows (other pasts, other objects) guide as one
-    ``guide_many`` (``sampling.apply_hooks`` groups by it), and other settings do not."""
+    """Hooks of the same settings share a batch key, so that concurrent windows (other
+    pasts, other objects) guide as one ``guide_many`` (``sampling.apply_hooks`` groups by
+    it), and other settings do not; the key reads the body's config, not which body object
+    (each window's hook holds the default body, built once, but may hold one of its own)."""
     ball = sdf_grid(ObjectAsset.from_mesh(trimesh.creation.icosphere(radius=0.15)), 40)
     m1, norm, _ = _window(penetrating=True)
     m2, _, _ = _window(penetrating=False)
@@ -571,7 +572,9 @@ def test_the_hooks_of_two_windows_guide_together(cube):
     b = GuidanceMode(ball).hook(norm, m2.frame_slice(0, PAST), _cube_points() * 0.7, schedule)
     other = GuidanceMode(cube, _settings()).hook(norm, m1.frame_slice(0, PAST),
                                                  _cube_points(), schedule)
-    assert a.body is not b.body
+    assert a.body is b.body  # the default body, not one built per window
+    own = dataclasses.replace(a, body=CapsuleBody())
+    assert own.body is not a.body and own.batch_key() == a.batch_key()
     assert a.batch_key() == b.batch_key() != other.batch_key()
 
 
