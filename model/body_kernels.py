@@ -874,6 +874,50 @@ def _frame_capsules(x, fi, s, start, end, tip_root, tip_towards, tip_length, rad
 
 
 @numba.njit(cache=True, nogil=True)
+def _floor_heights(x, frames, scale, floor, tip_root, tip_towards, tip_length, tip_radius, c,
+                   z):  # pragma: no cover - compiled
+    """z (L, 22): ``model.guidance.floor_clamp``'s joint heights of L = B x ``frames`` frames
+    of joints x (L, 66), bodies of sizes scale (B,): each joint raised to its floor height
+    (floor (22,) x the size), then each end segment's root raised by as much as its tip
+    (``_frame_capsules``'s, from the raised joints) lies below its radius (tip_radius x the
+    size); returns whether any height changed."""
+    changed = False
+    for fi in range(x.shape[0]):
+        s = scale[fi // frames]
+        for j in range(22):
+            z[fi, j] = max(x[fi, 3 * j + 2], floor[j] * s)
+        for ti in range(tip_root.shape[0]):
+            p, q = tip_root[ti], tip_towards[ti]
+            dx, dy, dz = (x[fi, 3 * p] - x[fi, 3 * q], x[fi, 3 * p + 1] - x[fi, 3 * q + 1],
+                          z[fi, p] - z[fi, q])
+            n = max(np.sqrt(dx * dx + dy * dy + dz * dz), c[4])
+            tip = z[fi, p] + dz / n * (tip_length[ti] * s)
+            z[fi, p] += max(tip_radius[ti] * s - tip, c[0])
+        for j in range(22):
+            changed = changed or z[fi, j] != x[fi, 3 * j + 2]
+    return changed
+
+
+def floor_heights(joints: torch.Tensor, scale: torch.Tensor, floor: torch.Tensor,
+                  tables: tuple[np.ndarray, ...]) -> torch.Tensor | None:
+    """``model.guidance.floor_clamp``'s joint heights as one loop: joints (B, F, 22, 3), the
+    bodies' sizes (B,), each joint's floor height at the reference size (22,) and the body's
+    ``tables`` -> the heights (B, F, 22), or None where none changed."""
+    bsz, f = joints.shape[:2]
+    dtype = joints.dtype
+    nd = np.float32 if dtype == torch.float32 else np.float64
+    start, end, tip_root, tip_towards, tip_length, radii = tables
+    # Each end segment's radius: that of the capsule that ends at its tip.
+    tip_radius = np.array([radii[list(end).index(22 + i)] for i in range(tip_root.shape[0])],
+                          dtype=nd)
+    z = np.empty((bsz * f, 22), nd)
+    changed = _floor_heights(_flat(joints, dtype, bsz * f, 66), f, _flat(scale, dtype, bsz),
+                             _flat(floor, dtype, 22), tip_root, tip_towards,
+                             tip_length.astype(nd), tip_radius, np.array(_CONSTANTS, dtype=nd), z)
+    return torch.from_numpy(z).reshape(bsz, f, 22) if changed else None
+
+
+@numba.njit(cache=True, nogil=True)
 def _capsules(x, frames, scale, start, end, tip_root, tip_towards, tip_length, radii, c, a, b,
               r, tip):  # pragma: no cover - compiled
     """``_frame_capsules`` of L = B x ``frames`` frames of joints x (L, 66), bodies of sizes
@@ -1091,6 +1135,7 @@ def warm() -> float:
                     torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), [grid], [0],
                     torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
     capsules(torch.zeros(1, 1, 22, 3), torch.ones(1), tables)
+    floor_heights(torch.zeros(1, 1, 22, 3), torch.ones(1), torch.zeros(22), tables)
     skeleton_sizes(torch.zeros(1, 1, 22, 3), (np.array([1]), np.array([0]), np.ones(1)))
     features = torch.zeros(1, 1, 75)
     features[..., 66:72] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])

@@ -343,6 +343,13 @@ def floor_clamp(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None)
     ``scale``: the bodies' sizes; by default these frames' own, as the window's
     plausibility diagnostics measure them."""
     scale = body.scale(m.joints) if scale is None else scale
+    if body_kernels.applies(m.joints, scale):  # the same as one loop
+        heights = body_kernels.floor_heights(m.joints, scale, body.joint_floor(
+            torch.ones(1, dtype=scale.dtype))[0], body.tables)
+        if heights is None:
+            return m
+        return Motion(torch.cat([m.joints[..., :2], heights[..., None]], -1),
+                      m.object_rotation, m.object_translation)
     z = torch.maximum(m.joints[..., 2], body.joint_floor(scale)[:, None])
     # The end segments (the hands past the wrists, the skull) end at a tip, not a joint: a
     # tip below its radius raises its root joint by as much (the segment then tilts up, so

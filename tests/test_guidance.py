@@ -578,6 +578,38 @@ def test_the_hooks_of_two_windows_guide_together(cube):
     assert a.batch_key() == b.batch_key() != other.batch_key()
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_floor_clamp_is_the_torch_formulas(dtype):
+    """``floor_clamp`` on the CPU without gradient runs one loop
+    (``body_kernels.floor_heights``): the torch formulas' heights to float rounding, on
+    bodies of two sizes sunk so that joints and the end segments' tips (the hands, the skull)
+    lie below the floor; a body above it is returned as it is."""
+    from model import body_kernels
+
+    body = CapsuleBody()
+    j = torch.cat([_still(4), _still(4)]).to(dtype)
+    g = torch.Generator().manual_seed(4)
+    j = j + 0.1 * torch.randn(j.shape, generator=g).to(dtype)
+    j[..., 2] -= torch.linspace(0.0, 1.7, 4, dtype=dtype)[:, None]  # frame 3 head down
+    scale = torch.tensor([1.0, 0.8], dtype=dtype)
+    m = Motion(j, torch.eye(3, dtype=dtype).expand(2, 4, 3, 3), torch.zeros(2, 4, 3, dtype=dtype))
+    got = floor_clamp(body, m, scale)
+    body_kernels.enable(False)
+    try:
+        want = floor_clamp(body, m, scale)
+        high = Motion(j + torch.tensor([0.0, 0.0, 3.0], dtype=dtype), m.object_rotation,
+                      m.object_translation)
+        assert floor_clamp(body, high, scale) is high
+    finally:
+        body_kernels.enable(True)
+    torch.testing.assert_close(got.joints, want.joints, rtol=0,
+                               atol=1e-6 if dtype == torch.float32 else 1e-12)
+    raised = want.joints[..., 2] - j[..., 2]
+    tips = [JOINT[n] for n in ("l_wrist", "r_wrist", "head")]
+    assert (raised > 0).any() and (raised == 0).any() and (raised[..., tips] > 0).any()
+    assert floor_clamp(body, high, scale) is high
+
+
 def test_floor_clamp_raises_only_the_sunken_joints_and_moves_each_towards_the_truth():
     truth = _still(3)
     truth[..., 2] += float(ground_penetration(BODY, Motion(
