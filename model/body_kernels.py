@@ -501,8 +501,8 @@ def _surface_within(a, b, r, rot, trans, points, frames, only, ring, distance, c
     """out (L, A): for each of L = B x ``frames`` frames and each capsule of ``only`` (A,),
     whether one of its surface points (``_surface``) lies within ``distance`` of one of the
     object's points (B, P, 3) posed by rot (L, 3, 3), trans (L, 3): the first such pair
-    ends the search, and a capsule farther than ``distance`` from the sphere bounding the
-    posed points is not searched."""
+    ends the search; a capsule farther than ``distance`` from the sphere bounding the posed
+    points is not searched, nor an object point farther than that from the capsule."""
     np_, ns = points.shape[1], ring.shape[0] + 2
     seg = np.empty((a.shape[1], 9), dtype=a.dtype)
     wp = np.empty((1, np_, 3), dtype=a.dtype)
@@ -523,11 +523,13 @@ def _surface_within(a, b, r, rot, trans, points, frames, only, ring, distance, c
             if _nearest(cx, cy, cz, seg[k:k + 1], 0, c, c[6])[0] - reach >= distance + c[7]:
                 continue
             _surface(a, b, r, fi, k, ring, c, fr, pts, 0)
-            for s in range(ns):
-                dx, dy, dz = pts[s, 0] - cx, pts[s, 1] - cy, pts[s, 2] - cz
-                if np.sqrt(dx * dx + dy * dy + dz * dz) - reach >= distance + c[7]:
-                    continue  # this point is farther than that from every object point
-                for j in range(np_):
+            for j in range(np_):
+                # The surface points lie on the capsule: none is nearer to an object point
+                # outside it than the capsule itself.
+                if _nearest(wp[0, j, 0], wp[0, j, 1], wp[0, j, 2], seg[k:k + 1], 0, c,
+                            c[6])[0] >= distance + c[7]:
+                    continue
+                for s in range(ns):
                     dx, dy, dz = pts[s, 0] - wp[0, j, 0], pts[s, 1] - wp[0, j, 1], \
                         pts[s, 2] - wp[0, j, 2]
                     if dx * dx + dy * dy + dz * dz < within:

@@ -631,6 +631,15 @@ def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> 
     return out
 
 
+def _placed(features: torch.Tensor, m: Motion) -> torch.Tensor:
+    """``features`` (B, F, D) with the joints' and the object translation's features those
+    of m (B, F); the rotation's as they were."""
+    out = features.clone()
+    out[..., :HUMAN_DIMS] = m.joints.flatten(2)
+    out[..., TRANSLATION_FEATURES] = m.object_translation
+    return out
+
+
 def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
     first = calls[0][0]
     c = first.config  # every hook's (their batch key)
@@ -667,29 +676,34 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
         size = e / grad.pow(2).sum((1, 2)).clamp_min(1e-12)  # (B,); 0 where e is
         moved |= size > 0
         fut = fut - (share * size)[:, None, None] * grad
+    # The floor and the push move the joints and the object's translation, never its
+    # rotation: one Motion for both, and only those features written back.
+    m = Motion.from_features(fut) if bool(lift.any() or push.any()) else None
     if bool(lift.any()):
+        assert m is not None
         with section("guidance: floor"):
-            m = Motion.from_features(fut)
             lifted = (floor_clamp(first.body, m) if c.floor == 3 else
                       floor_lift(first.body, m, points, scale, hold=c.floor == 2))
             if lifted is not m:
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
                 moved |= changed
-                fut = torch.where(changed[:, None, None], lifted.to_features(), fut)
+                m = Motion(torch.where(changed[:, None, None, None], lifted.joints, m.joints),
+                           m.object_rotation,
+                           torch.where(changed[:, None, None], lifted.object_translation,
+                                       m.object_translation))
+                fut = _placed(fut, m)
     if bool(push.any()):
-        m = Motion.from_features(fut)
+        assert m is not None
         pushed = push_and_carry(first.body, m, points, c, scale)
         if pushed is not m:
             changed = push & (pushed.object_translation != m.object_translation
                               ).flatten(1).any(1)
             moved |= changed
-            # Only the translation's and the joints' features: the rotation's stay as
-            # they were.
-            fut = fut.clone()
-            fut[..., TRANSLATION_FEATURES] = torch.where(
-                changed[:, None, None], pushed.object_translation, m.object_translation)
-            fut[..., :HUMAN_DIMS] = torch.where(
-                changed[:, None, None], pushed.joints.flatten(2), m.joints.flatten(2))
+            fut = _placed(fut, Motion(
+                torch.where(changed[:, None, None, None], pushed.joints, m.joints),
+                m.object_rotation,
+                torch.where(changed[:, None, None], pushed.object_translation,
+                            m.object_translation)))
     out = []
     start = 0
     for (h, x0, info), n in zip(calls, sizes, strict=True):
