@@ -331,6 +331,11 @@ def nearest_pair(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.
     _nearest_pair(xs, ys, out, which)
     return torch.from_numpy(out).reshape(lead), torch.from_numpy(which).reshape(lead)
 
+# m: the push measures each point's distance to the body up to this far beyond its margin, so
+# that the later steps need not measure the points it leaves out (``_push_out``).
+_PUSH_SLACK = 0.03
+
+
 @numba.njit(cache=True, nogil=True)
 def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragma: no cover
     """out (L, 3): frame l's object translation after up to ``iterations`` damped
@@ -343,25 +348,37 @@ def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragm
     world = np.empty((1, points.shape[1], 3), dtype=a.dtype)
     pick = np.empty(a.shape[1], dtype=np.int64)
     step = np.empty(3, dtype=a.dtype)
+    # Each point's distance to the body when last measured (below margin + _PUSH_SLACK; at
+    # least that otherwise) plus how far the object had moved by then: the object moves
+    # rigidly and the body's distance changes no faster than the point moves, so a point
+    # whose bound, less the distance moved since, is not below the margin cannot be nearer
+    # than it, and is not measured again.
+    bound = np.empty(points.shape[1], dtype=np.float64)
+    slack = margin + _PUSH_SLACK
     moved = False
     for f in range(a.shape[0]):
         for k in range(a.shape[1]):
             _segments(a, b, r, f, k, seg, c)
         tx, ty, tz = trans[f, 0], trans[f, 1], trans[f, 2]
+        bound[:] = -np.inf
+        travelled = 0.0
         for _ in range(iterations):
             for i in range(points.shape[1]):
                 px, py, pz = points[f, i, 0], points[f, i, 1], points[f, i, 2]
                 world[0, i, 0] = rot[f, 0, 0] * px + rot[f, 0, 1] * py + rot[f, 0, 2] * pz + tx
                 world[0, i, 1] = rot[f, 1, 0] * px + rot[f, 1, 1] * py + rot[f, 1, 2] * pz + ty
                 world[0, i, 2] = rot[f, 2, 0] * px + rot[f, 2, 1] * py + rot[f, 2, 2] * pz + tz
-            n = _near(seg, near, pick, world, 0, margin, c)
+            n = _near(seg, near, pick, world, 0, slack, c)
             if n == 0:
                 break
             # J^T J and J^T r over the points nearer than the margin, each along its normal.
             xx = xy = xz = yy = yz = zz = gx = gy = gz = most = 0.0
             for i in range(points.shape[1]):
+                if bound[i] - travelled >= margin + c[7]:
+                    continue
                 d, ox, oy, oz, _ = _nearest(world[0, i, 0], world[0, i, 1], world[0, i, 2],
-                                            near[:n], 0, c, margin)
+                                            near[:n], 0, c, slack)
+                bound[i] = d + travelled
                 short = margin - d
                 if not short > c[0]:
                     continue
@@ -392,6 +409,7 @@ def _push_out(a, b, r, rot, trans, points, margin, iterations, c, out):  # pragm
             scale = min(most / max(np.sqrt(sx * sx + sy * sy + sz * sz), 1e-12), 1.0)
             step[0], step[1], step[2] = sx * scale, sy * scale, sz * scale  # to the float type
             tx, ty, tz = tx + step[0], ty + step[1], tz + step[2]
+            travelled += np.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
             moved = True
         out[f, 0], out[f, 1], out[f, 2] = tx, ty, tz
     return moved
