@@ -210,6 +210,7 @@ class CapsuleBody:
         self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
         self._marker_s = torch.tensor([m[2] for m in MARKERS])
         self._marker_dir = torch.tensor([m[3] for m in MARKERS])
+        self._marker_tables: dict[tuple[int, ...], tuple[torch.Tensor, ...]] = {}
         # Each joint's largest radius over the capsules that end at it (``joint_floor``).
         height = [0.0] * len(JOINT)
         for start, end, r in zip(self._start, self._end, self._radii.tolist(), strict=True):
@@ -272,18 +273,16 @@ class CapsuleBody:
         each as the whole set would place it)."""
         c = self.capsules(joints, scale) if capsules is None else capsules
         yaw = heading(joints)  # (B, T)
-        pick = slice(None) if only is None else only
+        bone, s, local = self._marker_table(only)
         if body_kernels.applies(joints, c.a, c.b, c.r):
-            return body_kernels.place_markers(c.a, c.b, c.r, yaw, self._marker_bone[pick],
-                                              self._marker_s[pick], self._marker_dir[pick],
-                                              MOVED)
+            return body_kernels.place_markers(c.a, c.b, c.r, yaw, bone, s, local, MOVED)
         fwd = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
         up = torch.zeros_like(fwd)
         up[..., 2] = 1.0
         left = torch.linalg.cross(up, fwd)
-        bone = self._marker_bone[pick].to(joints.device)
-        s = self._marker_s[pick].to(joints)
-        local = self._marker_dir[pick].to(joints)
+        bone = bone.to(joints.device)
+        s = s.to(joints)
+        local = local.to(joints)
         d = (local[:, 0, None] * fwd[..., None, :] + local[:, 1, None] * left[..., None, :]
              + local[:, 2, None] * up[..., None, :])  # (B, T, M, 3)
         a, b, r = c.a[..., bone, :], c.b[..., bone, :], c.r[..., bone]
@@ -309,6 +308,20 @@ class CapsuleBody:
             depth, normal = capsule_sdf_and_normal(sub, m[moved][:, None])
             m = m.index_put(moved, m[moved] - depth[:, 0].clamp(max=0.0)[:, None] * normal[:, 0])
         return m
+
+    def _marker_table(self, only: list[int] | None
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The markers' bones, places and directions, of ``only`` (kept per subset: indexing
+        by a list converts it at every call)."""
+        if only is None:
+            return self._marker_bone, self._marker_s, self._marker_dir
+        key = tuple(only)
+        table = self._marker_tables.get(key)
+        if table is None:
+            pick = torch.tensor(key, dtype=torch.long)
+            table = self._marker_tables[key] = (self._marker_bone[pick], self._marker_s[pick],
+                                                self._marker_dir[pick])
+        return table
 
     def surface_grid(self, joints: torch.Tensor, scale: torch.Tensor | None = None,
                      only: list[int] | None = None, *,
