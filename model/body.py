@@ -210,7 +210,8 @@ class CapsuleBody:
         self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
         self._marker_s = torch.tensor([m[2] for m in MARKERS])
         self._marker_dir = torch.tensor([m[3] for m in MARKERS])
-        self._marker_tables: dict[tuple[int, ...], tuple[torch.Tensor, ...]] = {}
+        self._marker_tables: dict[tuple[int, ...],
+                                  tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         # Each joint's largest radius over the capsules that end at it (``joint_floor``).
         height = [0.0] * len(JOINT)
         for start, end, r in zip(self._start, self._end, self._radii.tolist(), strict=True):
