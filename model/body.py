@@ -196,16 +196,15 @@ class CapsuleBody:
         self._tip_root = [JOINT[root] for root, _, _ in END_SEGMENTS.values()]
         self._tip_towards = [JOINT[towards] for _, towards, _ in END_SEGMENTS.values()]
         self._tip_length = torch.tensor([length for _, _, length in END_SEGMENTS.values()])
-        # The same as index tensors, for ``capsules`` (made once, not at every call).
-        self._start_idx, self._end_idx, self._tip_root_idx, self._tip_towards_idx = (
-            torch.tensor(i) for i in (self._start, self._end, self._tip_root,
-                                      self._tip_towards))
         # The capsules' construction as arrays, for the compiled loops that build them
-        # (``body_kernels.guidance_energy_features``): start, end, tip root, tip towards, tip
+        # (``body_kernels.capsules`` and the like): start, end, tip root, tip towards, tip
         # length, radius at the reference size.
         self.tables = (*(np.asarray(i, dtype=np.int64) for i in (
             self._start, self._end, self._tip_root, self._tip_towards)),
             self._tip_length.numpy(), self._radii.numpy())
+        # The same indices as tensors, for the torch formulas (made once, not at every call).
+        self._start_idx, self._end_idx, self._tip_root_idx, self._tip_towards_idx = (
+            torch.from_numpy(i) for i in self.tables[:4])
         # The marker table as tensors: each marker's bone, place along it, direction.
         self._marker_bone = torch.tensor([BONE[m[1]] for m in MARKERS])
         self._marker_s = torch.tensor([m[2] for m in MARKERS])

@@ -514,6 +514,16 @@ def _surface(a, b, r, fi, k, ring, c, fr, out, first):  # pragma: no cover - com
 
 
 @numba.njit(cache=True, nogil=True)
+def _posed(rot, trans, points, fi, row, wp):  # pragma: no cover - compiled
+    """Row ``row``'s object points (B, P, 3) posed by frame fi's rotation rot (L, 3, 3) and
+    translation trans (L, 3) into wp[0] (``object_points_world``)."""
+    for i in range(points.shape[1]):
+        for j in range(3):
+            wp[0, i, j] = (rot[fi, j, 0] * points[row, i, 0] + rot[fi, j, 1] * points[row, i, 1]
+                           + rot[fi, j, 2] * points[row, i, 2]) + trans[fi, j]
+
+
+@numba.njit(cache=True, nogil=True)
 def _surface_within(a, b, r, rot, trans, points, frames, only, ring, distance, c, out
                     ):  # pragma: no cover - compiled
     """out (L, A): for each of L = B x ``frames`` frames and each capsule of ``only`` (A,),
@@ -528,11 +538,7 @@ def _surface_within(a, b, r, rot, trans, points, frames, only, ring, distance, c
     fr = np.empty(15, dtype=a.dtype)
     within = distance * distance
     for fi in range(a.shape[0]):
-        row = fi // frames
-        for i in range(np_):
-            for j in range(3):
-                wp[0, i, j] = (rot[fi, j, 0] * points[row, i, 0] + rot[fi, j, 1] * points[row, i, 1]
-                               + rot[fi, j, 2] * points[row, i, 2]) + trans[fi, j]
+        _posed(rot, trans, points, fi, fi // frames, wp)
         cx, cy, cz, reach = _sphere(wp, 0)
         for ai in range(only.shape[0]):
             k = only[ai]
@@ -609,11 +615,7 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, 
     gq = np.empty(3, dtype=dt)
     for fi in range(nl):
         row = fi // frames
-        # The object's points posed (``object_points_world``).
-        for i in range(np_):
-            for j in range(3):
-                wp[0, i, j] = (rot[fi, j, 0] * points[row, i, 0] + rot[fi, j, 1] * points[row, i, 1]
-                               + rot[fi, j, 2] * points[row, i, 2]) + trans[fi, j]
+        _posed(rot, trans, points, fi, row, wp)
         # Ground: each capsule's depth below the floor.
         if w[2] != c[0]:
             for k in range(nk):

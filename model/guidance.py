@@ -112,13 +112,8 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     if grids is not None and body_kernels.compiled(m.joints, m.object_rotation, points):
         total = _CompiledEnergy.apply(
             c.a, c.b, c.r, m.object_rotation, m.object_translation,
-            (points.expand(m.joints.shape[0], -1, -1) if points.ndim == 3 else
-             points[None].expand(m.joints.shape[0], -1, -1),
-             WHOLE_BODY if whole_body else GUIDED_CAPSULES,
-             _RING, *grids, holding,
-             (weights.body_into_object, weights.object_into_body, weights.ground,
-              weights.contact), margin, gap, reach,
-             bool(weights.contact) and (reach > 0 or bool(holding.any()))))
+            _compiled_terms(points, m.joints.shape[0], grids, holding, weights, gap, margin,
+                            reach, whole_body))
         if weights.skating:
             total = total + weights.skating * skating_energy(m)
         return total
@@ -165,12 +160,8 @@ def energy_and_gradient(body: CapsuleBody, features: torch.Tensor, points: torch
     if grids is not None and not weights.skating and body_kernels.compiled(features, points):
         return body_kernels.guidance_energy_features(
             features, scale, body.tables,
-            points.expand(features.shape[0], -1, -1) if points.ndim == 3 else
-            points[None].expand(features.shape[0], -1, -1),
-            WHOLE_BODY if whole_body else GUIDED_CAPSULES, _RING, *grids, holding,
-            (weights.body_into_object, weights.object_into_body, weights.ground,
-             weights.contact), margin, gap, reach,
-            bool(weights.contact) and (reach > 0 or bool(holding.any())))
+            *_compiled_terms(points, features.shape[0], grids, holding, weights, gap, margin,
+                             reach, whole_body))
     with torch.enable_grad():
         leaf = features.detach().requires_grad_(True)
         e = energy(body, Motion.from_features(leaf), points, sdf, holding, weights, scale,
@@ -179,6 +170,22 @@ def energy_and_gradient(body: CapsuleBody, features: torch.Tensor, points: torch
             return e.detach(), torch.zeros_like(features)
         (grad,) = torch.autograd.grad(e.sum(), leaf)
     return e.detach(), grad
+
+
+def _compiled_terms(points: torch.Tensor, rows: int,
+                    grids: tuple[list[tuple[np.ndarray, ...]], list[int]],
+                    holding: torch.Tensor, weights: Weights, gap: float, margin: float,
+                    reach: float, whole_body: bool) -> tuple:
+    """The compiled energy's arguments after the body's pose (``body_kernels.guidance_energy``
+    and ``guidance_energy_features``), from ``energy``'s: each of the ``rows`` rows' object
+    points (B, P, 3), the capsules kept out of the object, the surface ring, the grids
+    (``_stacked_grids``), which rows hold, the four weights, the margin, gap and reach, and
+    whether the contact term is measured at all."""
+    return ((points if points.ndim == 3 else points[None]).expand(rows, -1, -1),
+            WHOLE_BODY if whole_body else GUIDED_CAPSULES, _RING, *grids, holding,
+            (weights.body_into_object, weights.object_into_body, weights.ground,
+             weights.contact), margin, gap, reach,
+            bool(weights.contact) and (reach > 0 or bool(holding.any())))
 
 
 class _CompiledEnergy(torch.autograd.Function):
@@ -631,6 +638,16 @@ def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> 
     return out
 
 
+def _chosen(rows: torch.Tensor, new: Motion, old: Motion) -> Motion:
+    """The joints and the object's translation of ``new`` (B, F) in the rows (B,) bool
+    marks, of ``old`` in the others; ``old``'s rotation (the floor and the push never move
+    it)."""
+    return Motion(torch.where(rows[:, None, None, None], new.joints, old.joints),
+                  old.object_rotation,
+                  torch.where(rows[:, None, None], new.object_translation,
+                              old.object_translation))
+
+
 def _placed(features: torch.Tensor, m: Motion) -> torch.Tensor:
     """``features`` (B, F, D) with the joints' and the object translation's features those
     of m (B, F); the rotation's as they were."""
@@ -687,10 +704,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
             if lifted is not m:
                 changed = lift & (lifted.joints != m.joints).flatten(1).any(1)
                 moved |= changed
-                m = Motion(torch.where(changed[:, None, None, None], lifted.joints, m.joints),
-                           m.object_rotation,
-                           torch.where(changed[:, None, None], lifted.object_translation,
-                                       m.object_translation))
+                m = _chosen(changed, lifted, m)
                 fut = _placed(fut, m)
     if bool(push.any()):
         assert m is not None
@@ -699,11 +713,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
             changed = push & (pushed.object_translation != m.object_translation
                               ).flatten(1).any(1)
             moved |= changed
-            fut = _placed(fut, Motion(
-                torch.where(changed[:, None, None, None], pushed.joints, m.joints),
-                m.object_rotation,
-                torch.where(changed[:, None, None], pushed.object_translation,
-                            m.object_translation)))
+            fut = _placed(fut, _chosen(changed, pushed, m))
     out = []
     start = 0
     for (h, x0, info), n in zip(calls, sizes, strict=True):
