@@ -70,6 +70,13 @@ SHIPPED_ENV = {"INTERDIFF_DIFFUSION_CHECKPOINT": str(ROOT / "checkpoints" / "dif
                "INTERDIFF_SDF_RESOLUTION": "64", "INTERDIFF_SURFACE_POINTS": "2048"}
 
 
+def in_flight(url: str) -> float:
+    """The prediction requests a service has admitted and not yet finished (its metrics page)."""
+    text = httpx.get(f"{url}/metrics").text
+    line = next(ln for ln in text.splitlines() if ln.startswith("interdiff_requests_in_flight"))
+    return float(line.split()[-1])
+
+
 class Service:
     def __init__(self, tmp: Path, **env: str) -> None:
         tmp.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,7 @@ from interdiff_client import (
     read_omomo,
 )
 from interdiff_client.forecast import Forecast
-from tests.servers import ROOT, RedisServer, Service
+from tests.servers import ROOT, RedisServer, Service, in_flight
 
 TAKE = "omomo/sequences/sub8_largebox_000.pt"
 MESH = "omomo/objects/largebox/largebox.obj"
@@ -118,7 +118,11 @@ def test_full_queue_is_retried_until_it_frees(tmp_path, past, transport, caplog)
             long = threading.Thread(target=c.predict, args=(past, obj),
                                     kwargs={"horizon": 200, "steps": 50, "samples": 4})
             long.start()
-            time.sleep(0.3)
+            # Sent only once the long one is admitted (a fixed sleep raced it on a fast machine).
+            end = time.monotonic() + 30
+            while in_flight(s.url) < 1 and long.is_alive() and time.monotonic() < end:
+                time.sleep(0.01)
+            assert in_flight(s.url) == 1, "the long request was never seen admitted"
             with caplog.at_level(logging.INFO, "interdiff_client.client"):
                 f = c.predict(past, obj, horizon=5, steps=2)
             long.join()

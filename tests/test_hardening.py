@@ -31,7 +31,7 @@ from service.errors import OutOfRange
 from service.grpc_gen.interdiff.v1 import interdiff_pb2 as pb
 from service.grpc_gen.interdiff.v1 import interdiff_pb2_grpc as pb_grpc
 from service.settings import Settings
-from tests.servers import RedisServer, Service, tiny_checkpoint, tiny_corrector
+from tests.servers import RedisServer, Service, in_flight, tiny_checkpoint, tiny_corrector
 
 KEY = "k-hardening"
 AUTH = {"authorization": f"Bearer {KEY}"}
@@ -73,12 +73,6 @@ def glb(doc: dict) -> bytes:
     js += b" " * (-len(js) % 4)
     return struct.pack("<4sII", b"glTF", 2, 20 + len(js)) + struct.pack("<II", len(js),
                                                                          0x4E4F534A) + js
-
-
-def in_flight(url: str) -> float:
-    text = httpx.get(f"{url}/metrics").text
-    line = next(ln for ln in text.splitlines() if ln.startswith("interdiff_requests_in_flight"))
-    return float(line.split()[-1])
 
 
 # 1. Bad input gives a 4xx naming the field, never a 500.
