@@ -116,7 +116,8 @@ def test_full_queue_is_retried_until_it_frees(tmp_path, past, transport, caplog)
                     retries=30) as c:
             obj = c.register_object(np.eye(4, 3))["object_id"]
             long = threading.Thread(target=c.predict, args=(past, obj),
-                                    kwargs={"horizon": 200, "steps": 50, "samples": 4})
+                                    kwargs={"horizon": 200, "steps": 100, "samples": 4,
+                                            "sampler": "ddpm"})  # every step run: ~1.4 s
             long.start()
             # Sent only once the long one is admitted (a fixed sleep raced it on a fast machine).
             end = time.monotonic() + 30
