@@ -15,6 +15,7 @@ recipe do, beyond the crossval table.
     python bench/diagnose.py horizon --runs runs/crossval/w192 --folds 0 1  # a direct 100 frames
     python bench/diagnose.py blend --runs runs/crossval/w192  # the blend as served, settle
     python bench/diagnose.py mix --runs runs/crossval/w192  # the blend's ensemble and span
+    python bench/diagnose.py direct --ensemble 1 3 5  # the direct forecaster alone, its recipe
 
 The fold models come from ``python -m model crossval --name residual ...`` (``--runs``).
 Errors in mm; windows every 20 frames on fold 0, every 10 over the folds; seeded.
@@ -552,6 +553,46 @@ def mix_probe(args) -> None:
                   flush=True)
 
 
+def direct_probe(args) -> None:
+    """The direct forecaster alone (no fold diffusion model needed), trained per fold on the
+    fold's train sequences as the horizon probe trains it, under each ``--direct-variants``
+    (comma-separated ``HorizonTrainConfig`` / ``HorizonConfig`` overrides; empty: the served
+    recipe) and as the mean of ``--ensemble`` of them (training seeds 0 ... n - 1, as the mix
+    probe averages them), on the fold's held-out 100-frame windows (every 30 frames);
+    MPJPE-H / Trans. Err. mm (the ratio to the better of zero and constant velocity), at 100
+    frames and over the first 25 of them."""
+    import dataclasses
+
+    from model.nets.horizon import HorizonConfig
+    from model.training.horizon import HorizonTrainConfig, train_horizon
+
+    takes = load_takes(args)
+    nets = {f.name for f in dataclasses.fields(HorizonConfig)}
+    for k in args.folds:
+        split = data_split(args.data, 4, k)
+        past, fut, _, _ = probe_windows(args, takes, k, 100, 30)
+        base = baseline_mm(past, fut)
+        cells = []
+        for spec in args.direct_variants:
+            pairs = dict(kv.split("=") for kv in spec.split(",") if kv)
+            net = {k: type(getattr(HorizonConfig(), k))(v) for k, v in pairs.items() if k in nets}
+            train = {k: type(getattr(HorizonTrainConfig(), k))(v) for k, v in pairs.items()
+                     if k not in nets}
+            forecasts = [train_horizon(args.data, split, HorizonConfig(**net),
+                                       HorizonTrainConfig(**{**train, "seed": s}))
+                         .forecast(past, 100) for s in range(max(args.ensemble))]
+            for n in args.ensemble:
+                mean = forecasts[0]
+                for i in range(1, n):  # the running mean (rotations: the nearest to it)
+                    mean = blend(mean, forecasts[i], torch.full((100,), 1.0 / (i + 1)))
+                j, t = errors_mm(mean, fut)
+                j25, _ = errors_mm(mean.frame_slice(0, 25), fut.frame_slice(0, 25))
+                cells.append(f"{spec or 'served'} x{n}: {j:.1f} / {t:.1f} ({j / base:.3f}), "
+                             f"first 25 {j25:.1f}")
+            print(f"fold {k}, 100 frames, {len(past.joints)} windows: " + "; ".join(cells),
+                  flush=True)
+
+
 def re_anchored(rollout: Motion, blended: Motion, direct, weight: torch.Tensor,
                 anchors: list[int], past: Motion) -> Motion:
     """``blended``, the ramp blend (``weight``) of ``rollout`` (B, T) toward ``direct``'s
@@ -692,7 +733,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("probe", choices=["damping", "still", "low-noise", "sampling", "folds",
                                      "hold", "ground", "mirror", "seeds", "hedge", "horizon",
-                                     "blend", "joins", "long-joins", "mix"])
+                                     "blend", "joins", "long-joins", "mix", "direct"])
     p.add_argument("--data", type=Path, default=default_data_root())
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "crossval" / "residual")
     p.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2, 3],
@@ -722,13 +763,16 @@ def main() -> None:
     p.add_argument("--pose-spans", type=int, nargs="*", default=[],
                    help="the mix probe's ramp spans for the pose (the joints relative to the "
                    "pelvis; the pelvis and the object keep --spans'), each beside every span")
+    p.add_argument("--direct-variants", nargs="+", default=[""],
+                   help="the direct probe's recipes, each comma-separated KEY=VALUE overrides "
+                   "of HorizonTrainConfig and HorizonConfig (empty: the served one)")
     args = p.parse_args()
     torch.manual_seed(0)
     {"damping": damping, "still": still, "low-noise": low_noise, "sampling": sampling,
      "folds": folds, "hold": hold, "ground": ground, "mirror": mirror_probe,
      "seeds": seeds_probe, "hedge": hedge_probe,
      "horizon": horizon_probe, "blend": blend_probe, "joins": joins,
-     "long-joins": long_joins, "mix": mix_probe}[args.probe](args)
+     "long-joins": long_joins, "mix": mix_probe, "direct": direct_probe}[args.probe](args)
 
 
 if __name__ == "__main__":
