@@ -126,6 +126,7 @@ SURFACE_PER_CAPSULE = len(_RING_T) * len(_RING_ANGLES) + 2
 # compiled energy lays them out the same).
 RING_POINTS = (_RING_T.double()[:, None].expand(-1, len(_RING_ANGLES)).reshape(-1),
                *(f(_RING_ANGLES.double()).repeat(len(_RING_T)) for f in (torch.cos, torch.sin)))
+RING_TABLE = torch.stack(RING_POINTS, -1)  # (R, 3): each ring point's t, cos, sin (the loops')
 MARKER_NAMES = tuple(m[0] for m in MARKERS)
 NUM_MARKERS = len(MARKERS)
 assert NUM_MARKERS == 67, NUM_MARKERS

@@ -586,6 +586,80 @@ def surface_within(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: 
 
 
 @numba.njit(cache=True, nogil=True)
+def _body_inside(a, b, r, rot, trans, ring, vals, lo, hi, box, sphere, hand, c, depth, count,
+                 hands):  # pragma: no cover - compiled
+    """For each of L frames: the deepest of the capsules' surface points (``_surface``)
+    inside the object (its SDF grid vals (n, n, n) over [lo, hi], read as ``SDFGrid.query``
+    reads it, only at points whose clamp into the grid lies in box (2, 3), the grid's
+    negative part) into depth (L,), how many lie inside into count (L,), and how many of them
+    are on a capsule that ``hand`` (K,) marks into hands (L,). The object's pose rot (L, 3,
+    3), trans (L, 3); a capsule farther than sphere (4,: the object-frame centre and radius of
+    a ball holding box) from the ball is not sampled: none of its points can read below 0."""
+    ns = ring.shape[0] + 2
+    seg = np.empty((a.shape[1], 9), dtype=a.dtype)
+    pts = np.empty((ns, 3), dtype=a.dtype)
+    fr = np.empty(15, dtype=a.dtype)
+    for fi in range(a.shape[0]):
+        depth[fi], count[fi], hands[fi] = c[0], 0, 0
+        cx = (rot[fi, 0, 0] * sphere[0] + rot[fi, 0, 1] * sphere[1]
+              + rot[fi, 0, 2] * sphere[2]) + trans[fi, 0]
+        cy = (rot[fi, 1, 0] * sphere[0] + rot[fi, 1, 1] * sphere[1]
+              + rot[fi, 1, 2] * sphere[2]) + trans[fi, 1]
+        cz = (rot[fi, 2, 0] * sphere[0] + rot[fi, 2, 1] * sphere[1]
+              + rot[fi, 2, 2] * sphere[2]) + trans[fi, 2]
+        for k in range(a.shape[1]):
+            _segments(a, b, r, fi, k, seg, c)
+            if _nearest(cx, cy, cz, seg[k:k + 1], 0, c, c[6])[0] >= sphere[3] + c[7]:
+                continue
+            _surface(a, b, r, fi, k, ring, c, fr, pts, 0)
+            for s in range(ns):
+                px, py, pz = pts[s, 0] - trans[fi, 0], pts[s, 1] - trans[fi, 1], \
+                    pts[s, 2] - trans[fi, 2]
+                x = rot[fi, 0, 0] * px + rot[fi, 1, 0] * py + rot[fi, 2, 0] * pz  # R^T (p - t)
+                y = rot[fi, 0, 1] * px + rot[fi, 1, 1] * py + rot[fi, 2, 1] * pz
+                z = rot[fi, 0, 2] * px + rot[fi, 1, 2] * py + rot[fi, 2, 2] * pz
+                qx, qy, qz = (min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1]),
+                              min(max(z, lo[2]), hi[2]))
+                if not (box[0, 0] <= qx <= box[1, 0] and box[0, 1] <= qy <= box[1, 1]
+                        and box[0, 2] <= qz <= box[1, 2]):
+                    continue
+                v = _query(vals, lo, hi, x, y, z, c)[0]
+                if v < c[0]:
+                    count[fi] += 1
+                    hands[fi] += hand[k]
+                    depth[fi] = max(depth[fi], -v)
+
+
+def body_inside(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: torch.Tensor,
+                translation: torch.Tensor, ring: torch.Tensor, grid: tuple[np.ndarray, ...],
+                sphere: tuple[np.ndarray, float], hand: Sequence[int]
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``model.geometry.body_into_object``'s reading of the body's surface points (each
+    capsule's ``CapsuleBody.surface_grid`` pattern, ``ring`` (R, 3) then the poles) in the
+    object's SDF grid, without the grid of points: capsules a, b (B, F, K, 3), r (B, F, K),
+    the object's pose (B, F, 3, 3), (B, F, 3), ``grid`` (values (n, n, n), lo, hi, the box
+    (2, 3) outside which the grid reads nothing below zero), ``sphere`` (the object-frame
+    centre and radius of a ball holding the box), ``hand``: the hand capsules' indices ->
+    the deepest point inside (B, F; m, 0 when none is), how many points are inside and how
+    many of them on the hands (B, F)."""
+    bsz, f, k = a.shape[:3]
+    dtype = translation.dtype
+    nd = np.float32 if dtype == torch.float32 else np.float64
+    c = np.array(_CONSTANTS, dtype=nd)
+    vals, lo, hi, box = (np.asarray(x, dtype=nd) for x in grid)
+    marks = np.zeros(k, dtype=np.int64)
+    marks[list(hand)] = 1
+    depth = np.empty(bsz * f, dtype=nd)
+    count, hands = np.empty(bsz * f, dtype=np.int64), np.empty(bsz * f, dtype=np.int64)
+    _body_inside(_flat(a, dtype, -1, k, 3), _flat(b, dtype, -1, k, 3), _flat(r, dtype, -1, k),
+                 _flat(rotation, dtype, -1, 3, 3), _flat(translation, dtype, -1, 3),
+                 _flat(ring, dtype, -1, 3), vals, lo, hi, box,
+                 np.array([*sphere[0], sphere[1]], dtype=nd), marks, c, depth, count, hands)
+    return (torch.from_numpy(depth).reshape(bsz, f), torch.from_numpy(count).reshape(bsz, f),
+            torch.from_numpy(hands).reshape(bsz, f))
+
+
+@numba.njit(cache=True, nogil=True)
 def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, grid_of,
             holding, w, margin, gap, reach, contact, c, e, ga, gb, gr, grot, gtrans
             ):  # pragma: no cover - compiled
@@ -1156,6 +1230,8 @@ def warm() -> float:
     guidance_energy(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
                     torch.zeros(1, 1, 3), points, [0, 1], torch.zeros(1, 3), [grid], [0],
                     torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
+    body_inside(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
+                torch.zeros(1, 1, 3), torch.zeros(1, 3), grid, (np.zeros(3), 1.0), [0])
     capsules(torch.zeros(1, 1, 22, 3), torch.ones(1), tables)
     floor_heights(torch.zeros(1, 1, 22, 3), torch.ones(1), torch.zeros(22), tables)
     skeleton_sizes(torch.zeros(1, 1, 22, 3), (np.array([1]), np.array([0]), np.ones(1)))

@@ -9,12 +9,14 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from model import body_kernels
 from model.body import (
     BONE,
     HAND_MARKERS,
+    RING_TABLE,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
     Capsules,
@@ -151,13 +153,24 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
     # Only the capsules that reach, in some frame, the sphere around the part of the grid
     # that can read below zero (``SDFGrid.negative_box``); the others' points cannot be
     # inside. Where that part touches the grid's border (which sdf_grid pads, so it does not
-    # for a registered object), a point beyond the grid may read from it: the sphere around
-    # the whole grid then.
+    # for a registered object), a point beyond the grid may read from it: it reads its
+    # clamp's value plus its distance out, so only a point nearer than the grid's deepest
+    # value to the grid can: the sphere around the whole grid, widened by that depth, then.
     lo, hi = (torch.as_tensor(x, dtype=m.joints.dtype)
               for x in (box[:2] if box[2] else (sdf.lo, sdf.hi)))
+    radius = float((hi - lo).norm()) / 2 + (0.0 if box[2] else -float(sdf.values.min()))
     centre = torch.einsum("btij,j->bti", m.object_rotation, (lo + hi) / 2) + \
         m.object_translation  # (B, T, 3)
-    near = capsules_near(c, centre, (hi - lo).norm() / 2).flatten(0, 1).any(0)  # (K,)
+    if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, m.object_translation):
+        # The same reading as one loop, capsule by capsule and frame by frame.
+        grid = (sdf.values, sdf.lo, sdf.hi, np.stack(box[:2]))
+        ball = ((lo + hi).double().numpy() / 2, radius)
+        depth, count, hands = body_kernels.body_inside(
+            c.a, c.b, c.r, m.object_rotation, m.object_translation, RING_TABLE, grid, ball,
+            hand_capsules)
+        return (depth.to(zero.dtype), count.to(zero.dtype) / every,
+                hands.to(zero.dtype) / (len(hand_capsules) * SURFACE_PER_CAPSULE))
+    near = capsules_near(c, centre, radius).flatten(0, 1).any(0)  # (K,)
     only = near.nonzero()[:, 0].tolist()
     if not only:
         return zero, zero, zero

@@ -28,7 +28,7 @@ from model.body import (
     BONE,
     END_SEGMENTS,
     HAND_MARKERS,
-    RING_POINTS,
+    RING_TABLE,
     SURFACE_PER_CAPSULE,
     CapsuleBody,
     Capsules,
@@ -138,7 +138,6 @@ def energy(body: CapsuleBody, m: Motion, points: torch.Tensor, sdf: Grids,
     return total
 
 
-_RING = torch.stack(RING_POINTS, -1)  # (R, 3): each ring point's t, cos, sin
 # The default body, built once: its tables took 0.24 ms to build, once a window before.
 DEFAULT_BODY = CapsuleBody()
 
@@ -182,7 +181,7 @@ def _compiled_terms(points: torch.Tensor, rows: int,
     (``_stacked_grids``), which rows hold, the four weights, the margin, gap and reach, and
     whether the contact term is measured at all."""
     return ((points if points.ndim == 3 else points[None]).expand(rows, -1, -1),
-            WHOLE_BODY if whole_body else GUIDED_CAPSULES, _RING, *grids, holding,
+            WHOLE_BODY if whole_body else GUIDED_CAPSULES, RING_TABLE, *grids, holding,
             (weights.body_into_object, weights.object_into_body, weights.ground,
              weights.contact), margin, gap, reach,
             bool(weights.contact) and (reach > 0 or bool(holding.any())))
@@ -317,7 +316,7 @@ def hands_touching(body: CapsuleBody, m: Motion, points: torch.Tensor,
     if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, m.object_translation, points):
         pts = points if points.ndim == 3 else points[None]
         return body_kernels.surface_within(c.a, c.b, c.r, m.object_rotation,
-                                           m.object_translation, pts, hands, _RING, CONTACT)
+                                           m.object_translation, pts, hands, RING_TABLE, CONTACT)
     grid = body.surface_grid(m.joints, only=hands, capsules=c)  # (B, F, 2S, 3)
     near = marker_object_distance(grid, object_points_world(m, points), CONTACT)
     return near.unflatten(-1, (2, -1)).amin(-1) < CONTACT

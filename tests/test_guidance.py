@@ -839,7 +839,8 @@ def test_the_compiled_hand_surface_test_is_the_grid_s_least_distance(dtype):
     float64, is below each threshold; some frames are and some are not (the far one never);
     ``hands_touching`` the same with the loops and the torch formulas."""
     from model import body_kernels
-    from model.guidance import _RING, hands_touching
+    from model.body import RING_TABLE
+    from model.guidance import hands_touching
 
     body = CapsuleBody()
     j, centres = _six_frame_scene(body)
@@ -862,7 +863,7 @@ def test_the_compiled_hand_surface_test_is_the_grid_s_least_distance(dtype):
     for distance in between:
         got = body_kernels.surface_within(
             c.a, c.b, c.r, m.object_rotation.to(dtype), m.object_translation.to(dtype),
-            points.to(dtype), GUIDED_CAPSULES[:2], _RING, distance)
+            points.to(dtype), GUIDED_CAPSULES[:2], RING_TABLE, distance)
         assert got.dtype == torch.bool and got.shape == (2, 6, 2)
         assert torch.equal(got, direct < distance), distance
     assert (direct < CONTACT).any() and (direct >= CONTACT).any() and (direct[:, 5] > 1).all()

@@ -1,10 +1,12 @@
 """Plausibility measures on constructed cases with known answers (issue 11): the body inside
 an object by its SDF grid, the object inside the body, the ground, foot skating."""
 
+import numpy as np
 import pytest
 import torch
 import trimesh
 
+from model import body_kernels
 from model.body import BONE, SURFACE_PER_CAPSULE, BodyConfig, CapsuleBody, surface_capsule
 from model.data import procedural
 from model.geometry import (
@@ -15,7 +17,7 @@ from model.geometry import (
     object_into_body,
 )
 from model.hoi import FPS, JOINT, Motion
-from model.objects import ObjectAsset, sdf_grid
+from model.objects import ObjectAsset, SDFGrid, sdf_grid
 
 BODY = CapsuleBody(BodyConfig(scale_with_size=False))  # the reference radii, exactly
 HALF = 0.25  # m: half the side of the test cube
@@ -66,9 +68,21 @@ def test_body_into_object_known_depths(cube):
     assert (depth == 0).all() and (share == 0).all() and (hand_share == 0).all()
 
 
-def test_body_into_object_sampling_only_near_capsules_gives_the_whole_surface_figures(cube):
+@pytest.mark.parametrize("compiled", [False, True])
+def test_body_into_object_sampling_only_near_capsules_gives_the_whole_surface_figures(
+        cube, compiled):
     """Sampling only the capsules that reach the object's grid gives what every capsule's
-    surface points give: the cube through the chest, at a hand, beside the body, far off."""
+    surface points give: the cube through the chest, at a hand, beside the body, far off; by
+    the torch formulas exactly, by the compiled loop (``body_kernels.body_inside``, which
+    reads the grid by its own arithmetic) to float32 rounding."""
+    body_kernels.enable(compiled)
+    try:
+        _check_sampling_only_near_capsules(cube, 1e-7 if compiled else 0.0)
+    finally:
+        body_kernels.enable(True)
+
+
+def _check_sampling_only_near_capsules(cube, atol: float) -> None:
     j = _pose(frames=4)
     c = BODY.capsules(j)
     at = torch.stack([c.a[0, 0, BONE["chest"]], c.b[0, 0, BONE["l_hand"]],
@@ -78,10 +92,76 @@ def test_body_into_object_sampling_only_near_capsules_gives_the_whole_surface_fi
     d = cube.query(pts - at[None, :, None])
     hands = torch.isin(surface_capsule(), torch.tensor([BONE["l_hand"], BONE["r_hand"]]))
     depth, share, hand_share = body_into_object(BODY, m, cube)
-    torch.testing.assert_close(depth, (-d).clamp(min=0).amax(-1), atol=0, rtol=0)
+    torch.testing.assert_close(depth, (-d).clamp(min=0).amax(-1), atol=atol, rtol=0)
     torch.testing.assert_close(share, (d < 0).float().mean(-1), atol=0, rtol=0)
     torch.testing.assert_close(hand_share, (d[..., hands] < 0).float().mean(-1), atol=0, rtol=0)
     assert (share[0, :2] > 0).all() and (hand_share[0, 1] > 0) and share[0, 3] == 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_compiled_body_into_object_is_the_torch_formulas(data_root, dtype):
+    """A real take's body against the large box's grid from its mesh, the box put through
+    the chest, at each hand, at the pelvis, beside the body and far off in turn (and a grid
+    whose inside reaches its border, read through the ball around the whole grid): the loop
+    gives the torch formulas' depth and counts (float64 to 1e-9; float32 to 1e-6 m, a count
+    off by at most one point whose value rounds across zero)."""
+    from model.data import omomo
+
+    seq = omomo.load_sequence(data_root / "omomo/sequences/sub8_largebox_000.pt")
+    m = Motion.from_sequences([seq]).frame_slice(60, 84)  # (1, 24)
+    mesh = trimesh.load(data_root / "omomo/objects/largebox/largebox.obj", force="mesh")
+    box = sdf_grid(ObjectAsset.from_mesh(mesh), resolution=32)
+    through = SDFGrid(box.object_id, box.values - 0.15, box.lo, box.hi)  # inside at the border
+    assert box.negative_box[2] and not through.negative_box[2]
+    c = BODY.capsules(m.joints)
+    spots = torch.stack([c.a[0, :, BONE["chest"]], c.b[0, :, BONE["l_hand"]],
+                         c.b[0, :, BONE["r_hand"]], m.joints[0, :, JOINT["pelvis"]],
+                         m.joints[0, :, JOINT["pelvis"]] + torch.tensor([0.4, 0.0, 0.0]),
+                         torch.full((24, 3), 7.0)], 1)[torch.arange(24), torch.arange(24) % 6]
+    placed = Motion(m.joints.to(dtype), m.object_rotation.to(dtype), spots[None].to(dtype))
+    exact = dtype == torch.float64
+    for grid in (box, through):
+        body_kernels.enable(False)
+        try:
+            want = body_into_object(BODY, placed, grid)
+        finally:
+            body_kernels.enable(True)
+        got = body_into_object(BODY, placed, grid)
+        torch.testing.assert_close(got[0], want[0], atol=1e-9 if exact else 1e-6, rtol=0)
+        # The shares as counts of points (the torch formulas give them in float32).
+        for share, of in ((1, len(BONE)), (2, 2)):
+            points = of * SURFACE_PER_CAPSULE
+            off = ((got[share].double() - want[share].double()) * points).round().abs()
+            assert off.max() <= (0 if exact else 1)
+        # The cases are met: hands inside, the body inside elsewhere, nothing far off.
+        assert (want[2] > 0).sum() >= 4 and (want[1] > 0).sum() >= 10
+        assert (want[0][0, 5::6] == 0).all()
+
+
+def test_points_beyond_a_grid_whose_inside_reaches_its_border_are_read_by_the_loop():
+    """A grid (4 nodes a side over the unit cube) whose only inside node is a corner: a point
+    beyond that corner, farther from the negative box's centre than the ball around the box,
+    still reads inside (the corner's value plus its distance out); the loop, like the torch
+    formulas, then looks from the ball around the whole grid."""
+    values = np.ones((4, 4, 4), dtype=np.float32)
+    values[3, 3, 3] = -0.5
+    grid = SDFGrid("corner", values, np.zeros(3, np.float32), np.ones(3, np.float32))
+    assert not grid.negative_box[2]
+    j = _pose()
+    c = BODY.capsules(j)
+    hand = BONE["l_hand"]
+    pole = c.b[0, 0, hand] + c.r[0, 0, hand] * (c.b[0, 0, hand] - c.a[0, 0, hand]) / (
+        c.b[0, 0, hand] - c.a[0, 0, hand]).norm()  # the left hand's fingertip pole
+    m = _placed(j, pole - torch.tensor([1.2, 1.2, 1.2]))  # the pole at (1.2, 1.2, 1.2)
+    body_kernels.enable(False)
+    try:
+        want = body_into_object(BODY, m, grid)
+    finally:
+        body_kernels.enable(True)
+    got = body_into_object(BODY, m, grid)
+    assert (want[0] > 0.1).all() and (want[2] > 0).all()  # the pole reads -0.15
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, atol=1e-6, rtol=0)
 
 
 def test_object_into_body_known_depth():
