@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-import roma
 import torch
 
 from model import rotations
@@ -191,8 +190,8 @@ def blend(a: Motion, b: Motion, weight: torch.Tensor) -> Motion:
     object's rotation the one nearest the blended matrix."""
     w4, w3 = weight[None, :, None, None], weight[None, :, None]
     return Motion(a.joints + w4 * (b.joints - a.joints),
-                  roma.special_procrustes(a.object_rotation
-                                          + w4 * (b.object_rotation - a.object_rotation)),
+                  rotations.nearest_rotation(a.object_rotation
+                                             + w4 * (b.object_rotation - a.object_rotation)),
                   a.object_translation + w3 * (b.object_translation - a.object_translation))
 
 

@@ -32,6 +32,16 @@ def sixd_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     return roma.special_gramschmidt(cols)
 
 
+def nearest_rotation(m: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 3, 3): the rotation nearest m in the Frobenius norm, U diag(1, 1,
+    det(U V^T)) V^T of m's SVD (what ``roma.special_procrustes`` gives; its default Horn
+    method took 4-5x as long on a window's 25 matrices, its SVD method 2x, for the wrapper
+    of its own gradient)."""
+    u, _, vh = torch.linalg.svd(m)
+    d = torch.linalg.det(u @ vh)
+    return u @ torch.cat([vh[..., :2, :], d[..., None, None] * vh[..., 2:, :]], -2)
+
+
 def quat_to_6d(q: torch.Tensor) -> torch.Tensor:
     return matrix_to_6d(quat_to_matrix(q))
 

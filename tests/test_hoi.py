@@ -40,6 +40,30 @@ def test_6d_of_any_input_is_a_rotation():
     torch.testing.assert_close(torch.linalg.det(m), torch.ones(100, dtype=torch.float64))
 
 
+def test_nearest_rotation_is_the_special_procrustes_answer():
+    """Blends of two rotations, arbitrary matrices and reflections: a rotation (orthonormal,
+    det 1), the one Horn's method gives (roma's, another algorithm), no farther from the
+    matrix than any of 2,000 random rotations, and a rotation scaled is that rotation."""
+    import roma
+
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.from_numpy(Rotation.random(200, random_state=s).as_matrix()) for s in (1, 2))
+    w = torch.rand(200, 1, 1, generator=g, dtype=torch.float64)
+    # A reflection with distinct singular values (for a pure one every axis's flip is as near)
+    reflect = torch.diag(torch.tensor([1.0, 0.8, -0.5], dtype=torch.float64))
+    m = torch.cat([a + w * (b - a), torch.randn(200, 3, 3, generator=g, dtype=torch.float64),
+                   a @ reflect])
+    r = rotations.nearest_rotation(m)
+    eye = torch.eye(3, dtype=torch.float64).expand(len(m), 3, 3)
+    torch.testing.assert_close(r @ r.transpose(1, 2), eye)
+    torch.testing.assert_close(torch.linalg.det(r), torch.ones(len(m), dtype=torch.float64))
+    torch.testing.assert_close(r, roma.special_procrustes(m, method="horn"), atol=1e-9, rtol=0)
+    others = torch.from_numpy(Rotation.random(2000, random_state=3).as_matrix())
+    best = (m[:, None] - others[None]).flatten(2).norm(dim=-1).amin(1)
+    assert ((m - r).flatten(1).norm(dim=-1) <= best + 1e-12).all()
+    torch.testing.assert_close(rotations.nearest_rotation(2.5 * a), a)
+
+
 def test_quat_l1_ignores_sign():
     q = torch.tensor([0.1, 0.2, 0.3, 0.9])
     assert rotations.quat_l1(q, -q) == 0
