@@ -660,6 +660,89 @@ def body_inside(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, rotation: tor
 
 
 @numba.njit(cache=True, nogil=True)
+def _hold(last_rot, last_trans, last_wrists, rot, trans, wrists, points, radius, carry, c,
+          out_rot, out_trans):  # pragma: no cover - compiled
+    """``model.geometry.hold_until_touched`` with the wrists' distance, row by row: the
+    object's points (B, P, 3) posed once at the past's last pose last_rot (B, 3, 3),
+    last_trans (B, 3); the first frame whose wrists (B, F, 2, 3) come within ``radius`` of
+    them (frame 0 if the last past frame's wrists (B, 2, 3) already are; the search of each
+    wrist ends at its first such point); before it the object held, from it on the forecast's
+    pose rot (B, F, 3, 3), trans (B, F, 3), ``carry``: moved as the forecast moves it from the
+    frame before, starting from the held pose."""
+    bsz, f, np_ = rot.shape[0], rot.shape[1], points.shape[1]
+    wp = np.empty((1, np_, 3), dtype=rot.dtype)
+    ref = np.empty((3, 3), dtype=rot.dtype)
+    for bi in range(bsz):
+        _posed(last_rot, last_trans, points, bi, bi, wp)
+        cx, cy, cz, reach = _sphere(wp, 0)
+        first = -1
+        for t in range(-1, f):
+            for h in range(2):
+                x, y, z = ((last_wrists[bi, h, 0], last_wrists[bi, h, 1], last_wrists[bi, h, 2])
+                           if t < 0 else (wrists[bi, t, h, 0], wrists[bi, t, h, 1],
+                                          wrists[bi, t, h, 2]))
+                dx, dy, dz = x - cx, y - cy, z - cz
+                if np.sqrt(dx * dx + dy * dy + dz * dz) - reach >= radius + c[7]:
+                    continue  # the ball around the points lies beyond the radius
+                for j in range(np_):
+                    dx, dy, dz = x - wp[0, j, 0], y - wp[0, j, 1], z - wp[0, j, 2]
+                    if np.sqrt(dx * dx + dy * dy + dz * dz) < radius:
+                        first = max(t, 0)
+                        break
+                if first >= 0:
+                    break
+            if first >= 0:
+                break
+        if first < 0:  # never touched: held throughout
+            first = f
+        if carry and first < f:  # ref^T (the pose the frame before the touch) @ the held one
+            for i in range(3):
+                for j in range(3):
+                    v = c[0]
+                    for k in range(3):
+                        v += (last_rot[bi, k, i] if first == 0 else rot[bi, first - 1, k, i]) \
+                            * last_rot[bi, k, j]
+                    ref[i, j] = v
+        for t in range(f):
+            for i in range(3):
+                if t < first:
+                    for j in range(3):
+                        out_rot[bi, t, i, j] = last_rot[bi, i, j]
+                    out_trans[bi, t, i] = last_trans[bi, i]
+                elif carry:
+                    for j in range(3):
+                        out_rot[bi, t, i, j] = (rot[bi, t, i, 0] * ref[0, j]
+                                                + rot[bi, t, i, 1] * ref[1, j]
+                                                + rot[bi, t, i, 2] * ref[2, j])
+                    before = (last_trans[bi, i] if first == 0 else trans[bi, first - 1, i])
+                    out_trans[bi, t, i] = trans[bi, t, i] - before + last_trans[bi, i]
+                else:
+                    for j in range(3):
+                        out_rot[bi, t, i, j] = rot[bi, t, i, j]
+                    out_trans[bi, t, i] = trans[bi, t, i]
+
+
+def hold(last_rotation: torch.Tensor, last_translation: torch.Tensor,
+         last_wrists: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor,
+         wrists: torch.Tensor, points: torch.Tensor, radius: float, carry: bool
+         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The held object's rotation (B, F, 3, 3) and translation (B, F, 3) (``_hold``): the past's
+    last pose (B, 3, 3), (B, 3) and wrists (B, 2, 3), the forecast's pose and wrists (B, F, 2,
+    3), the object's points (B, P, 3)."""
+    bsz, f = rotation.shape[:2]
+    dtype = translation.dtype
+    c = np.array(_CONSTANTS, dtype=np.float32 if dtype == torch.float32 else np.float64)
+    out_rot = np.empty((bsz, f, 3, 3), dtype=c.dtype)
+    out_trans = np.empty((bsz, f, 3), dtype=c.dtype)
+    _hold(_flat(last_rotation, dtype, bsz, 3, 3), _flat(last_translation, dtype, bsz, 3),
+          _flat(last_wrists, dtype, bsz, 2, 3), _flat(rotation, dtype, bsz, f, 3, 3),
+          _flat(translation, dtype, bsz, f, 3), _flat(wrists, dtype, bsz, f, 2, 3),
+          _flat(points.expand(bsz, -1, -1), dtype, bsz, -1, 3), c[0] + radius, bool(carry), c,
+          out_rot, out_trans)
+    return torch.from_numpy(out_rot), torch.from_numpy(out_trans)
+
+
+@numba.njit(cache=True, nogil=True)
 def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, grid_of,
             holding, w, margin, gap, reach, contact, c, e, ga, gb, gr, grot, gtrans
             ):  # pragma: no cover - compiled
@@ -1232,6 +1315,10 @@ def warm() -> float:
                     torch.ones(1), (1.0, 1.0, 1.0, 1.0), 0.01, 0.0, 0.05, True)
     body_inside(a[None], b[None], r[None], torch.eye(3).expand(1, 1, 3, 3),
                 torch.zeros(1, 1, 3), torch.zeros(1, 3), grid, (np.zeros(3), 1.0), [0])
+    for carry in (True, False):
+        hold(torch.eye(3)[None], torch.zeros(1, 3), torch.zeros(1, 2, 3),
+             torch.eye(3).expand(1, 2, 3, 3), torch.zeros(1, 2, 3), torch.zeros(1, 2, 2, 3),
+             points, 0.2, carry)
     capsules(torch.zeros(1, 1, 22, 3), torch.ones(1), tables)
     floor_heights(torch.zeros(1, 1, 22, 3), torch.ones(1), torch.zeros(22), tables)
     skeleton_sizes(torch.zeros(1, 1, 22, 3), (np.array([1]), np.array([0]), np.ones(1)))

@@ -99,6 +99,16 @@ def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radiu
         return future
     last = past.frame_slice(-1)
     frames = future.frames
+    hands = [JOINT[j] for j in HAND_JOINTS]
+    if distance is hand_object_distance and radius <= HAND_REACH and body_kernels.applies(
+            past.joints, future.joints, future.object_rotation, points):
+        # The same as one loop, each wrist's search ended at its first point within radius.
+        rot, tr = body_kernels.hold(last.object_rotation[:, 0], last.object_translation[:, 0],
+                                    last.joints[:, 0, hands], future.object_rotation,
+                                    future.object_translation, future.joints[:, :, hands],
+                                    points, radius, carry)
+        return Motion(future.joints, rot.to(future.object_rotation.dtype),
+                      tr.to(future.object_translation.dtype))
     held = Motion(future.joints, last.object_rotation.expand(-1, frames, -1, -1),
                   last.object_translation.expand(-1, frames, -1))
     near = distance(held, points).amin(-1) < radius  # (B, F)

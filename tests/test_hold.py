@@ -82,3 +82,47 @@ def test_the_distance_decides_what_counts_as_a_touch():
     far = hold_until_touched(PAST, REACHING, POINTS, 0.2,
                              distance=lambda m, p: torch.ones(m.joints.shape[0], m.frames, 2))
     assert torch.allclose(far.object_translation[0, :, 0], torch.ones(5))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_compiled_hold_is_the_torch_formulas(data_root, dtype):
+    """A real take's forecast-shaped windows (the box held in some, far in others, the
+    wrists near it at the past's end in some), every radius up to the wrists' reach and both
+    ways of carrying: the loop (``body_kernels.hold``) gives the torch formulas' poses
+    (float64 to 1e-12, float32 to 1e-6), and the cases all occur."""
+    from model import body_kernels
+    from model.data import omomo
+
+    seq = omomo.load_sequence(data_root / "omomo/sequences/sub8_largebox_000.pt")
+    pts = omomo.load_all_object_points(data_root / "omomo")["largebox"][None].to(dtype)
+    m = Motion.from_sequences([seq])
+    m = Motion(m.joints.to(dtype), m.object_rotation.to(dtype), m.object_translation.to(dtype))
+    starts = range(0, m.frames - 40, 23)
+    cut = lambda a, b: Motion.concat([m.frame_slice(s + a, s + b) for s in starts], 0)  # noqa: E731
+    past, future = cut(0, 10), cut(10, 35)
+    far = Motion(future.joints, future.object_rotation, future.object_translation + 3.0)
+    # The person gone after the past (only the past's last wrists can touch the object) ...
+    gone = Motion(future.joints + 3.0, future.object_rotation, future.object_translation)
+    # ... and the object held a little aside, so that the moving wrists reach it later.
+    aside = [Motion(past.joints, past.object_rotation, past.object_translation
+                    + torch.tensor(d, dtype=dtype)) for d in ([0.3, 0, 0], [0, -0.3, 0])]
+    firsts = set()
+    for radius in (0.05, 0.2, 0.5, 1.0):
+        for carry in (True, False):
+            for p, fut in ((past, future), (past, far), (past, gone),
+                           *((a, future) for a in aside)):
+                body_kernels.enable(False)
+                try:
+                    want = hold_until_touched(p, fut, pts, radius, carry)
+                finally:
+                    body_kernels.enable(True)
+                got = hold_until_touched(p, fut, pts, radius, carry)
+                tol = 1e-12 if dtype == torch.float64 else 1e-6
+                torch.testing.assert_close(got.object_rotation, want.object_rotation,
+                                           atol=tol, rtol=0)
+                torch.testing.assert_close(got.object_translation, want.object_translation,
+                                           atol=tol, rtol=0)
+                assert got.joints is fut.joints
+                held = (want.object_translation == p.object_translation[:, -1:]).all(-1)
+                firsts.update(int(h.sum()) for h in held)
+    assert 0 in firsts and 25 in firsts and len(firsts - {0, 25}) >= 3  # touched mid-window
