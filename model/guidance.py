@@ -573,7 +573,7 @@ class GuidanceHook:
             last = self.past.frame_slice(PAST - 1)
             near = marker_object_distance(
                 self.body.markers(last.joints, scale, only=list(HAND_MARKERS)),
-                object_points_world(last, self.points)).amin((-1, -2))  # (B,)
+                object_points_world(last, self.points), CONTACT).amin((-1, -2))  # (B,)
             self._past_state = scale, (near < CONTACT).float()
         return self._past_state
 
