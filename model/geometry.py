@@ -99,10 +99,10 @@ def hold_until_touched(past: Motion, future: Motion, points: torch.Tensor, radiu
         return future
     last = past.frame_slice(-1)
     frames = future.frames
-    hands = [JOINT[j] for j in HAND_JOINTS]
     if distance is hand_object_distance and radius <= HAND_REACH and body_kernels.applies(
             past.joints, future.joints, future.object_rotation, points):
         # The same as one loop, each wrist's search ended at its first point within radius.
+        hands = [JOINT[j] for j in HAND_JOINTS]
         rot, tr = body_kernels.hold(last.object_rotation[:, 0], last.object_translation[:, 0],
                                     last.joints[:, 0, hands], future.object_rotation,
                                     future.object_translation, future.joints[:, :, hands],
@@ -169,8 +169,6 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
     lo, hi = (torch.as_tensor(x, dtype=m.joints.dtype)
               for x in (box[:2] if box[2] else (sdf.lo, sdf.hi)))
     radius = float((hi - lo).norm()) / 2 + (0.0 if box[2] else -float(sdf.values.min()))
-    centre = torch.einsum("btij,j->bti", m.object_rotation, (lo + hi) / 2) + \
-        m.object_translation  # (B, T, 3)
     if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, m.object_translation):
         # The same reading as one loop, capsule by capsule and frame by frame.
         grid = (sdf.values, sdf.lo, sdf.hi, np.stack(box[:2]))
@@ -180,6 +178,8 @@ def body_into_object(body: CapsuleBody, m: Motion, sdf: SDFGrid,
             hand_capsules)
         return (depth.to(zero.dtype), count.to(zero.dtype) / every,
                 hands.to(zero.dtype) / (len(hand_capsules) * SURFACE_PER_CAPSULE))
+    centre = torch.einsum("btij,j->bti", m.object_rotation, (lo + hi) / 2) + \
+        m.object_translation  # (B, T, 3)
     near = capsules_near(c, centre, radius).flatten(0, 1).any(0)  # (K,)
     only = near.nonzero()[:, 0].tolist()
     if not only:

@@ -36,10 +36,16 @@ def nearest_rotation(m: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> (..., 3, 3): the rotation nearest m in the Frobenius norm, U diag(1, 1,
     det(U V^T)) V^T of m's SVD (what ``roma.special_procrustes`` gives; its default Horn
     method took 4-5x as long on a window's 25 matrices, its SVD method 2x, for the wrapper
-    of its own gradient)."""
+    of its own gradient). A matrix that is not finite gives NaN (the SVD itself would raise),
+    as Horn's method does, so that the forecast's own check refuses it."""
+    bad = ~torch.isfinite(m).flatten(-2).all(-1)
+    finite = bool(not bad.any())
+    if not finite:
+        m = torch.where(bad[..., None, None], torch.eye(3, dtype=m.dtype), m)
     u, _, vh = torch.linalg.svd(m)
     d = torch.linalg.det(u @ vh)
-    return u @ torch.cat([vh[..., :2, :], d[..., None, None] * vh[..., 2:, :]], -2)
+    r = u @ torch.cat([vh[..., :2, :], d[..., None, None] * vh[..., 2:, :]], -2)
+    return r if finite else torch.where(bad[..., None, None], torch.nan, r)
 
 
 def quat_to_6d(q: torch.Tensor) -> torch.Tensor:

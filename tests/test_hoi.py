@@ -62,6 +62,11 @@ def test_nearest_rotation_is_the_special_procrustes_answer():
     best = (m[:, None] - others[None]).flatten(2).norm(dim=-1).amin(1)
     assert ((m - r).flatten(1).norm(dim=-1) <= best + 1e-12).all()
     torch.testing.assert_close(rotations.nearest_rotation(2.5 * a), a)
+    # A matrix that is not finite gives NaN, and leaves the others as they are.
+    m[3, 1, 2], m[7, 0, 0] = float("nan"), float("inf")
+    got = rotations.nearest_rotation(m)
+    assert got[[3, 7]].isnan().all() and torch.isfinite(got[:3]).all()
+    torch.testing.assert_close(got[:3], r[:3])
 
 
 def test_quat_l1_ignores_sign():
