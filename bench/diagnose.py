@@ -497,6 +497,14 @@ def blend_probe(args) -> None:
                   flush=True)
 
 
+def mean_of(forecasts: list[Motion]) -> Motion:
+    """The forecasts' running mean, frame by frame (rotations: the one nearest the mean)."""
+    mean = forecasts[0]
+    for i in range(1, len(forecasts)):
+        mean = blend(mean, forecasts[i], torch.full((mean.frames,), 1.0 / (i + 1)))
+    return mean
+
+
 def mix_probe(args) -> None:
     """The blend's two knobs, offline, on each fold's held-out windows: the direct forecaster
     as the mean of ``--ensemble`` forecasters (training seeds 0 ... n - 1, as the horizon
@@ -530,10 +538,7 @@ def mix_probe(args) -> None:
             forecasts = [d.forecast(past, 100).frame_slice(0, horizon) for d in directs]
             rows = {"rollout, guidance (served)": guided}
             for n in args.ensemble:
-                mean = forecasts[0]
-                for i in range(1, n):  # the running mean (rotations: the nearest to it)
-                    mean = blend(mean, forecasts[i], torch.full((horizon,), 1.0 / (i + 1)))
-                rows[f"direct x{n}"] = mean
+                mean = rows[f"direct x{n}"] = mean_of(forecasts[:n])
                 for span in args.spans:
                     w = ramp_weights(0, horizon, span).to(mean.joints.dtype)
                     blended = rows[f"direct x{n}, span {span}"] = blend(guided, mean, w)
@@ -575,16 +580,15 @@ def direct_probe(args) -> None:
         cells = []
         for spec in args.direct_variants:
             pairs = dict(kv.split("=") for kv in spec.split(",") if kv)
-            net = {k: type(getattr(HorizonConfig(), k))(v) for k, v in pairs.items() if k in nets}
-            train = {k: type(getattr(HorizonTrainConfig(), k))(v) for k, v in pairs.items()
-                     if k not in nets}
+            net = {key: type(getattr(HorizonConfig(), key))(v) for key, v in pairs.items()
+                   if key in nets}
+            train = {key: type(getattr(HorizonTrainConfig(), key))(v)
+                     for key, v in pairs.items() if key not in nets}
             forecasts = [train_horizon(args.data, split, HorizonConfig(**net),
                                        HorizonTrainConfig(**{**train, "seed": s}))
                          .forecast(past, 100) for s in range(max(args.ensemble))]
             for n in args.ensemble:
-                mean = forecasts[0]
-                for i in range(1, n):  # the running mean (rotations: the nearest to it)
-                    mean = blend(mean, forecasts[i], torch.full((100,), 1.0 / (i + 1)))
+                mean = mean_of(forecasts[:n])
                 j, t = errors_mm(mean, fut)
                 j25, _ = errors_mm(mean.frame_slice(0, 25), fut.frame_slice(0, 25))
                 cells.append(f"{spec or 'served'} x{n}: {j:.1f} / {t:.1f} ({j / base:.3f}), "

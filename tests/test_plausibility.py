@@ -52,12 +52,27 @@ def test_surface_grid_lies_on_each_capsule():
     torch.testing.assert_close(dist, r, atol=1e-5, rtol=0)  # each point on its own capsule
 
 
+def _fingertip(joints: torch.Tensor) -> torch.Tensor:
+    """(3,): the pole at the far end of the left hand's capsule in the first frame."""
+    c = BODY.capsules(joints)
+    hand = BONE["l_hand"]
+    a, b = c.a[0, 0, hand], c.b[0, 0, hand]
+    return b + c.r[0, 0, hand] * (b - a) / (b - a).norm()
+
+
+def _by_torch_and_loop(*args) -> tuple[tuple, tuple]:
+    """``body_into_object(*args)`` by the torch formulas (the loops off) and as served."""
+    body_kernels.enable(False)
+    try:
+        want = body_into_object(*args)
+    finally:
+        body_kernels.enable(True)
+    return want, body_into_object(*args)
+
+
 def test_body_into_object_known_depths(cube):
     j = _pose()
-    c = BODY.capsules(j)
-    hand = BONE["l_hand"]
-    pole = c.b[0, 0, hand] + c.r[0, 0, hand] * (c.b[0, 0, hand] - c.a[0, 0, hand]) / (
-        c.b[0, 0, hand] - c.a[0, 0, hand]).norm()  # the left hand's fingertip pole
+    pole = _fingertip(j)
     # The cube centred on the fingertip: that pole is HALF deep, so is the deepest point.
     depth, share, hand_share = body_into_object(BODY, _placed(j, pole), cube)
     torch.testing.assert_close(depth, torch.full_like(depth, HALF), atol=cube.cell, rtol=0)
@@ -121,12 +136,7 @@ def test_the_compiled_body_into_object_is_the_torch_formulas(data_root, dtype):
     placed = Motion(m.joints.to(dtype), m.object_rotation.to(dtype), spots[None].to(dtype))
     exact = dtype == torch.float64
     for grid in (box, through):
-        body_kernels.enable(False)
-        try:
-            want = body_into_object(BODY, placed, grid)
-        finally:
-            body_kernels.enable(True)
-        got = body_into_object(BODY, placed, grid)
+        want, got = _by_torch_and_loop(BODY, placed, grid)
         torch.testing.assert_close(got[0], want[0], atol=1e-9 if exact else 1e-6, rtol=0)
         # The shares as counts of points (the torch formulas give them in float32).
         for share, of in ((1, len(BONE)), (2, 2)):
@@ -148,17 +158,8 @@ def test_points_beyond_a_grid_whose_inside_reaches_its_border_are_read_by_the_lo
     grid = SDFGrid("corner", values, np.zeros(3, np.float32), np.ones(3, np.float32))
     assert not grid.negative_box[2]
     j = _pose()
-    c = BODY.capsules(j)
-    hand = BONE["l_hand"]
-    pole = c.b[0, 0, hand] + c.r[0, 0, hand] * (c.b[0, 0, hand] - c.a[0, 0, hand]) / (
-        c.b[0, 0, hand] - c.a[0, 0, hand]).norm()  # the left hand's fingertip pole
-    m = _placed(j, pole - torch.tensor([1.2, 1.2, 1.2]))  # the pole at (1.2, 1.2, 1.2)
-    body_kernels.enable(False)
-    try:
-        want = body_into_object(BODY, m, grid)
-    finally:
-        body_kernels.enable(True)
-    got = body_into_object(BODY, m, grid)
+    m = _placed(j, _fingertip(j) - torch.tensor([1.2, 1.2, 1.2]))  # its pole at (1.2, 1.2, 1.2)
+    want, got = _by_torch_and_loop(BODY, m, grid)
     assert (want[0] > 0.1).all() and (want[2] > 0).all()  # the pole reads -0.15
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w, atol=1e-6, rtol=0)
