@@ -575,7 +575,7 @@ def direct_probe(args) -> None:
     nets = {f.name for f in dataclasses.fields(HorizonConfig)}
     for k in args.folds:
         split = data_split(args.data, 4, k)
-        past, fut, _, _ = probe_windows(args, takes, k, 100, 30)
+        past, fut, pts, _ = probe_windows(args, takes, k, 100, 30)
         base = baseline_mm(past, fut)
         cells = []
         for spec in args.direct_variants:
@@ -586,7 +586,7 @@ def direct_probe(args) -> None:
                      for key, v in pairs.items() if key not in nets}
             forecasts = [train_horizon(args.data, split, HorizonConfig(**net),
                                        HorizonTrainConfig(**{**train, "seed": s}))
-                         .forecast(past, 100) for s in range(max(args.ensemble))]
+                         .forecast(past, 100, pts) for s in range(max(args.ensemble))]
             for n in args.ensemble:
                 mean = mean_of(forecasts[:n])
                 j, t = errors_mm(mean, fut)

@@ -279,7 +279,7 @@ class Predictor:
                 # The direct forecast held like the rollout's (the hold's radius, the same
                 # points): blending two held objects keeps the object still.
                 direct = lead.direct if lead.direct is not None else hold_until_touched(
-                    past, self.direct.forecast(past), shown, hold).repeat(samples)
+                    past, self.direct.forecast(past, points=shown), shown, hold).repeat(samples)
             shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
             job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb,
                                                                      history),

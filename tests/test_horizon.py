@@ -4,11 +4,18 @@ rollout hands over from the rollout to it frame by frame."""
 
 import math
 
+import pytest
 import torch
 
 from model.data.windows import rotate_z
-from model.hoi import PAST, Motion
-from model.nets.horizon import HorizonConfig, HorizonRegressor, ramp_blend
+from model.hoi import JOINT, PAST, Motion
+from model.nets.horizon import (
+    HorizonConfig,
+    HorizonRegressor,
+    object_input_dims,
+    object_inputs,
+    ramp_blend,
+)
 from model.rotations import rot_z
 from model.training.horizon import HorizonTrainConfig, horizon_loss, train_horizon
 
@@ -34,6 +41,43 @@ def test_an_untrained_network_forecasts_zero_velocity_in_the_world_of_the_past()
     torch.testing.assert_close(f.object_rotation,
                                last.object_rotation.expand_as(f.object_rotation),
                                atol=1e-5, rtol=0)
+
+
+def test_the_object_inputs_on_a_box_at_a_known_pose():
+    """A box 0.2 x 0.4 x 0.6 m (its eight corners) turned 90 degrees about x, its centre
+    0.5 m above the floor: its extents along its own axes, its lowest and highest point
+    0.3 and 0.7 m (0.2 and 0.8 were it not turned), the left wrist 0.2 m above its top
+    corner, the right one beyond the clip."""
+    half = torch.tensor([0.1, 0.2, 0.3])
+    corners = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1)
+                            for sz in (-1, 1)], dtype=torch.float32) * half
+    joints = torch.zeros(1, PAST, 22, 3)
+    joints[:, :, JOINT["l_wrist"]] = torch.tensor([1.1, 0.3, 0.9])
+    joints[:, :, JOINT["r_wrist"]] = torch.tensor([5.0, 0.0, 0.0])
+    about_x = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # object y -> world z
+    past = Motion(joints, about_x.expand(1, PAST, 3, 3).clone(),
+                  torch.tensor([1.0, 0.0, 0.5]).expand(1, PAST, 3).clone())
+    shape = object_inputs(past, corners[None], 1)
+    torch.testing.assert_close(shape, torch.tensor([[0.2, 0.4, 0.6, 0.3, 0.7]]),
+                               atol=1e-6, rtol=0)
+    both = object_inputs(past, corners[None], 2)
+    assert both.shape == (1, object_input_dims(2))
+    torch.testing.assert_close(both[:, :5], shape)
+    # The turned box's corner nearest the left wrist: (1.1, 0.3, 0.7), 0.2 m below it.
+    wrists = both[:, 5:].view(1, PAST, 2)
+    torch.testing.assert_close(wrists[..., 0], torch.full((1, PAST), 0.2), atol=1e-6, rtol=0)
+    torch.testing.assert_close(wrists[..., 1], torch.full((1, PAST), 1.0), atol=0, rtol=0)
+
+
+def test_a_forecaster_that_reads_the_object_needs_its_points():
+    past = _motion(b=2)
+    net = HorizonRegressor(HorizonConfig(frames=25, object_inputs=2)).eval()
+    with pytest.raises(AssertionError, match="pass its points"):
+        net.forecast(past)
+    pts = torch.randn(2, 64, 3) * 0.2
+    f = net.forecast(past, points=pts)  # untrained: zero velocity whatever the object
+    last = past.frame_slice(PAST - 1)
+    torch.testing.assert_close(f.joints, last.joints.expand_as(f.joints), atol=1e-5, rtol=0)
 
 
 def test_a_forecast_turns_with_its_past():

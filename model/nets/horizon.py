@@ -7,6 +7,8 @@ direct 100-frame forecast"). This network maps the canonical past (H frames, the
 last past frame (zero velocity) in a truncated DCT basis over time (the smooth-trajectory
 trick of Mao et al., ICCV 2019, and siMLPe, Guo et al., WACV 2023, whose MLP this follows).
 Its output layer starts at zero, so an untrained network forecasts zero velocity exactly.
+With ``object_inputs`` it also reads the object (``object_inputs``): its size, where it is
+above the floor, and (2) how far each wrist is from it over the past.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from model.geometry import hand_object_distance, object_points_world
 from model.hoi import (
     FEATURE_DIMS,
     PAST,
@@ -36,6 +39,29 @@ class HorizonConfig:
     blocks: int = 3
     coefficients: int = 10  # DCT coefficients over the future's frames
     dropout: float = 0.3
+    # What it reads of the object besides its pose (``object_inputs``): 0 nothing, 1 its
+    # shape (its extents and its lowest and highest points above the floor in the last past
+    # frame), 2 also each wrist's distance to it in every past frame.
+    object_inputs: int = 0
+
+
+def object_input_dims(mode: int) -> int:
+    return {0: 0, 1: 5, 2: 5 + 2 * PAST}[mode]
+
+
+def object_inputs(past: Motion, points: torch.Tensor, mode: int) -> torch.Tensor:
+    """(B, H) canonical past frames and (B, P, 3) object-frame points -> (B,
+    ``object_input_dims(mode)``) in metres: the points' extents along the object's own axes,
+    the posed object's lowest and highest z in the last past frame (the canonical frame keeps
+    the floor at z = 0), and with ``mode`` 2 each wrist's distance to the nearest point in
+    every past frame (clipped at ``HAND_REACH``)."""
+    if mode == 0:
+        return past.joints.new_zeros(past.joints.shape[0], 0)
+    z = object_points_world(past.frame_slice(past.frames - 1), points)[:, 0, :, 2]  # (B, P)
+    out = [points.amax(1) - points.amin(1), z.amin(1, keepdim=True), z.amax(1, keepdim=True)]
+    if mode == 2:
+        out.append(hand_object_distance(past, points).flatten(1))
+    return torch.cat(out, 1)
 
 
 class ResidualBlock(nn.Module):
@@ -58,7 +84,8 @@ class HorizonRegressor(nn.Module):
     def __init__(self, config: HorizonConfig | None = None) -> None:
         super().__init__()
         c = self.config = config or HorizonConfig()
-        self.inp = nn.Linear(PAST * FEATURE_DIMS + FEATURE_DIMS, c.width)
+        self.inp = nn.Linear(PAST * FEATURE_DIMS + FEATURE_DIMS
+                             + object_input_dims(c.object_inputs), c.width)
         self.blocks = nn.Sequential(*[ResidualBlock(c.width, c.dropout) for _ in range(c.blocks)])
         head = nn.Linear(c.width, c.coefficients * FEATURE_DIMS)
         nn.init.zeros_(head.weight)
@@ -68,22 +95,35 @@ class HorizonRegressor(nn.Module):
                              persistent=False)  # (frames, K): the inverse DCT
         self.meta: dict = {}  # a loaded checkpoint's training record (``load``)
 
-    def forward(self, past: torch.Tensor) -> torch.Tensor:
+    def forward(self, past: torch.Tensor, objects: torch.Tensor | None = None) -> torch.Tensor:
+        """``objects``: the past's ``object_inputs`` (B, ``object_input_dims``), needed when
+        the config reads the object."""
         assert past.shape[1:] == (PAST, FEATURE_DIMS), past.shape
         last = past[:, -1:]
-        x = torch.cat([(past - last).flatten(1) * self.MOTION_SCALE, last.flatten(1)], 1)
+        parts = [(past - last).flatten(1) * self.MOTION_SCALE, last.flatten(1)]
+        if self.config.object_inputs:
+            assert objects is not None, "this forecaster reads the object: pass its inputs"
+            parts.append(objects)
+        x = torch.cat(parts, 1)
         coef = self.out(self.blocks(self.inp(x))).view(-1, self.config.coefficients,
                                                         FEATURE_DIMS)
         return last + self.basis @ coef
 
     @torch.no_grad()
-    def forecast(self, past: Motion, frames: int | None = None) -> Motion:
-        """(B, >= H) world past -> (B, frames) world future (its last H frames read)."""
+    def forecast(self, past: Motion, frames: int | None = None,
+                 points: torch.Tensor | None = None) -> Motion:
+        """(B, >= H) world past -> (B, frames) world future (its last H frames read);
+        ``points`` (B, P, 3), the object's, when the config reads the object."""
         frames = frames or self.config.frames
         assert frames <= self.config.frames, (frames, self.config.frames)
         past = past.frame_slice(past.frames - PAST)
         frame = canonical_frame(past)
-        y = self(to_canonical(past, frame).to_features())[:, :frames]
+        canonical = to_canonical(past, frame)
+        objects = None
+        if self.config.object_inputs:
+            assert points is not None, "this forecaster reads the object: pass its points"
+            objects = object_inputs(canonical, points, self.config.object_inputs)
+        y = self(canonical.to_features(), objects)[:, :frames]
         return from_canonical(Motion.from_features(y), frame)
 
     def save(self, path: str | Path, **meta) -> None:

@@ -28,7 +28,7 @@ from model.hoi import (
     TRANSLATION_FEATURES,
     canonical_window,
 )
-from model.nets.horizon import HorizonConfig, HorizonRegressor
+from model.nets.horizon import HorizonConfig, HorizonRegressor, object_inputs
 from model.training.data import TrainingData
 from model.training.diffusion import TrainConfig
 
@@ -76,9 +76,11 @@ def train_horizon(data_root: Path, split: dict[str, list[str]],
                                               * 0.5 * (1 + math.cos(math.pi * i / cfg.steps)))
     long = net_config.frames > FUTURE  # longer than one window: the long windows
     for i in range(cfg.steps):
-        m, _ = data.world_batch(cfg.batch, long=long)
-        x = canonical_window(m).to_features()
-        loss = horizon_loss(net(x[:, :PAST]), x[:, PAST:], cfg.rotation_weight)
+        m, pts = data.world_batch(cfg.batch, long=long)
+        c = canonical_window(m)
+        x = c.to_features()
+        objects = object_inputs(c.frame_slice(0, PAST), pts, net_config.object_inputs)
+        loss = horizon_loss(net(x[:, :PAST], objects), x[:, PAST:], cfg.rotation_weight)
         opt.zero_grad()
         loss.backward()
         opt.step()
