@@ -310,6 +310,21 @@ class CapsuleBody:
             m = m.index_put(moved, m[moved] - depth[:, 0].clamp(max=0.0)[:, None] * normal[:, 0])
         return m
 
+    def hand_state(self, joints: torch.Tensor, rotation: torch.Tensor,
+                   translation: torch.Tensor, points: torch.Tensor, distance: float
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pasts' joints (B, H, J, 3) and their object's pose in the last frame (B, 3, 3), (B,
+        3) with its points (B, P, 3), as one compiled loop (``body_kernels.hand_state``; CPU
+        tensors without gradient): each body's size (B,, ``scale``) and 1.0 where a hand
+        marker (``HAND_MARKERS``) of the last frame lies nearer than ``distance`` (m) to a
+        posed point, else 0.0 (B,)."""
+        reference = self.config.reference_size if self.config.scale_with_size else 0.0
+        return body_kernels.hand_state(
+            joints, rotation, translation, points, _LINKS, reference, self.tables,
+            self._marker_table(list(HAND_MARKERS)),
+            ([JOINT["l_hip"], JOINT["l_shoulder"]], [JOINT["r_hip"], JOINT["r_shoulder"]]),
+            MOVED, distance)
+
     def _marker_table(self, only: list[int] | None
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The markers' bones, places and directions, of ``only`` (kept per subset: indexing

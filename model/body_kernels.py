@@ -1154,6 +1154,91 @@ def skeleton_sizes(joints: torch.Tensor, links: tuple[np.ndarray, ...]) -> torch
 
 
 @numba.njit(cache=True, nogil=True)
+def _hand_state(x, frames, child, parent, weight, reference, start, end, tip_root,
+                tip_towards, tip_length, radii, bone, s, local, moved, left, right, rot,
+                trans, points, contact, c, scale, holding):  # pragma: no cover - compiled
+    """For each of B pasts of ``frames`` frames of joints x (B x frames, 66): the body's size
+    (``_sizes`` / ``reference``, or 1 where ``reference`` is 0) into scale (B,), and into
+    holding (B,) 1 where a hand marker (``_place`` of the markers bone, s, local; the heading
+    from the hips' and shoulders' joints left, right (2,)) of the last frame comes within
+    ``contact`` of the object's points (B, P, 3) posed at rot (B, 3, 3), trans (B, 3), else
+    0."""
+    nk, nt = start.shape[0], tip_root.shape[0]
+    a, b = np.empty((1, nk, 3), dtype=x.dtype), np.empty((1, nk, 3), dtype=x.dtype)
+    r = np.empty((1, nk), dtype=x.dtype)
+    tip = np.empty((1, nt, 4), dtype=x.dtype)
+    last = np.empty((1, 66), dtype=x.dtype)
+    cos, sin = np.empty(1, dtype=x.dtype), np.empty(1, dtype=x.dtype)
+    out = np.empty((1, bone.shape[0], 3), dtype=x.dtype)
+    size = np.empty(1, dtype=x.dtype)
+    for row in range(scale.shape[0]):
+        if reference > c[0]:
+            _sizes(x[row * frames:(row + 1) * frames], frames, child, parent, weight, size)
+            scale[row] = size[0] / reference
+        else:
+            scale[row] = c[2]
+        last[0] = x[(row + 1) * frames - 1]
+        _frame_capsules(last, 0, scale[row], start, end, tip_root, tip_towards, tip_length,
+                        radii, c, a, b, r, tip)
+        # The heading (``model.hoi.heading``): forward = across x up, across from right to
+        # left over the hips and shoulders.
+        ax = ay = c[0]
+        for i in range(2):
+            ax += last[0, 3 * left[i]] - last[0, 3 * right[i]]
+            ay += last[0, 3 * left[i] + 1] - last[0, 3 * right[i] + 1]
+        yaw = np.arctan2(-ax, ay)
+        cos[0], sin[0] = np.cos(yaw), np.sin(yaw)
+        _place(a, b, r, cos, sin, bone, s, local, moved, c, out)
+        holding[row] = c[0]
+        reach = contact * contact
+        for j in range(points.shape[1]):
+            px = (rot[row, 0, 0] * points[row, j, 0] + rot[row, 0, 1] * points[row, j, 1]
+                  + rot[row, 0, 2] * points[row, j, 2]) + trans[row, 0]
+            py = (rot[row, 1, 0] * points[row, j, 0] + rot[row, 1, 1] * points[row, j, 1]
+                  + rot[row, 1, 2] * points[row, j, 2]) + trans[row, 1]
+            pz = (rot[row, 2, 0] * points[row, j, 0] + rot[row, 2, 1] * points[row, j, 1]
+                  + rot[row, 2, 2] * points[row, j, 2]) + trans[row, 2]
+            for m in range(bone.shape[0]):
+                dx, dy, dz = out[0, m, 0] - px, out[0, m, 1] - py, out[0, m, 2] - pz
+                if dx * dx + dy * dy + dz * dz < reach:
+                    holding[row] = c[2]
+                    break
+            if holding[row] > c[0]:
+                break
+
+
+def hand_state(joints: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor,
+               points: torch.Tensor, links: tuple[np.ndarray, ...], reference: float,
+               tables: tuple[np.ndarray, ...], markers: tuple[torch.Tensor, ...],
+               heading_joints: tuple[Sequence[int], Sequence[int]], moved: float,
+               contact: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``model.guidance.GuidanceHook.past_state`` as one loop: pasts' joints (B, H, 22, 3),
+    the object's pose in their last frame (B, 3, 3), (B, 3) and its points (B, P, 3), the
+    skeleton's links and the reference size (0: bodies not scaled), the body's capsule
+    ``tables``, the hand ``markers``' bones, places and directions, the joints whose left
+    minus right gives the heading, ``MOVED`` and the contact distance -> each body's size
+    (B,) and 1.0 where a hand marker of the last frame lies nearer than ``contact`` to the
+    posed points, else 0.0 (B,)."""
+    bsz, f = joints.shape[:2]
+    dtype = joints.dtype
+    nd = np.float32 if dtype == torch.float32 else np.float64
+    child, parent, weight = links
+    start, end, tip_root, tip_towards, tip_length, radii = tables
+    bone, s, local = markers
+    c = np.array(_CONSTANTS, dtype=nd)
+    scale, holding = np.empty(bsz, nd), np.empty(bsz, nd)
+    _hand_state(_flat(joints, dtype, bsz * f, 66), f, child, parent, weight.astype(nd),
+                c[0] + reference, start, end, tip_root, tip_towards, tip_length.astype(nd),
+                radii.astype(nd), bone.numpy().astype(np.int64), s.to(dtype).numpy(),
+                local.to(dtype).numpy(), c[0] + moved,
+                np.asarray(heading_joints[0], dtype=np.int64),
+                np.asarray(heading_joints[1], dtype=np.int64), _flat(rotation, dtype, bsz, 3, 3),
+                _flat(translation, dtype, bsz, 3), _flat(points, dtype, bsz, -1, 3),
+                c[0] + contact, c, scale, holding)
+    return torch.from_numpy(scale), torch.from_numpy(holding)
+
+
+@numba.njit(cache=True, nogil=True)
 def _pose(x, frames, scale, start, end, tip_root, tip_towards, tip_length, radii, c, a, b, r,
           rot, trans, tip):  # pragma: no cover - compiled
     """The capsules (``_frame_capsules``) and the object's pose of L = B x ``frames`` frames
@@ -1322,6 +1407,10 @@ def warm() -> float:
     capsules(torch.zeros(1, 1, 22, 3), torch.ones(1), tables)
     floor_heights(torch.zeros(1, 1, 22, 3), torch.ones(1), torch.zeros(22), tables)
     skeleton_sizes(torch.zeros(1, 1, 22, 3), (np.array([1]), np.array([0]), np.ones(1)))
+    hand_state(torch.zeros(1, 2, 22, 3), torch.eye(3)[None], torch.zeros(1, 3), points,
+               (np.array([1]), np.array([0]), np.ones(1)), 1.0, tables,
+               (torch.tensor([0]), torch.tensor([0.5]), torch.tensor([[1.0, 0.0, 0.0]])),
+               ([1, 16], [2, 17]), 1e-6, 0.02)
     features = torch.zeros(1, 1, 75)
     features[..., 66:72] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
     guidance_energy_features(features, torch.ones(1), tables, points, [0, 1],

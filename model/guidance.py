@@ -75,7 +75,8 @@ class Weights:
     skating: float = 0.0  # a foot on the ground sliding faster than SKATE_SPEED (m^2 a frame)
 
     def any(self) -> bool:
-        return any(w != 0 for w in dataclasses.astuple(self))
+        # Not ``dataclasses.astuple``, which deep-copies: this is asked at every sampler step.
+        return any(getattr(self, f.name) != 0 for f in dataclasses.fields(self))
 
 
 Grids = SDFGrid | Sequence[tuple[SDFGrid, torch.Tensor]]  # one grid, or each with its rows
@@ -305,14 +306,15 @@ def skating_energy(m: Motion) -> torch.Tensor:
 
 
 def hands_touching(body: CapsuleBody, m: Motion, points: torch.Tensor,
-                   scale: torch.Tensor | None = None) -> torch.Tensor:
+                   scale: torch.Tensor | None = None, capsules: Capsules | None = None
+                   ) -> torch.Tensor:
     """(B, F, 2) bool: whether each hand's surface (left, right: its capsule's surface grid)
     comes within CONTACT of the object's points (B, P, 3) in each frame of m (B, F). On the
     CPU without gradient, one loop (``body_kernels.surface_within``) that builds no grid,
     skips a hand farther than CONTACT from the object's bounding sphere and ends a hand's
-    search at its first point that near."""
+    search at its first point that near. ``capsules``: m's body's, where already built."""
     hands = GUIDED_CAPSULES[:2]
-    c = body.capsules(m.joints, scale)
+    c = body.capsules(m.joints, scale) if capsules is None else capsules
     if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, m.object_translation, points):
         pts = points if points.ndim == 3 else points[None]
         return body_kernels.surface_within(c.a, c.b, c.r, m.object_rotation,
@@ -372,14 +374,16 @@ def floor_clamp(body: CapsuleBody, m: Motion, scale: torch.Tensor | None = None)
 
 
 def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float = 0.0,
-             iterations: int = 3, scale: torch.Tensor | None = None) -> Motion:
+             iterations: int = 3, scale: torch.Tensor | None = None,
+             capsules: Capsules | None = None) -> Motion:
     """m (B, F) with each frame's object moved rigidly (its translation only) out of the
     body: ``iterations`` Gauss-Newton steps on the frame's translation that carry its points
     (B, P, 3) inside the capsule body, or nearer than ``margin`` (m) to its surface, out to
     ``margin`` (the least-squares step over those points, each along its outward normal).
     Frames with no such point keep their translation; with none in any frame, m itself is
-    returned. The body is not moved: the pose the forecast gives the hands and arms stays."""
-    c = body.capsules(m.joints, scale)
+    returned. The body is not moved: the pose the forecast gives the hands and arms stays.
+    ``capsules``: m's body's, where already built."""
+    c = body.capsules(m.joints, scale) if capsules is None else capsules
     t = m.object_translation
     if body_kernels.applies(c.a, c.b, c.r, m.object_rotation, t, points):
         # The same steps as one compiled loop (``model.body_kernels``).
@@ -415,13 +419,15 @@ def push_out(body: CapsuleBody, m: Motion, points: torch.Tensor, margin: float =
 
 
 def carry_hands(body: CapsuleBody, before: Motion, after: Motion, points: torch.Tensor,
-                scale: torch.Tensor | None = None) -> Motion:
+                scale: torch.Tensor | None = None, capsules: Capsules | None = None
+                ) -> Motion:
     """``after`` (B, F): ``before`` with its object moved (``push_out``), and now also the
     wrist of each hand that touches the object in ``before`` (the hand's surface within
     CONTACT of the object's points (B, P, 3)) moved as the object moved in that frame, so a
     pushed object takes the hands that hold it along (the hand past the wrist follows its
-    wrist). ``after`` itself where no touching hand's object moved."""
-    touching = hands_touching(body, before, points, scale)  # (B, F, 2): left, right
+    wrist). ``after`` itself where no touching hand's object moved. ``capsules``: the body's
+    in ``before``, where already built."""
+    touching = hands_touching(body, before, points, scale, capsules)  # (B, F, 2): left, right
     move = after.object_translation - before.object_translation  # (B, F, 3)
     if not bool((touching & (move != 0).any(-1, keepdim=True)).any()):
         return after
@@ -435,12 +441,16 @@ def push_and_carry(body: CapsuleBody, m: Motion, points: torch.Tensor, c: Guidan
                    scale: torch.Tensor | None = None) -> Motion:
     """Guidance's last act under ``c``: the object pushed out of the body (``push_out``, its
     margin and steps) and, with ``c.carry``, the hands that touch it carried along
-    (``carry_hands``); ``m`` itself where nothing moved."""
+    (``carry_hands``, of bodies of the sizes ``scale``); ``m`` itself where nothing moved.
+    The push sizes the body from m's own frames; the push moves no joint, so without a
+    ``scale`` the carry reads the push's capsules."""
     with section("guidance: push out"):
-        pushed = push_out(body, m, points, c.margin, c.push)
+        capsules = body.capsules(m.joints)
+        pushed = push_out(body, m, points, c.margin, c.push, capsules=capsules)
     if pushed is not m and c.carry:
         with section("guidance: carry"):
-            pushed = carry_hands(body, m, pushed, points, scale)
+            pushed = carry_hands(body, m, pushed, points, scale,
+                                 capsules if scale is None else None)
     return pushed
 
 
@@ -568,6 +578,12 @@ class GuidanceHook:
     def past_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The body's size (B,) and whether a hand holds the object at the past's last frame
         (B,): computed once per window."""
+        if self._past_state is None and body_kernels.applies(self.past.joints, self.points) \
+                and self.points.ndim == 3:
+            last = self.past.frame_slice(PAST - 1)
+            self._past_state = self.body.hand_state(
+                self.past.joints, last.object_rotation[:, 0], last.object_translation[:, 0],
+                self.points, CONTACT)
         if self._past_state is None:
             scale = self.body.scale(self.past.joints)
             last = self.past.frame_slice(PAST - 1)
@@ -619,7 +635,8 @@ class GuidanceHook:
         if not self.config.push or first_frame < self.config.settle:
             return m
         points = self.points if self.settle_points is None else self.settle_points
-        return push_and_carry(self.body, m, points, self.config)
+        with section("guidance: settle"):
+            return push_and_carry(self.body, m, points, self.config)
 
 
 def guide_many(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
@@ -668,7 +685,8 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
                             for h, _, info in calls])
     lift = per_row(sizes, [h.lifts(info) for h, _, info in calls]).bool()
     push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()
-    states = [h.past_state() for h, _, _ in calls]
+    with section("guidance: past state"):
+        states = [h.past_state() for h, _, _ in calls]
     scale = torch.cat([st[0] for st in states])
     holding = torch.cat([st[1] for st in states])
     points = torch.cat([h.points for h, _, _ in calls])

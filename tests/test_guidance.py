@@ -877,6 +877,70 @@ def test_the_compiled_hand_surface_test_is_the_grid_s_least_distance(dtype):
     assert torch.equal(compiled, formulas) and torch.equal(compiled, direct < CONTACT)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_hand_state_is_the_torch_formulas(dtype):
+    """``CapsuleBody.hand_state`` (guidance's past state on the CPU: the body's size and
+    whether a hand marker of the past's last frame is within a distance of the object) says
+    what the torch formulas measured directly in float64 say, at thresholds a tenth of a
+    millimetre either side of each measured distance; on pasts ending in each frame of the
+    six-frame scene (their earlier frames 3 m away), one row smaller and turned about z (so
+    the body's size and the markers' heading count), the objects turned at random; some
+    hold, some do not. The hook's past state is the same with the loops as with the torch
+    formulas."""
+    from model import body_kernels
+    from model.body import HAND_MARKERS
+    from model.rotations import rot_z
+
+    body = CapsuleBody()
+    j, centres = _six_frame_scene(body)  # (2, 6, 22, 3), (6, 3)
+    g = torch.Generator().manual_seed(3)
+    rot = rotations.sixd_to_matrix(
+        rotations.matrix_to_6d(torch.eye(3, dtype=torch.float64).expand(2, 6, 3, 3))
+        + 0.3 * torch.randn(2, 6, 6, generator=g, dtype=torch.float64))
+    # Row 1 a smaller body (its capsules scaled), its scene shrunk with it and turned.
+    turn = rot_z(torch.tensor([0.7], dtype=torch.float64))[0]
+    j[1] = 0.85 * j[1] @ turn.T
+    rot[1] = turn @ rot[1]
+    trans = torch.stack([centres, 0.85 * centres @ turn.T])  # (2, 6, 3)
+    # Row (k, b): a still past of PAST frames, frame k of row b's scene.
+    joints = j.transpose(0, 1).reshape(12, 1, 22, 3).expand(-1, PAST, -1, -1).contiguous()
+    joints[:, :-1, :, 0] += 3.0  # the earlier frames elsewhere: only the last one counts
+    last_rot = rot.transpose(0, 1).reshape(12, 3, 3)
+    last_trans = trans.transpose(0, 1).reshape(12, 3)
+    small = torch.from_numpy(procedural.box_points((0.1, 0.1, 0.1), count=64)).double()[None]
+    points = torch.cat([_cube_points().double()[:, :64], small]).repeat(6, 1, 1)
+    body_kernels.enable(False)
+    try:
+        scale = body.scale(joints)
+        markers = body.markers(joints[:, -1:], scale, only=list(HAND_MARKERS))  # (12, 1, M, 3)
+    finally:
+        body_kernels.enable(True)
+    posed = object_points_world(Motion(joints[:, -1:], last_rot[:, None], last_trans[:, None]),
+                                points)  # (12, 1, P, 3)
+    direct = (markers[..., :, None, :] - posed[..., None, :, :]).norm(dim=-1).amin((-1, -2))[:, 0]
+    # Just below and just above each row's distance: a tenth of a millimetre decides.
+    between = [float(d) + e for d in direct if float(d) < 1.0 for e in (-1e-4, 1e-4)]
+    assert len(between) >= 10
+    low = [x.to(dtype) for x in (joints, last_rot, last_trans, points)]
+    for distance in between:
+        size, holding = body.hand_state(*low, distance)
+        assert holding.dtype == dtype and holding.shape == (12,)
+        assert torch.equal(holding == 1, direct < distance), distance
+        torch.testing.assert_close(size, scale.to(dtype))
+    assert (direct < CONTACT).any() and (direct >= CONTACT).any()
+    past = Motion(*(x.to(dtype) for x in (joints, last_rot[:, None].expand(-1, PAST, -1, -1),
+                                          last_trans[:, None].expand(-1, PAST, -1))))
+    compiled = GuidanceHook(None, past, low[3], None, frozenset()).past_state()
+    body_kernels.enable(False)
+    try:
+        formulas = GuidanceHook(None, past, low[3], None, frozenset()).past_state()
+    finally:
+        body_kernels.enable(True)
+    assert torch.equal(compiled[1], formulas[1]) and torch.equal(compiled[1] == 1,
+                                                                 direct < CONTACT)
+    torch.testing.assert_close(compiled[0], formulas[0])
+
+
 def test_the_push_acts_at_the_last_guided_step_on_the_future_object_only(cube):
     m, norm, x0 = _window(penetrating=True)
     hook = GuidanceHook(norm, m.frame_slice(0, PAST), _cube_points(), cube, frozenset({0, 3}),
