@@ -267,6 +267,8 @@ class CorrectionHook:
 def per_row(sizes: Sequence[int], values: Sequence[float]) -> torch.Tensor:
     """One value per batched call -> one per row (R,) float: each repeated over its call's
     ``sizes`` rows."""
+    if len(sizes) == 1:
+        return torch.full((sizes[0],), float(values[0]))
     return torch.cat([torch.full((n,), float(v)) for n, v in zip(sizes, values, strict=True)])
 
 
