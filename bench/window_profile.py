@@ -7,21 +7,21 @@ The service's own threads, in this process: the engine with its batcher on the m
 (as ``python -m service`` runs it) and a client thread that sends what users send through
 ``Engine.rollout`` (the OMOMO large box registered from its mesh, the past of
 ``sub8_largebox_000`` while the box is held, 100 frames, the service's default steps
-(``--steps`` for others), the correction that
-``--correction`` names (default ``both``, the served default), 1 and 5 samples) and
-encodes each window as the HTTP stream does (``orjson.dumps``). The code's named sections
-(``model.timing``: ``denoiser``, ``hooks`` and within them the correction's ``body and
-markers``, ``gate``, ``corrector``, ``blend``, and guidance's ``energy and gradient``,
-``floor``, ``push out``, ``carry``; ``sampler update``; ``window: prepare`` / ``finish``;
-``frames to lists``; ``plausibility``, the window's diagnostics) are timed on the torch
-thread; "hand-offs and waits" is the request's wall time less all of those and the JSON: the
-batcher's queue and bookkeeping and the threads' hand-offs. ``--clients K``: instead of 1
-and 5 samples, one sample from one client thread against K client threads at once (each sending
+(``--steps`` for others), the correction that ``--correction`` names (default ``both``, the
+served default), 1 and 5 samples) and encodes each window as the HTTP stream does
+(``orjson.dumps``). The code's named sections (``model.timing``: ``denoiser``, ``hooks`` and
+within them the correction's ``body and markers``, ``gate``, ``corrector``, ``blend``, and
+guidance's ``past state``, ``energy and gradient``, ``floor``, ``push out``, ``carry``, and
+its ``settle`` of a blended window (in ``window: finish``; its push and carry are counted in
+theirs too); ``sampler update``; ``window: prepare`` / ``finish``; ``frames to lists``;
+``plausibility``, the window's diagnostics) are timed on the torch thread; "hand-offs and
+waits" is the request's wall time less all of those and the JSON: the batcher's queue and
+bookkeeping and the threads' hand-offs. ``--clients K``: instead of 1 and 5 samples, one
+sample from one client thread against K client threads at once (each sending
 ``--requests``), every section per window served (its total over all requests / their
 windows), so the two columns' wall rows are the inverse throughputs, without HTTP. (The
-torch profiler adds more to each of this
-code's small operations than they cost: a window took 3-4x as long under it.)
-"""
+torch profiler adds more to each of this code's small operations than they cost: a window
+took 3-4x as long under it.)"""
 
 from __future__ import annotations
 
@@ -43,12 +43,13 @@ from service.server import freeze_heap
 from service.settings import Settings
 
 LABELS = ("denoiser", "hooks", "correction: body and markers", "correction: gate",
-          "correction: corrector", "correction: blend", "guidance: energy and gradient",
-          "guidance: floor", "guidance: push out",
-          "guidance: carry", "sampler update", "window: prepare",
+          "correction: corrector", "correction: blend", "guidance: past state",
+          "guidance: energy and gradient", "guidance: floor", "guidance: push out",
+          "guidance: carry", "guidance: settle", "sampler update", "window: prepare",
           "window: finish", "frames to lists", "plausibility")
 TOP = ("denoiser", "hooks", "sampler update", "window: prepare", "window: finish",
        "frames to lists", "plausibility")
+FINISH = ("guidance: settle",)  # sections of ``window: finish``
 
 
 def main() -> int:
@@ -134,8 +135,9 @@ def main() -> int:
     engine.batcher.serve()
     if failure:
         raise failure[0]
-    within = [k for k in LABELS if k.startswith(("correction", "guidance"))]
-    names = (*TOP[:2], *within, *TOP[2:], "JSON", "hand-offs and waits")
+    within = [k for k in LABELS if k.startswith(("correction", "guidance"))
+              and k not in FINISH]
+    names = (*TOP[:2], *within, *TOP[2:5], *FINISH, *TOP[5:], "JSON", "hand-offs and waits")
     second = f"{args.clients} clients at once" if args.clients else "5 samples"
     lines = [f"Profile of the served path, {stamp()}, torch {torch.__version__}, shipped "
              f"checkpoints (TorchScript on), held past, "
@@ -149,7 +151,8 @@ def main() -> int:
     one_, two = results[0], results[1]
     for k in names:
         a, b = one_[k], two[k]
-        label = f"  within hooks: {k.split(': ')[1]}" if k in within else k
+        label = (f"  within hooks: {k.split(': ')[1]}" if k in within else
+                 f"  within finish: {k.split(': ')[1]}" if k in FINISH else k)
         lines.append(f"| {label} | {a:.1f} | {a / one_['wall']:.0%} | {b:.1f} | "
                      f"{b / two['wall']:.0%} |")
     lines.append(f"| whole window (wall) | {one_['wall']:.1f} | 100% | "
