@@ -272,6 +272,12 @@ def per_row(sizes: Sequence[int], values: Sequence[float]) -> torch.Tensor:
     return torch.cat([torch.full((n,), float(v)) for n, v in zip(sizes, values, strict=True)])
 
 
+def joined(parts: list[torch.Tensor]) -> torch.Tensor:
+    """Batched calls' rows in one tensor: the one call's own where there is one (for
+    reading, never written)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
 def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
                  ) -> list[Hooked]:
     """Apply several hooks (e.g. of concurrent requests) in one batched computation.
@@ -290,7 +296,7 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     body = hooks[0].corrector.body
     sizes = [calls[k][1].shape[0] for k in due]
     # Each hook's own map (a residual target is bound to its pasts) to features and back.
-    feats = torch.cat([calls[k][0].normalize.denormalize(calls[k][1]) for k in due])
+    feats = joined([calls[k][0].normalize.denormalize(calls[k][1]) for k in due])
     gate = per_row(sizes, [h.gate for h in hooks]).bool()
     relative = per_row(sizes, [h.relative for h in hooks]).bool()
     # The blend's weight fades with the noise level, but the sampler's last step (index 0,
@@ -298,9 +304,9 @@ def correct_many(calls: Sequence[tuple[CorrectionHook, torch.Tensor, StepInfo]]
     # a one-step schedule ends at t = T - 1 (as guidance does, ``guidance._guide``).
     t_rows = per_row(sizes, [0 if calls[k][2].index == 0 else calls[k][2].t for k in due])
     t_max = calls[due[0]][2].num_train_timesteps
-    points = torch.cat([h.points for h in hooks])
-    past = Motion.concat([h.past for h in hooks], 0)
-    scale = torch.cat([h.scale() for h in hooks])
+    points = joined([h.points for h in hooks])
+    past = hooks[0].past if len(hooks) == 1 else Motion.concat([h.past for h in hooks], 0)
+    scale = joined([h.scale() for h in hooks])
     fut = Motion.from_features(feats[:, PAST:])
     # Only the future is estimated; the body's size is the past's. The past's markers are
     # measured with the future's, in one call (its cost is in its number of operations,

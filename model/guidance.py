@@ -41,6 +41,7 @@ from model.correction import (
     CorrectionHook,
     CorrectionMode,
     correct_many,
+    joined,
     per_row,
     scheduled_steps,
 )
@@ -673,12 +674,6 @@ def _placed(features: torch.Tensor, m: Motion) -> torch.Tensor:
     return out
 
 
-def _joined(parts: list[torch.Tensor]) -> torch.Tensor:
-    """The calls' rows in one tensor: the one call's own where there is one (read, never
-    written)."""
-    return parts[0] if len(parts) == 1 else torch.cat(parts)
-
-
 def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list[Hooked]:
     first = calls[0][0]
     c = first.config  # every hook's (their batch key)
@@ -693,9 +688,9 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
     push = per_row(sizes, [h.pushes(info) for h, _, info in calls]).bool()
     with section("guidance: past state"):
         states = [h.past_state() for h, _, _ in calls]
-    scale = _joined([st[0] for st in states])
-    holding = _joined([st[1] for st in states])
-    points = _joined([h.points for h, _, _ in calls])
+    scale = joined([st[0] for st in states])
+    holding = joined([st[1] for st in states])
+    points = joined([h.points for h, _, _ in calls])
     grids: dict[int, tuple[SDFGrid, list[int]]] = {}
     for k, (h, _, _) in enumerate(calls):
         grids.setdefault(id(h.sdf), (h.sdf, []))[1].append(k)
@@ -704,7 +699,7 @@ def _guide(calls: Sequence[tuple[GuidanceHook, torch.Tensor, StepInfo]]) -> list
         owner = torch.arange(len(calls)).repeat_interleave(torch.tensor(sizes))
         sdf = [(grid, torch.isin(owner, torch.tensor(ks)).nonzero()[:, 0])
                for grid, ks in grids.values()]
-    feats = _joined([h.normalize.denormalize(x0) for h, x0, _ in calls])
+    feats = joined([h.normalize.denormalize(x0) for h, x0, _ in calls])
     fut = feats[:, PAST:].detach()
     moved = torch.zeros(feats.shape[0], dtype=torch.bool)
     for _ in range(c.iterations if c.weights.any() else 0):
