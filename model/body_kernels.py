@@ -770,6 +770,7 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, 
     garm = np.empty((nn, 3), dtype=dt)
     frame = np.empty((na, 15), dtype=dt)  # axis, length, u, v, w, |u x ref|, ref is x (0/1)
     gq = np.empty(3, dtype=dt)
+    lower = np.empty((2, np_), dtype=dt)  # the contact term's bounds (below)
     for fi in range(nl):
         row = fi // frames
         _posed(rot, trans, points, fi, row, wp)
@@ -864,20 +865,36 @@ def _energy(a, b, r, rot, trans, points, frames, only, ring, vals, lo, hi, box, 
                                 grot[fi, j, m] += gq[j] * points[row, i, m]
         # Contact: the hands' nearest point to the object, pulled within ``gap``.
         if contact:
-            best, hi_, pj = c[6], 0, 0
-            # A hand point whose distance to the sphere bounding the object's points is
-            # beyond the best pair so far (with a margin over rounding) has no nearer pair.
-            cx, cy, cz, reach_p = _sphere(wp, 0)
-            for hn in range(2 * ns):
-                dx, dy, dz = arm[hn, 0] - cx, arm[hn, 1] - cy, arm[hn, 2] - cz
-                bound = np.sqrt(dx * dx + dy * dy + dz * dz) - reach_p - c[7]
-                if bound > c[0] and bound * bound >= best:
-                    continue
+            # The nearest pair of a hand's surface point (hand point hn = h ns + s) and an
+            # object point j, the first in (hn, j) order where several are as near. Every
+            # surface point of hand h lies on its capsule, so an object point's distance to
+            # it is at least |its distance to the segment - the radius| (the distance to a
+            # segment changes no faster than the point moves), less a margin over rounding:
+            # lower[h, j]. The hand and point of the least bound are measured first; then
+            # only the pairs whose bound is below the best so far.
+            first_h = first_j = 0
+            for h in range(2):
+                _segments(a, b, r, fi, only[h], seg, c)
                 for j in range(np_):
+                    d = _nearest(wp[0, j, 0], wp[0, j, 1], wp[0, j, 2],
+                                 seg[only[h]:only[h] + 1], 0, c, c[6])[0]
+                    lower[h, j] = max(abs(d) - c[7], c[0])
+                    if lower[h, j] < lower[first_h, first_j]:
+                        first_h, first_j = h, j
+            best, hi_, pj = c[6], 0, 0
+            for step in range(2 * np_ + 1):
+                if step == 0:
+                    h, j = first_h, first_j
+                else:
+                    h, j = (step - 1) // np_, (step - 1) % np_
+                    if (h == first_h and j == first_j) or lower[h, j] * lower[h, j] >= best:
+                        continue
+                for s in range(ns):
+                    hn = h * ns + s
                     dx, dy, dz = arm[hn, 0] - wp[0, j, 0], arm[hn, 1] - wp[0, j, 1], \
                         arm[hn, 2] - wp[0, j, 2]
                     d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < best:
+                    if d2 < best or (d2 == best and (hn < hi_ or (hn == hi_ and j < pj))):
                         best, hi_, pj = d2, hn, j
             weight = max(holding[row], c[2] if np.sqrt(best) < reach else c[0])
             if weight > c[0]:
