@@ -315,7 +315,7 @@ class CapsuleBody:
                    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pasts' joints (B, H, J, 3) and their object's pose in the last frame (B, 3, 3), (B,
         3) with its points (B, P, 3), as one compiled loop (``body_kernels.hand_state``; CPU
-        tensors without gradient): each body's size (B,, ``scale``) and 1.0 where a hand
+        tensors without gradient): each body's size (B,; ``scale``) and 1.0 where a hand
         marker (``HAND_MARKERS``) of the last frame lies nearer than ``distance`` (m) to a
         posed point, else 0.0 (B,)."""
         reference = self.config.reference_size if self.config.scale_with_size else 0.0
