@@ -78,7 +78,11 @@ def in_flight(url: str) -> float:
 
 
 class Service:
-    def __init__(self, tmp: Path, **env: str) -> None:
+    """``python -m service`` on free ports with tiny checkpoints (``env`` overrides any
+    setting); ``root``: the checkout it runs from (default this one; ``bench.code_ab``
+    runs an earlier revision beside it)."""
+
+    def __init__(self, tmp: Path, *, root: Path = ROOT, **env: str) -> None:
         tmp.mkdir(parents=True, exist_ok=True)
         self.http_port, self.grpc_port = free_port(), free_port()
         self.env = {**os.environ, "INTERDIFF_HOST": "127.0.0.1",
@@ -92,7 +96,7 @@ class Service:
                     "INTERDIFF_SDF_RESOLUTION": "24", "INTERDIFF_SURFACE_POINTS": "512",
                     **env}
         self.log = open(tmp / f"service-{self.http_port}.log", "w")  # noqa: SIM115
-        self.proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=self.env,
+        self.proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=root, env=self.env,
                                      stdout=self.log, stderr=subprocess.STDOUT)
         self.url = f"http://127.0.0.1:{self.http_port}"
         self.grpc_target = f"127.0.0.1:{self.grpc_port}"
