@@ -3,12 +3,13 @@
     python -m bench.code_ab REV [--repeats 30] [--cases none guidance corrector both:5]
                             [--past held]
 
-Checks REV out apart (``git worktree add --detach`` in a temporary folder, removed after) and
-runs ``python -m service`` from it and from this checkout, both on the shipped checkpoints
-of this checkout (so only the code differs), the OMOMO large box registered from its mesh in
-each. For each case (a correction word, ``:S`` for S samples) the held (or not held) past's
-100-frame request alternates between the two (A B, B A, ...) after a warm-up call each; the
-table gives each side's median, this checkout's over REV's, and each side's ratio to its own
+Checks REV out apart (``git worktree add --detach`` in a temporary folder, removed after)
+and runs ``python -m service`` from it and from this checkout, both on the shipped
+checkpoints of this checkout (so only the code differs), the OMOMO large box registered from
+its mesh in each. For each case (a correction word, ``:S`` for S samples) the held (or not
+held) past's 100-frame request alternates between the two
+(``bench.serving.alternate_times``: A B, B A, ... after a warm-up call each); the table
+gives each side's median, this checkout's over REV's, and each side's ratio to its own
 ``none``. ``REV`` may be ``HEAD`` with uncommitted changes here, or this checkout itself
 (``--same``: both services from this checkout, to see how far two services of one code
 differ on the machine at that hour). The idle service costs nothing while the other is
@@ -22,12 +23,11 @@ import shutil
 import statistics
 import subprocess
 import tempfile
-import time
 from pathlib import Path
 
 from bench.load_client import LoadClient
 from bench.output import stamp
-from bench.serving import register_mesh
+from bench.serving import alternate_times, register_mesh
 from model.data import default_data_root, examples
 from tests.servers import ROOT, SHIPPED_ENV, Service
 
@@ -62,17 +62,16 @@ def main() -> int:
         mesh = examples.mesh_path(data)
         past = examples.past_json(examples.pasts(data)[args.past])
         sides = [(LoadClient(s.url), register_mesh(s.url, mesh)) for s in services]
-        times: dict[tuple[int, tuple[str, int]], list[float]] = {
-            (i, c): [] for i in range(2) for c in cases}
-        for r in range(args.repeats + 1):  # the first round warms both up
-            for c in cases:
-                for i in ((0, 1) if r % 2 == 0 else (1, 0)):
-                    client, oid = sides[i]
-                    t0 = time.perf_counter()
-                    client.post("/v1/predict", {"object_id": oid, "past": past, "horizon": 100,
-                                                "seed": 1, "correction": c[0], "samples": c[1]})
-                    if r:
-                        times[(i, c)].append(time.perf_counter() - t0)
+
+        def call(side: int, c: tuple[str, int]):
+            client, oid = sides[side]
+            return lambda: client.post("/v1/predict", {
+                "object_id": oid, "past": past, "horizon": 100, "seed": 1,
+                "correction": c[0], "samples": c[1]})
+
+        times: dict[tuple[int, tuple[str, int]], list[float]] = {}
+        for c in cases:
+            times[(0, c)], times[(1, c)] = alternate_times(call(0, c), call(1, c), args.repeats)
     finally:
         for s in services:
             s.stop()

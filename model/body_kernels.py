@@ -1188,6 +1188,8 @@ def _hand_state(x, frames, child, parent, weight, reference, start, end, tip_roo
     cos, sin = np.empty(1, dtype=x.dtype), np.empty(1, dtype=x.dtype)
     out = np.empty((1, bone.shape[0], 3), dtype=x.dtype)
     size = np.empty(1, dtype=x.dtype)
+    wp = np.empty((1, points.shape[1], 3), dtype=x.dtype)
+    reach = contact * contact
     for row in range(scale.shape[0]):
         if reference > c[0]:
             _sizes(x[row * frames:(row + 1) * frames], frames, child, parent, weight, size)
@@ -1207,16 +1209,11 @@ def _hand_state(x, frames, child, parent, weight, reference, start, end, tip_roo
         cos[0], sin[0] = np.cos(yaw), np.sin(yaw)
         _place(a, b, r, cos, sin, bone, s, local, moved, c, out)
         holding[row] = c[0]
-        reach = contact * contact
+        _posed(rot, trans, points, row, row, wp)
         for j in range(points.shape[1]):
-            px = (rot[row, 0, 0] * points[row, j, 0] + rot[row, 0, 1] * points[row, j, 1]
-                  + rot[row, 0, 2] * points[row, j, 2]) + trans[row, 0]
-            py = (rot[row, 1, 0] * points[row, j, 0] + rot[row, 1, 1] * points[row, j, 1]
-                  + rot[row, 1, 2] * points[row, j, 2]) + trans[row, 1]
-            pz = (rot[row, 2, 0] * points[row, j, 0] + rot[row, 2, 1] * points[row, j, 1]
-                  + rot[row, 2, 2] * points[row, j, 2]) + trans[row, 2]
             for m in range(bone.shape[0]):
-                dx, dy, dz = out[0, m, 0] - px, out[0, m, 1] - py, out[0, m, 2] - pz
+                dx, dy, dz = out[0, m, 0] - wp[0, j, 0], out[0, m, 1] - wp[0, j, 1], \
+                    out[0, m, 2] - wp[0, j, 2]
                 if dx * dx + dy * dy + dz * dz < reach:
                     holding[row] = c[2]
                     break

@@ -579,19 +579,18 @@ class GuidanceHook:
     def past_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The body's size (B,) and whether a hand holds the object at the past's last frame
         (B,): computed once per window."""
-        if self._past_state is None and body_kernels.applies(self.past.joints, self.points) \
-                and self.points.ndim == 3:
-            last = self.past.frame_slice(PAST - 1)
-            self._past_state = self.body.hand_state(
-                self.past.joints, last.object_rotation[:, 0], last.object_translation[:, 0],
-                self.points, CONTACT)
         if self._past_state is None:
-            scale = self.body.scale(self.past.joints)
             last = self.past.frame_slice(PAST - 1)
-            near = marker_object_distance(
-                self.body.markers(last.joints, scale, only=list(HAND_MARKERS)),
-                object_points_world(last, self.points), CONTACT).amin((-1, -2))  # (B,)
-            self._past_state = scale, (near < CONTACT).float()
+            if body_kernels.applies(self.past.joints, self.points) and self.points.ndim == 3:
+                self._past_state = self.body.hand_state(
+                    self.past.joints, last.object_rotation[:, 0],
+                    last.object_translation[:, 0], self.points, CONTACT)
+            else:
+                scale = self.body.scale(self.past.joints)
+                near = marker_object_distance(
+                    self.body.markers(last.joints, scale, only=list(HAND_MARKERS)),
+                    object_points_world(last, self.points), CONTACT).amin((-1, -2))  # (B,)
+                self._past_state = scale, (near < CONTACT).float()
         return self._past_state
 
     def due(self, info: StepInfo) -> bool:
