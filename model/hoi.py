@@ -124,6 +124,17 @@ class Motion:
         return Motion(self.joints[:, start:stop], self.object_rotation[:, start:stop],
                       self.object_translation[:, start:stop])
 
+    def rows(self, index: torch.Tensor) -> Motion:
+        """The batch rows ``index`` (indices or a mask) selects, in its order."""
+        return Motion(self.joints[index], self.object_rotation[index],
+                      self.object_translation[index])
+
+    def frames_at(self, at: torch.Tensor) -> Motion:
+        """(B, N) frame indices -> (B, N): row b's frames ``at[b]``."""
+        rows = torch.arange(at.shape[0])[:, None]
+        return Motion(self.joints[rows, at], self.object_rotation[rows, at],
+                      self.object_translation[rows, at])
+
     def cat(self, other: Motion) -> Motion:
         """Concatenate in time."""
         return Motion.concat([self, other], 1)

@@ -79,6 +79,7 @@ class WindowResult:
     next_past: Motion | None = None
     next_points: torch.Tensor | None = None
     direct: Motion | None = None  # the direct forecast the window was blended toward (Lead)
+    plan: Motion | None = None  # the direct forecast the window's plan tokens came from
 
 
 @dataclass(frozen=True)
@@ -158,6 +159,24 @@ def history_condition(context: Motion, frame: CanonicalFrame, normalizer: Normal
     x = to_canonical(m, frame).to_features()  # (B, E, D)
     known = (idx >= 0)[None] & torch.isfinite(x).all(-1)  # (B, E)
     x = torch.where(known[..., None], normalizer.normalize(torch.nan_to_num(x)), 0.0)
+    return torch.cat([x, known[..., None].to(x.dtype)], -1)
+
+
+def plan_condition(direct: Motion, first_frame: int | torch.Tensor, frame: CanonicalFrame,
+                   normalizer: Normalizer, count: int, stride: int) -> torch.Tensor:
+    """A window's plan tokens (B, N, D + 1) for a model with a plan: of the direct forecast
+    ``direct`` (B, M) of the forecast's first M frames (world), the frames ``stride``, 2
+    ``stride``, ... ``count`` ``stride`` of the window whose first frame is the forecast's
+    frame ``first_frame`` + 1 (one for all rows, or (B,) one per row), in the window's
+    canonical ``frame``, normalised, with a last feature 1; 0 (and zero features) where the
+    direct forecast does not reach."""
+    b = direct.joints.shape[0]
+    first = torch.as_tensor(first_frame).reshape(-1, 1)  # (B or 1, 1)
+    idx = (first + stride * torch.arange(1, count + 1) - 1).expand(b, count)  # 0-based
+    known = idx < direct.frames
+    m = direct.frames_at(idx.clamp(max=direct.frames - 1))
+    x = normalizer.normalize(to_canonical(m, frame).to_features())  # (B, N, D)
+    x = torch.where(known[..., None], x, 0.0)
     return torch.cat([x, known[..., None].to(x.dtype)], -1)
 
 
@@ -248,6 +267,7 @@ class Predictor:
         pace: float = 1.0,
         lead: Lead | None = None,
         seam: bool = False,
+        plan: Lead | None = None,
     ) -> Window:
         """One window's forecast as a coroutine (see ``Window``; the arguments are
         ``predict_window``'s). All its tensor work happens inside the runner's calls."""
@@ -273,6 +293,7 @@ class Predictor:
             hook = correction.hook(target, past_s, pts, schedule) if correction else None
             contact = hand_object_distance(past_s, pts) if self.net.config.contact_inputs \
                 else None
+            planned, plan_tokens = self._plan(past, shown, frame, plan, samples)
             direct = None
             if lead is not None:
                 assert self.direct is not None, "a blended window needs the direct forecaster"
@@ -282,7 +303,7 @@ class Predictor:
                     past, self.direct.forecast(past, points=shown), shown, hold).repeat(samples)
             shape = (feats.shape[0], PAST + FUTURE, feats.shape[-1])
             job = sampling.start(self.net, schedule, Condition(feats, pts, contact, shape_emb,
-                                                                     history),
+                                                                     history, plan_tokens),
                                  shape,
                                  generator, x0_hook=hook, ddim=ddim, temperature=temperature)
         out = yield job
@@ -307,7 +328,29 @@ class Predictor:
             next_points = points.repeat_interleave(samples, 0) if samples > 1 else points
         return WindowResult(future, 0, 0, out.hook_steps,
                             reference=hook.reference_name() if hook else None,
-                            next_past=next_past, next_points=next_points, direct=direct)
+                            next_past=next_past, next_points=next_points, direct=direct,
+                            plan=planned)
+
+    def _plan(self, past: Motion, shown: torch.Tensor, frame: CanonicalFrame,
+              plan: Lead | None, samples: int
+              ) -> tuple[Motion | None, torch.Tensor | None]:
+        """For a model with a plan: the direct forecast (B*S, M) of the request's past that
+        the plan tokens read (``plan.direct``, or made of this window's past when that is
+        None) and this window's tokens (``plan_condition``, every flag 0 without a
+        ``plan``: past the direct forecast's frames). (None, None) for a model without."""
+        c = self.network.config
+        if not c.plan:
+            return None, None
+        if plan is None:
+            tokens = torch.zeros(past.joints.shape[0] * samples, c.plan, c.features + 1)
+            return None, tokens
+        assert self.direct is not None, "a model with a plan needs the direct forecaster"
+        direct = plan.direct if plan.direct is not None else \
+            self.direct.forecast(past, points=shown).repeat(samples)
+        rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
+                          frame.yaw.repeat_interleave(samples, 0))
+        return direct, plan_condition(direct, plan.first_frame, rep, self.normalizer, c.plan,
+                                      c.plan_stride)
 
     @staticmethod
     def _blend(future: Motion, direct: Motion, first_frame: int, hook: Any
@@ -350,6 +393,7 @@ class Predictor:
         pace: float = 1.0,
         lead: Lead | None = None,
         seam: bool = False,
+        plan: Lead | None = None,
         run: Runner | None = None,
     ) -> WindowResult:
         """Forecast F future frames after each past.
@@ -367,6 +411,9 @@ class Predictor:
                 as forecast).
             lead: the window blended toward the direct forecast (``Lead``; None: not).
             seam: the window made to start where its past was going (``seamed``).
+            plan: for a model with a plan, the direct forecast its plan tokens read and the
+                window's first frame in it (``Lead``; ``direct`` None: made of this past;
+                None: no plan, every token's flag 0).
             run: drives the window (``run_here`` when None; a batcher's runner shares the
                 network with other requests).
         Returns:
@@ -375,7 +422,7 @@ class Predictor:
         return (run or self.run_here)(self.window(
             past, points, samples=samples, steps=steps, generator=generator, ddim=ddim,
             correction=correction, temperature=temperature, hold=hold, pace=pace, lead=lead,
-            seam=seam))
+            seam=seam, plan=plan))
 
     def rollout(
         self,
@@ -411,6 +458,9 @@ class Predictor:
         ``seam_from``: every window that starts at or after this frame of the forecast is made
         to start where the motion was going (``seamed``; None: none): past frame 100 the
         rollout's own pasts make its window joins jump (``docs/generalisation.md``).
+        A model with a plan (``DenoiserConfig.plan``) reads the direct forecaster's forecast
+        of the request's past (``self.direct``, not held) over each window's frames, and
+        none past its end.
         """
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
@@ -423,6 +473,10 @@ class Predictor:
         history, pts = past, points
         produced, index, per_past = 0, 0, samples
         direct: Motion | None = None
+        planned: Motion | None = None  # for a model with a plan: the direct forecast it reads
+        plans = bool(self.network.config.plan)
+        if plans and self.direct is None:
+            raise ValueError("a model with a plan needs the direct forecaster (Predictor.direct)")
         while produced < horizon:
             start = time.perf_counter()
             lead = Lead(direct, produced) if produced < span else None
@@ -430,8 +484,8 @@ class Predictor:
                                     ddim=ddim, correction=correction, temperature=temperature,
                                     hold=hold, pace=pace if index > 0 else 1.0, lead=lead,
                                     seam=seam_from is not None and produced >= seam_from,
-                                    run=run)
-            direct = r.direct
+                                    plan=Lead(planned, produced) if plans else None, run=run)
+            direct, planned = r.direct, r.plan
             take = min(FUTURE, horizon - produced)
             fut = r.future if take == FUTURE else r.future.frame_slice(0, take)
             yield WindowResult(fut, index, produced, r.corrections,

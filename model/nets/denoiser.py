@@ -50,6 +50,14 @@ class DenoiserConfig:
     # past's first), each with a flag, 0 where the caller's past does not reach. 0: off.
     history: int = 0
     history_stride: int = 5
+    # A plan: this many extra encoder tokens of the direct forecaster's forecast
+    # (``model.nets.horizon``) of the request's past over this window's frames, one every
+    # ``plan_stride`` frames of the window's future (its frames stride, 2 stride, ...), each
+    # with a flag, 0 where the forecast does not reach (``model.predictor.plan_condition``).
+    # So a later window of a rollout sees where the direct forecast, which does not
+    # compound, puts the person. 0: off.
+    plan: int = 0
+    plan_stride: int = 5
 
     @property
     def context_frames(self) -> int:
@@ -76,13 +84,16 @@ class Condition:
     shape embedding (B, W) when it is known (``InteractionDenoiser.shape`` of each row's
     points: an object's is the same in every window), and the history (B, E, D + 1): the
     earlier frames' normalised features and their known flag (``model.predictor.
-    history_condition``) for a model with ``history``."""
+    history_condition``) for a model with ``history``; the plan (B, N, D + 1), likewise of
+    the direct forecast's frames (``model.predictor.plan_condition``) for a model with
+    ``plan``."""
 
     past: torch.Tensor
     points: torch.Tensor
     contact: torch.Tensor | None = None
     shape: torch.Tensor | None = None
     history: torch.Tensor | None = None
+    plan: torch.Tensor | None = None
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -138,6 +149,9 @@ class InteractionDenoiser(nn.Module):
         if c.history:
             self.history_in = nn.Linear(c.features + 1, c.width)
             self.history_pos = nn.Parameter(torch.randn(c.history, c.width) * 0.02)
+        if c.plan:
+            self.plan_in = nn.Linear(c.features + 1, c.width)
+            self.plan_pos = nn.Parameter(torch.randn(c.plan, c.width) * 0.02)
         self.x_pos = nn.Parameter(torch.randn(c.past + c.future, c.width) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(c.width, c.width), nn.SiLU(),
                                    nn.Linear(c.width, c.width))
@@ -156,18 +170,23 @@ class InteractionDenoiser(nn.Module):
         self.out = nn.Linear(c.width, c.features)
 
     def encode(self, cond: Condition) -> torch.Tensor:
-        """Condition -> memory (B, E + H, W); depends on the past only, so once per window."""
+        """Condition -> memory (B, E + H + N, W); depends on the past only, so once per
+        window."""
         return self.encode_past(self.past_inputs(cond), self.shape_of(cond),
-                                *self.history_inputs(cond))
+                                *self.extra_inputs(cond))
 
-    def history_inputs(self, cond: Condition) -> tuple[torch.Tensor, ...]:
-        """``(cond.history,)`` for a model with a history, checked; else ``()``."""
-        if not self.config.history:
-            return ()
-        b = cond.past.shape[0]
-        assert cond.history is not None and cond.history.shape == (
-            b, self.config.history, self.config.features + 1), "this model needs the history"
-        return (cond.history,)
+    def extra_inputs(self, cond: Condition) -> tuple[torch.Tensor, ...]:
+        """The condition's extra tokens' inputs, checked: its history for a model with a
+        history, then its plan for a model with a plan (``encode_past``'s ``extra``)."""
+        c, b = self.config, cond.past.shape[0]
+        out = []
+        for count, given, name in ((c.history, cond.history, "history"),
+                                   (c.plan, cond.plan, "plan")):
+            if count:
+                assert given is not None and given.shape == (b, count, c.features + 1), \
+                    f"this model needs the {name}"
+                out.append(given)
+        return tuple(out)
 
     def shape_of(self, cond: Condition) -> torch.Tensor:
         """The condition's shape embedding (B, W): the one it carries, else its points'."""
@@ -184,14 +203,20 @@ class InteractionDenoiser(nn.Module):
             b, h, self.config.contact_inputs), "this model needs the contact inputs"
         return torch.cat([cond.past, cond.contact / CONTACT_SCALE], -1)
 
-    def encode_past(self, past: torch.Tensor, shape: torch.Tensor,
-                    history: torch.Tensor | None = None) -> torch.Tensor:
-        """``past_inputs`` (B, H, D + C), the shape embedding (B, W) and, for a model with a
-        history, the history (B, E, D + 1) -> memory (B, E + H, W)."""
+    def encode_past(self, past: torch.Tensor, shape: torch.Tensor, *extra: torch.Tensor
+                    ) -> torch.Tensor:
+        """``past_inputs`` (B, H, D + C), the shape embedding (B, W) and ``extra_inputs``
+        (for a model with a history, the history (B, E, D + 1); for one with a plan, then the
+        plan (B, N, D + 1)) -> memory (B, E + H + N, W)."""
+        c = self.config
+        assert len(extra) == bool(c.history) + bool(c.plan), len(extra)
         tokens = self.past_in(past) + self.past_pos + shape[:, None]
-        if history is not None:
-            earlier = self.history_in(history) + self.history_pos + shape[:, None]
+        if c.history:
+            earlier = self.history_in(extra[0]) + self.history_pos + shape[:, None]
             tokens = torch.cat([earlier, tokens], 1)
+        if c.plan:
+            later = self.plan_in(extra[-1]) + self.plan_pos + shape[:, None]
+            tokens = torch.cat([tokens, later], 1)
         return self.encoder(tokens)
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
@@ -225,9 +250,9 @@ class _EncodePast(nn.Module):
         super().__init__()
         self.net = net
 
-    def forward(self, past: torch.Tensor, shape: torch.Tensor,
-                history: torch.Tensor | None = None) -> torch.Tensor:
-        return self.net.encode_past(past, shape, history)
+    def forward(self, past: torch.Tensor, shape: torch.Tensor, *extra: torch.Tensor
+                ) -> torch.Tensor:
+        return self.net.encode_past(past, shape, *extra)
 
 
 class TracedDenoiser:
@@ -247,8 +272,10 @@ class TracedDenoiser:
                              torch.zeros(example_rows, c.past, c.contact_inputs)
                              if c.contact_inputs else None,
                              history=torch.zeros(example_rows, c.history, c.features + 1)
-                             if c.history else None)
-            inputs = (net.past_inputs(cond), net.shape(cond.points), *net.history_inputs(cond))
+                             if c.history else None,
+                             plan=torch.zeros(example_rows, c.plan, c.features + 1)
+                             if c.plan else None)
+            inputs = (net.past_inputs(cond), net.shape(cond.points), *net.extra_inputs(cond))
             example = (torch.zeros(example_rows, c.past + c.future, c.features),
                        torch.zeros(example_rows, dtype=torch.long), net.encode_past(*inputs))
         self._decode = frozen_trace(_Decode(net), example)
@@ -256,7 +283,7 @@ class TracedDenoiser:
 
     def encode(self, cond: Condition) -> torch.Tensor:
         return self._encode_past(self.network.past_inputs(cond), self.network.shape_of(cond),
-                                 *self.network.history_inputs(cond))
+                                 *self.network.extra_inputs(cond))
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         return self._decode(x_t, t, memory)

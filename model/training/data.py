@@ -86,6 +86,12 @@ class TrainingData:
         """Random train windows (B, H+F; ``long``: B, H + n F; with a lead: B, lead + H + F),
         at a random speed, rotated about z and mirrored left-right at random, with noise on
         the past."""
+        m, pts, _ = self.named_batch(batch, long)
+        return m, pts
+
+    def named_batch(self, batch: int, long: bool = False
+                    ) -> tuple[Motion, torch.Tensor, list[str]]:
+        """``world_batch`` and the name of each window's sequence."""
         g = self.gen
         windows, frames = (self.long, self.long_frames) if long else (self.train, WINDOW)
         if self.with_lead is not None:
@@ -118,7 +124,8 @@ class TrainingData:
             joints[:, p] += self.past_noise * torch.randn(joints[:, p].shape, generator=g)
             trans[:, p] += self.past_noise * torch.randn(trans[:, p].shape, generator=g)
             m = Motion(joints, m.object_rotation, trans)
-        return m, pts
+        names = [windows.sequence_names[int(i)] for i in windows.sequence_index[idx]]
+        return m, pts, names
 
     def recorded_past(self, windows: WindowSet, idx: torch.Tensor, speed: torch.Tensor | None,
                       batch: int) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -36,9 +36,11 @@ from model.predictor import (
     Normalizer,
     Predictor,
     history_condition,
+    plan_condition,
     subsample_points,
 )
 from model.training.data import TrainingData
+from model.training.horizon import cross_fitted
 from model.training.trainer import ResumableTrainer
 
 log = logging.getLogger(__name__)
@@ -87,6 +89,16 @@ class TrainConfig:
     # windows whose history is hidden (every flag 0), as for a caller who sends only the
     # H frames the model needs.
     history_drop: float = 0.25
+    # For a network with a plan (``DenoiserConfig.plan``): each training window is one of the
+    # ``plan_windows`` windows of a rollout (the first, or a later one, its past the
+    # recording's), its plan the direct forecast of the rollout's first past by a forecaster
+    # that has not seen the sequence (``model.training.horizon.cross_fitted``, over
+    # ``plan_folds`` folds of the train sequences); the share ``plan_drop`` of windows is
+    # shown no plan (every flag 0), as a window past the direct forecast's end is.
+    plan_windows: int = 4
+    plan_folds: int = 3
+    plan_drop: float = 0.2
+    plan_steps: int = 1000  # each cross-fitted forecaster's training steps
     eval_every: int = 500
     eval_windows: int = 128
     eval_steps: int = 20
@@ -130,10 +142,15 @@ class DiffusionTrainer(ResumableTrainer):
             raise ValueError(f"rollout_from must be in (0, steps), got {cfg.rollout_from}")
         self.net_config = dataclasses.replace(CONFIGS[config_name], **overrides)
         c = self.net_config
+        if c.plan and (cfg.rollout_weight or c.history):
+            raise ValueError("a plan with rollout training or a history: not built")
+        long = cfg.rollout_windows if cfg.rollout_weight else cfg.plan_windows if c.plan else 0
         self.data = TrainingData(data_root, split, cfg.seed, cfg.mirror_prob,
-                                 (cfg.speed_low, cfg.speed_high), cfg.past_noise,
-                                 cfg.rollout_windows if cfg.rollout_weight else 0,
+                                 (cfg.speed_low, cfg.speed_high), cfg.past_noise, long,
                                  c.context_frames - c.past)
+        # For a model with a plan: the direct forecaster of each train sequence's windows.
+        self.plans = cross_fitted(data_root, self.data.split["train"], cfg.plan_folds,
+                                  cfg.seed, cfg.plan_steps, run_dir / "plans") if c.plan else {}
         feats = canonical_features(self.data.train_windows())
         self.normalizer = Normalizer.fit(feats)
         self.target = Target.fit(cfg.target, feats, PAST, cfg.damping, cfg.object_damping)
@@ -150,6 +167,8 @@ class DiffusionTrainer(ResumableTrainer):
     def batch(self) -> tuple[torch.Tensor, Condition]:
         """(y0 (B, T, D) diffused target, its condition)."""
         c = self.net_config
+        if c.plan:
+            return self.plan_batch()
         m, pts = self.data.world_batch(self.cfg.batch)
         lead = self.data.lead  # the frames before the past, for the history
         context, m = m.frame_slice(0, lead + PAST), m.frame_slice(lead)
@@ -167,6 +186,40 @@ class DiffusionTrainer(ResumableTrainer):
             hide = torch.rand(len(history), generator=self.data.gen) < self.cfg.history_drop
             history = torch.where(hide[:, None, None], torch.zeros_like(history), history)
         return y0, Condition(past, pts, contact, history=history)
+
+    def plan_batch(self) -> tuple[torch.Tensor, Condition]:
+        """``batch`` for a model with a plan: of random rollouts (the past and
+        ``plan_windows`` futures), one window each, at random, with its plan tokens
+        (``plan_condition``) of its rollout's direct forecast (``self.plans``)."""
+        c, g = self.net_config, self.data.gen
+        long, pts, names = self.data.named_batch(self.cfg.batch, long=True)
+        first = long.frame_slice(0, PAST)
+        direct = self.direct_forecasts(first, names)
+        k = torch.randint(0, self.cfg.plan_windows, (len(names),), generator=g)
+        m = long.frames_at((k * c.future)[:, None] + torch.arange(PAST + c.future))
+        frame = canonical_frame(m.frame_slice(0, PAST))
+        x = to_canonical(m, frame).to_features()
+        y0 = self.target.encode(x, x[:, :PAST])
+        past = self.normalizer.normalize(self.noisy_condition(x[:, :PAST]))
+        plan = plan_condition(direct, k * c.future, frame, self.normalizer, c.plan,
+                              c.plan_stride)
+        hide = torch.rand(len(names), generator=g) < self.cfg.plan_drop
+        plan = torch.where(hide[:, None, None], torch.zeros_like(plan), plan)
+        pts = subsample_points(pts, SHAPE_POINTS, g)
+        contact = hand_object_distance(m.frame_slice(0, PAST), pts) \
+            if c.contact_inputs else None
+        return y0, Condition(past, pts, contact, plan=plan)
+
+    @torch.no_grad()
+    def direct_forecasts(self, past: Motion, names: list[str]) -> Motion:
+        """Each row's direct forecast (B, M) of its past (B, H), by the forecaster that has
+        not seen its sequence (``self.plans``), rows grouped by forecaster."""
+        nets = list({id(self.plans[n]): self.plans[n] for n in names}.values())
+        groups = [torch.tensor([i for i, n in enumerate(names) if self.plans[n] is net])
+                  for net in nets]
+        joined = Motion.concat([net.forecast(past.rows(idx))
+                                for net, idx in zip(nets, groups, strict=True)], 0)
+        return joined.rows(torch.argsort(torch.cat(groups)))
 
     def noisy_condition(self, past: torch.Tensor) -> torch.Tensor:
         """The past features (B, H, D) the encoder sees: with ``condition_noise``, Gaussian

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from model.data import omomo
 from model.hoi import (
     FUTURE,
     HUMAN_DIMS,
@@ -30,7 +31,7 @@ from model.hoi import (
 )
 from model.nets.horizon import HorizonConfig, HorizonRegressor, object_inputs
 from model.training.data import TrainingData
-from model.training.diffusion import TrainConfig
+from model.training.folds import blocked_folds
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +65,7 @@ def train_horizon(data_root: Path, split: dict[str, list[str]],
     """The EMA network after ``cfg.steps`` steps on ``split["train"]``, in eval mode."""
     net_config, cfg = net_config or HorizonConfig(), cfg or HorizonTrainConfig()
     assert net_config.frames % FUTURE == 0, f"windows are cut in futures of {FUTURE} frames"
+    from model.training.diffusion import TrainConfig  # (the diffusion trainer imports this)
     recipe = TrainConfig()  # the diffusion recipe's speed augmentation
     torch.manual_seed(cfg.seed)
     data = TrainingData(data_root, {"train": split["train"], "val": []}, cfg.seed,
@@ -91,3 +93,31 @@ def train_horizon(data_root: Path, split: dict[str, list[str]],
         if i % 250 == 0 or i == cfg.steps - 1:
             log.info("horizon step %d loss %.4f", i, loss.item())
     return ema
+
+
+def cross_fitted(data_root: Path, names: list[str], folds: int, seed: int, steps: int = 1000,
+                 cache: Path | None = None) -> dict[str, HorizonRegressor]:
+    """Direct forecasters (the served recipe, ``train_horizon``) that have not seen the
+    sequence they forecast: ``names`` cut into ``folds`` blocked folds
+    (``model.training.folds``), one forecaster trained on all but each fold, and each name
+    mapped to the one its fold was held out of. So a model trained on their forecasts of its
+    training sequences (the diffusion model's plan, ``DenoiserConfig.plan``) sees forecasts
+    as far off as a served one's, not ones that remember the sequence. ``cache``: a folder
+    where each forecaster is saved once made and read back after (a resumed run)."""
+    objects = [omomo.object_name_of(Path(n + ".pt")) for n in names]
+    out: dict[str, HorizonRegressor] = {}
+    for i, held in enumerate(blocked_folds(names, objects, folds)):
+        path = cache / f"plan_{i}.pt" if cache is not None else None
+        if path is not None and path.exists():
+            net = HorizonRegressor.load(path)
+            assert (net.meta.get("held_out"), net.meta.get("steps")) == (held, steps), \
+                f"{path} was made for other sequences or steps"
+        else:
+            train = sorted(set(names) - set(held))
+            net = train_horizon(data_root, {"train": train},
+                                cfg=HorizonTrainConfig(steps=steps, seed=seed))
+            net.meta = {"held_out": held, "train": train, "seed": seed, "steps": steps}
+            if path is not None:
+                net.save(path, **net.meta)
+        out.update({n: net for n in held})
+    return out
