@@ -3,6 +3,8 @@ extra encoder tokens of every window, where it comes from in training (forecaste
 not seen the sequence) and in a rollout (made once, none past its end)."""
 
 import dataclasses
+import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -170,3 +172,17 @@ def test_a_plan_model_trains_resumes_and_serves(data_root, tmp_path):
     f = Motion.concat([w.future for w in served.rollout(m, torch.randn(2, 64, 3) * 0.2, 50,
                                                          steps=2, ddim=True)], 1)
     assert f.frames == 50 and torch.isfinite(f.joints).all()
+    # Evaluation reads the direct forecaster a plan needs, and says so when it is missing;
+    # crossval trains one for each fold of a plan model as for a blend.
+    from model.tasks.crossval import has_plan
+    from model.tasks.evaluate import evaluate
+
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "diffusion.pt"
+    assert has_plan(tmp_path / "ship.pt") and not has_plan(shipped)
+
+    rows = evaluate(data_root, tmp_path / "ship.pt", "fold:3", [25], [1], 2, stride=200,
+                    sdf_resolution=0, direct=plans[0])
+    assert math.isfinite(rows["diffusion without correction, 25 frames, 1 sample"]["mpjpe_h"])
+    with pytest.raises(SystemExit, match="plan needs the direct forecaster"):
+        evaluate(data_root, tmp_path / "ship.pt", "fold:3", [25], [1], 2, stride=200,
+                 sdf_resolution=0)

@@ -18,6 +18,8 @@ import shutil
 import statistics
 from pathlib import Path
 
+import torch
+
 from model import metrics
 from model.guidance import GuidanceConfig
 from model.predictor import DEFAULT_STEPS
@@ -68,12 +70,18 @@ def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
                 ship=corr, folds=args.folds, fold=fold, crossval=None,
                 overrides=[f"steps={args.corrector_steps}", "batch=16",
                            f"eval_every={args.corrector_steps}"]))
-    if args.blend and not (run / "horizon.pt").exists():
+    if (args.blend or has_plan(ship)) and not (run / "horizon.pt").exists():
         run_training(argparse.Namespace(
             what="horizon", data=args.data, run=None, ship=run / "horizon.pt",
             folds=args.folds, fold=fold, crossval=None, figures=None,
             overrides=args.direct_train))
     return ship, corr
+
+
+def has_plan(ship: Path) -> bool:
+    """Whether a diffusion checkpoint's model reads a plan (``DenoiserConfig.plan``), which
+    needs the fold's direct forecaster at evaluation as blending does."""
+    return bool(torch.load(ship, map_location="cpu", weights_only=False)["config"].get("plan"))
 
 
 def variants_of(args) -> list[str]:
@@ -95,7 +103,8 @@ def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
                     args.folds, require_held_out=True,
                     guidance=GuidanceConfig.parse(args.guidance), sampler=sampler_of(args),
                     corrector_max_t=args.corrector_max_t,
-                    direct=ship.parent / "horizon.pt" if args.blend else None)
+                    direct=ship.parent / "horizon.pt" if args.blend or has_plan(ship)
+                    else None)
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 

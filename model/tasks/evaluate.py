@@ -29,6 +29,7 @@ from model.data.windows import make_windows, split_of
 from model.diffusion.sampling import SAMPLERS
 from model.guidance import Both, GuidanceConfig, GuidanceMode
 from model.hoi import PAST, Motion
+from model.nets.horizon import HorizonRegressor
 from model.objects import SDFGrid
 from model.predictor import DEFAULT_STEPS, Predictor
 from model.tasks.report import format_table
@@ -283,6 +284,10 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     if sampler is not None and sampler.blend and direct is None:
         raise SystemExit("--blend needs the direct forecaster's checkpoint (--direct)")
     pred = Predictor.load(checkpoint, direct=direct if sampler and sampler.blend else None)
+    if pred.network.config.plan and pred.direct is None:  # a plan reads the direct forecast
+        if direct is None:
+            raise SystemExit("a model with a plan needs the direct forecaster (--direct)")
+        pred.direct = HorizonRegressor.load(direct)
     modes = correction_modes(corrector, list(variants), guidance, corrector_max_t)
     labels = guidance_labels(guidance, sampler, corrector_max_t)
     seqs = omomo.load_all(data_root / "omomo")
@@ -291,7 +296,9 @@ def evaluate(data_root: Path, checkpoint: Path, split: str, horizons: list[int],
     else:
         names = split_of(seqs)[split]
     correctors = {m.corrector for m in modes.values() if m is not None and m.corrector}
-    for what, meta in (("diffusion", pred.meta), *(("corrector", c.meta) for c in correctors)):
+    checked = [("diffusion", pred.meta), *(("corrector", c.meta) for c in correctors),
+               *([("direct forecaster", pred.direct.meta)] if pred.direct is not None else [])]
+    for what, meta in checked:
         seen = set(meta.get("split", {}).get("train", [])) & set(names)
         if seen and require_held_out:
             raise ValueError(f"the {what} checkpoint was trained on {sorted(seen)}")
