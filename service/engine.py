@@ -252,6 +252,10 @@ class Engine:
                 s.horizon_checkpoint.exists() else None
             self.predictor = Predictor.load(s.diffusion_checkpoint, traced=s.torchscript,
                                             direct=direct)
+            if direct is None and self.predictor.network.config.plan:
+                raise FileNotFoundError(
+                    f"the diffusion model reads a plan, which needs the direct forecaster: "
+                    f"none at {s.horizon_checkpoint} (INTERDIFF_HORIZON_CHECKPOINT)")
             if direct is None:
                 log.warning("no direct forecaster at %s: blending is off", s.horizon_checkpoint)
             else:

@@ -186,3 +186,21 @@ def test_a_plan_model_trains_resumes_and_serves(data_root, tmp_path):
     with pytest.raises(SystemExit, match="plan needs the direct forecaster"):
         evaluate(data_root, tmp_path / "ship.pt", "fold:3", [25], [1], 2, stride=200,
                  sdf_resolution=0)
+
+
+def test_the_service_refuses_a_plan_model_without_the_direct_forecaster(tmp_path):
+    from service.engine import Engine
+    from service.settings import Settings
+
+    ship = tmp_path / "diffusion.pt"
+    torch.save({"config": CONFIG.to_dict(), "model": InteractionDenoiser(CONFIG).state_dict(),
+                "normalizer": {"mean": torch.zeros(FEATURE_DIMS),
+                               "std": torch.ones(FEATURE_DIMS)}}, ship)
+    engine = Engine(Settings(diffusion_checkpoint=ship, horizon_checkpoint=tmp_path / "no.pt",
+                             redis_url=None, object_dir=tmp_path / "objects",
+                             geometry_kernels=False))
+    try:
+        assert engine.load(batcher_thread=False) is False
+        assert "reads a plan" in engine.load_error and "no.pt" in engine.load_error
+    finally:
+        engine.close()
