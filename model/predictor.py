@@ -293,7 +293,9 @@ class Predictor:
             hook = correction.hook(target, past_s, pts, schedule) if correction else None
             contact = hand_object_distance(past_s, pts) if self.net.config.contact_inputs \
                 else None
-            planned, plan_tokens = self._plan(past, shown, frame, plan, samples)
+            rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
+                              frame.yaw.repeat_interleave(samples, 0))  # one per sample
+            planned, plan_tokens = self._plan(past, shown, rep, plan, samples)
             direct = None
             if lead is not None:
                 assert self.direct is not None, "a blended window needs the direct forecaster"
@@ -310,8 +312,6 @@ class Predictor:
         with torch.no_grad(), section("window: finish"):
             m = Motion.from_features(target.denormalize(out.x0)).frame_slice(PAST)
             m = hold_until_touched(past_s, m, pts, hold)
-            rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
-                              frame.yaw.repeat_interleave(samples, 0))
             future = from_canonical(m, rep)
             pasts = past.repeat(samples)
             if pace != 1:
@@ -334,7 +334,8 @@ class Predictor:
     def _plan(self, past: Motion, shown: torch.Tensor, frame: CanonicalFrame,
               plan: Lead | None, samples: int
               ) -> tuple[Motion | None, torch.Tensor | None]:
-        """For a model with a plan: the direct forecast (B*S, M) of the request's past that
+        """``frame``: the past's canonical frame, one per sample (B*S). For a model with a
+        plan: the direct forecast (B*S, M) of the request's past that
         the plan tokens read (``plan.direct``, or made of this window's past when that is
         None) and this window's tokens (``plan_condition``, every flag 0 without a
         ``plan``: past the direct forecast's frames). (None, None) for a model without."""
@@ -347,9 +348,7 @@ class Predictor:
         assert self.direct is not None, "a model with a plan needs the direct forecaster"
         direct = plan.direct if plan.direct is not None else \
             self.direct.forecast(past, points=shown).repeat(samples)
-        rep = type(frame)(frame.origin.repeat_interleave(samples, 0),
-                          frame.yaw.repeat_interleave(samples, 0))
-        return direct, plan_condition(direct, plan.first_frame, rep, self.normalizer, c.plan,
+        return direct, plan_condition(direct, plan.first_frame, frame, self.normalizer, c.plan,
                                       c.plan_stride)
 
     @staticmethod

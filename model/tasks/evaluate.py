@@ -185,8 +185,7 @@ def forecast_variant(pred: Predictor, past: Motion, pts: torch.Tensor, names: li
     parts: list[tuple[torch.Tensor, Motion]] = []
     for name in sorted(set(names)):
         idx = torch.tensor([i for i, n in enumerate(names) if n == name])
-        sub = Motion(past.joints[idx], past.object_rotation[idx], past.object_translation[idx])
-        f = forecast_diffusion(pred, sub, pts[idx], horizon, samples, steps, seed,
+        f = forecast_diffusion(pred, past.rows(idx), pts[idx], horizon, samples, steps, seed,
                                correction=mode.make(sdfs[name]), sampler=sampler)
         parts.append((idx, f))
     order = torch.cat([(idx[:, None] * samples + torch.arange(samples)).reshape(-1)
@@ -194,8 +193,7 @@ def forecast_variant(pred: Predictor, past: Motion, pts: torch.Tensor, names: li
     joined = Motion.concat([f for _, f in parts], 0)
     back = torch.empty_like(order)
     back[order] = torch.arange(len(order))
-    return Motion(joined.joints[back], joined.object_rotation[back],
-                  joined.object_translation[back])
+    return joined.rows(back)
 
 
 def evaluate_sequences(pred: Predictor, modes: dict[str, Variant], chosen: list,
