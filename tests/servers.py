@@ -77,6 +77,20 @@ def in_flight(url: str) -> float:
     return float(line.split()[-1])
 
 
+_COMPILED: set[Path] = set()
+
+
+def compile_geometry_loops(root: Path = ROOT) -> None:
+    """Fill numba's cache for the checkout at ``root`` once per test session (a process of
+    its own, as the service's ``body_kernels.warm``), so that the first service a fresh clone
+    starts reads its loops from the cache (about 1 s) instead of compiling them inside its
+    readiness wait (20-50 s on 2 busy cores)."""
+    if root not in _COMPILED:
+        code = "from model import body_kernels; body_kernels.warm()"
+        subprocess.run([sys.executable, "-c", code], cwd=root, check=True, timeout=600)
+        _COMPILED.add(root)
+
+
 class Service:
     """``python -m service`` on free ports with tiny checkpoints (``env`` overrides any
     setting); ``root``: the checkout it runs from (default this one; ``bench.code_ab``
@@ -84,6 +98,7 @@ class Service:
 
     def __init__(self, tmp: Path, *, root: Path = ROOT, **env: str) -> None:
         tmp.mkdir(parents=True, exist_ok=True)
+        compile_geometry_loops(root)
         self.http_port, self.grpc_port = free_port(), free_port()
         self.env = {**os.environ, "INTERDIFF_HOST": "127.0.0.1",
                     "INTERDIFF_HTTP_PORT": str(self.http_port),
@@ -101,7 +116,7 @@ class Service:
         self.url = f"http://127.0.0.1:{self.http_port}"
         self.grpc_target = f"127.0.0.1:{self.grpc_port}"
 
-    def wait_ready(self, timeout: float = 60) -> Service:
+    def wait_ready(self, timeout: float = 120) -> Service:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if self.proc.poll() is not None:
