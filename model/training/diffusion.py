@@ -24,6 +24,7 @@ from model.hoi import (
     HUMAN_DIMS,
     PAST,
     ROTATION_FEATURES,
+    CanonicalFrame,
     Motion,
     canonical_frame,
     canonical_window,
@@ -172,43 +173,47 @@ class DiffusionTrainer(ResumableTrainer):
         m, pts = self.data.world_batch(self.cfg.batch)
         lead = self.data.lead  # the frames before the past, for the history
         context, m = m.frame_slice(0, lead + PAST), m.frame_slice(lead)
+        frame, y0, cond = self.window_condition(m, pts)
+        if c.history:
+            history = history_condition(context, frame, self.normalizer, c.history,
+                                        c.history_stride)
+            cond = dataclasses.replace(cond, history=self.dropped(history, self.cfg.history_drop))
+        return y0, cond
+
+    def plan_batch(self) -> tuple[torch.Tensor, Condition]:
+        """``batch`` for a model with a plan: of random rollouts (the past and
+        ``plan_windows`` futures), one window each, at random, with its plan tokens
+        (``plan_condition``) of its rollout's direct forecast (``self.plans``)."""
+        c = self.net_config
+        long, pts, names = self.data.named_batch(self.cfg.batch, long=True)
+        direct = self.direct_forecasts(long.frame_slice(0, PAST), names)
+        k = torch.randint(0, self.cfg.plan_windows, (len(names),), generator=self.data.gen)
+        m = long.frames_at((k * c.future)[:, None] + torch.arange(PAST + c.future))
+        frame, y0, cond = self.window_condition(m, pts)
+        plan = plan_condition(direct, k * c.future, frame, self.normalizer, c.plan,
+                              c.plan_stride)
+        return y0, dataclasses.replace(cond, plan=self.dropped(plan, self.cfg.plan_drop))
+
+    def window_condition(self, m: Motion, pts: torch.Tensor
+                         ) -> tuple[CanonicalFrame, torch.Tensor, Condition]:
+        """World windows (B, H + T) and their objects' points -> the windows' canonical frame
+        (of the past), the diffused target y0 (B, T, D) and the condition without extra
+        tokens: the normalised (noisy) past, ``SHAPE_POINTS`` of the points, the contact
+        inputs if the model reads them."""
         frame = canonical_frame(m.frame_slice(0, PAST))
         x = to_canonical(m, frame).to_features()  # canonical_features(m), its frame kept
         y0 = self.target.encode(x, x[:, :PAST])
         past = self.normalizer.normalize(self.noisy_condition(x[:, :PAST]))
         pts = subsample_points(pts, SHAPE_POINTS, self.data.gen)
         contact = hand_object_distance(m.frame_slice(0, PAST), pts) \
-            if c.contact_inputs else None
-        history = None
-        if c.history:
-            history = history_condition(context, frame, self.normalizer, c.history,
-                                        c.history_stride)
-            hide = torch.rand(len(history), generator=self.data.gen) < self.cfg.history_drop
-            history = torch.where(hide[:, None, None], torch.zeros_like(history), history)
-        return y0, Condition(past, pts, contact, history=history)
+            if self.net_config.contact_inputs else None
+        return frame, y0, Condition(past, pts, contact)
 
-    def plan_batch(self) -> tuple[torch.Tensor, Condition]:
-        """``batch`` for a model with a plan: of random rollouts (the past and
-        ``plan_windows`` futures), one window each, at random, with its plan tokens
-        (``plan_condition``) of its rollout's direct forecast (``self.plans``)."""
-        c, g = self.net_config, self.data.gen
-        long, pts, names = self.data.named_batch(self.cfg.batch, long=True)
-        first = long.frame_slice(0, PAST)
-        direct = self.direct_forecasts(first, names)
-        k = torch.randint(0, self.cfg.plan_windows, (len(names),), generator=g)
-        m = long.frames_at((k * c.future)[:, None] + torch.arange(PAST + c.future))
-        frame = canonical_frame(m.frame_slice(0, PAST))
-        x = to_canonical(m, frame).to_features()
-        y0 = self.target.encode(x, x[:, :PAST])
-        past = self.normalizer.normalize(self.noisy_condition(x[:, :PAST]))
-        plan = plan_condition(direct, k * c.future, frame, self.normalizer, c.plan,
-                              c.plan_stride)
-        hide = torch.rand(len(names), generator=g) < self.cfg.plan_drop
-        plan = torch.where(hide[:, None, None], torch.zeros_like(plan), plan)
-        pts = subsample_points(pts, SHAPE_POINTS, g)
-        contact = hand_object_distance(m.frame_slice(0, PAST), pts) \
-            if c.contact_inputs else None
-        return y0, Condition(past, pts, contact, plan=plan)
+    def dropped(self, tokens: torch.Tensor, share: float) -> torch.Tensor:
+        """Extra tokens (B, N, D + 1) with each row zeroed (every flag 0: nothing known) with
+        probability ``share``, so the model also learns to forecast without them."""
+        hide = torch.rand(len(tokens), generator=self.data.gen) < share
+        return torch.where(hide[:, None, None], torch.zeros_like(tokens), tokens)
 
     @torch.no_grad()
     def direct_forecasts(self, past: Motion, names: list[str]) -> Motion:
