@@ -18,6 +18,9 @@ from model.predictor import subsample_points
 log = logging.getLogger(__name__)
 
 MAX_SPEED = 1.25  # the fastest speed augmentation; train windows are this much longer
+# The recipes' speed augmentation (the diffusion model's and the direct forecaster's):
+# windows played 0.8x to 1.25x their recorded speed.
+SPEED = (0.8, MAX_SPEED)
 
 
 class TrainingData:

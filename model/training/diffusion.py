@@ -40,7 +40,7 @@ from model.predictor import (
     plan_condition,
     subsample_points,
 )
-from model.training.data import TrainingData
+from model.training.data import SPEED, TrainingData
 from model.training.horizon import cross_fitted
 from model.training.trainer import ResumableTrainer
 
@@ -65,8 +65,8 @@ class TrainConfig:
     damping: float = 0.93  # human; the damped velocity that forecasts best on its own
     object_damping: float = 0.97  # object (model/tasks/evaluate.py prints both as baselines)
     ema_decay: float = 0.999
-    speed_low: float = 0.8  # speed augmentation: windows played 0.8x to 1.25x
-    speed_high: float = 1.25
+    speed_low: float = SPEED[0]  # speed augmentation (``model.training.data.SPEED``)
+    speed_high: float = SPEED[1]
     # Metres of Gaussian noise on the past frames, in the world, before the window is framed:
     # the target's past and the reference extrapolated from it get it too (session 13: at
     # 0.01 it would not train, docs/generalisation.md).

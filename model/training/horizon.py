@@ -30,7 +30,7 @@ from model.hoi import (
     canonical_window,
 )
 from model.nets.horizon import HorizonConfig, HorizonRegressor, object_inputs
-from model.training.data import TrainingData
+from model.training.data import SPEED, TrainingData
 from model.training.folds import blocked_folds
 
 log = logging.getLogger(__name__)
@@ -65,11 +65,8 @@ def train_horizon(data_root: Path, split: dict[str, list[str]],
     """The EMA network after ``cfg.steps`` steps on ``split["train"]``, in eval mode."""
     net_config, cfg = net_config or HorizonConfig(), cfg or HorizonTrainConfig()
     assert net_config.frames % FUTURE == 0, f"windows are cut in futures of {FUTURE} frames"
-    from model.training.diffusion import TrainConfig  # (the diffusion trainer imports this)
-    recipe = TrainConfig()  # the diffusion recipe's speed augmentation
     torch.manual_seed(cfg.seed)
-    data = TrainingData(data_root, {"train": split["train"], "val": []}, cfg.seed,
-                        speed=(recipe.speed_low, recipe.speed_high),
+    data = TrainingData(data_root, {"train": split["train"], "val": []}, cfg.seed, speed=SPEED,
                         rollout_windows=net_config.frames // FUTURE)
     net = HorizonRegressor(net_config)
     ema = copy.deepcopy(net).eval()
