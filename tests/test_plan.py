@@ -149,6 +149,25 @@ def test_training_rows_are_forecast_by_the_forecaster_of_their_sequence():
     torch.testing.assert_close(dz, torch.ones_like(dz), atol=1e-5, rtol=0)
 
 
+def test_the_in_training_val_of_a_plan_model_reads_a_plan(data_root, tmp_path):
+    """The learning curve of a plan model is its figure with the plan (made by one of its
+    cross-fitted forecasters from each val window's past), not with every token hidden: a
+    forecaster 1 m off moves it, and no forecaster that trained on a val sequence is used."""
+    from model.training.diffusion import TrainConfig
+
+    split = data_split(data_root, 4, 3)
+    split = {"train": split["train"][:3], "val": split["val"][:1]}
+    cfg = TrainConfig(batch=4, eval_windows=4, eval_steps=2, plan_steps=2)
+    torch.manual_seed(0)
+    t = DiffusionTrainer(data_root, split, "tiny", {"plan": TOKENS, "plan_stride": STRIDE},
+                         cfg, tmp_path / "run", tmp_path / "ship.pt")
+    assert not set(split["val"]) & {n for net in t.plans.values() for n in net.meta["train"]}
+    assert t.predictor().direct is next(iter(t.plans.values()))
+    near = t.evaluate()["mpjpe_h"]
+    t.plans = {n: _direct(1.0) for n in t.plans}
+    assert abs(t.evaluate()["mpjpe_h"] - near) > 1e-4
+
+
 def test_a_plan_model_trains_resumes_and_serves(data_root, tmp_path):
     from model.__main__ import main
 

@@ -34,6 +34,7 @@ from model.hoi import (
 from model.nets.denoiser import CONFIGS, Condition, InteractionDenoiser
 from model.predictor import (
     SHAPE_POINTS,
+    Lead,
     Normalizer,
     Predictor,
     history_condition,
@@ -306,8 +307,11 @@ class DiffusionTrainer(ResumableTrainer):
         return float(loss.detach())
 
     def predictor(self) -> Predictor:
-        """The EMA weights with this run's normaliser and target, ready to forecast."""
-        return Predictor(self.eval_net, self.normalizer, target=self.target)
+        """The EMA weights with this run's normaliser and target, ready to forecast; for a
+        model with a plan, with one of its cross-fitted direct forecasters (``self.plans``:
+        each was trained on train sequences only, so none has seen a val sequence)."""
+        direct = next(iter(self.plans.values())) if self.plans else None
+        return Predictor(self.eval_net, self.normalizer, target=self.target, direct=direct)
 
     @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
@@ -318,9 +322,11 @@ class DiffusionTrainer(ResumableTrainer):
         w = val.subset(idx)
         pts = self.data.points_of(val, idx)
         lead = self.data.lead  # the val windows' frames before their past
+        plan = Lead(None, 0) if self.plans else None  # the window's own direct forecast
         r = self.predictor().predict_window(w.motion.frame_slice(0, lead + PAST), pts,
                                             steps=self.cfg.eval_steps, ddim=True,
-                                            generator=torch.Generator().manual_seed(0))
+                                            generator=torch.Generator().manual_seed(0),
+                                            plan=plan)
         m = metrics.window_metrics(metrics.Forecast(r.future, 1),
                                    w.motion.frame_slice(lead + PAST), pts, CapsuleBody())
         return {k: float(m[k].mean()) for k in ("mpjpe_h", "trans_err", "rot_err")}
