@@ -568,7 +568,7 @@ def direct_probe(args) -> None:
     frames and over the first 25 of them."""
     import dataclasses
 
-    from model.nets.horizon import HorizonConfig
+    from model.nets.horizon import HorizonConfig, ramp_weights
     from model.training.horizon import HorizonTrainConfig, train_horizon
 
     takes = load_takes(args)
@@ -591,8 +591,12 @@ def direct_probe(args) -> None:
                 mean = mean_of(forecasts[:n])
                 j, t = errors_mm(mean, fut)
                 j25, _ = errors_mm(mean.frame_slice(0, 25), fut.frame_slice(0, 25))
+                # Its part of the ramp blend's error bound: each frame's MPJPE-H x its share
+                # t / 100 of the blend, averaged over the 100 frames.
+                per_frame = mm(mean.joints, fut.joints, (2,)).mean(0)  # (100,)
+                share = float((per_frame * ramp_weights(0, 100, 100)).mean())
                 cells.append(f"{spec or 'served'} x{n}: {j:.1f} / {t:.1f} ({j / base:.3f}), "
-                             f"first 25 {j25:.1f}")
+                             f"first 25 {j25:.1f}, blend share {share:.1f}")
             print(f"fold {k}, 100 frames, {len(past.joints)} windows: " + "; ".join(cells),
                   flush=True)
 

@@ -101,6 +101,15 @@ def test_horizon_loss_is_the_mean_joint_distance_on_a_known_offset():
     assert math.isclose(float(horizon_loss(pred, future, 0.1)), 0.03, rel_tol=1e-5)
     pred[..., 72] += 0.04  # the object 4 cm off
     assert math.isclose(float(horizon_loss(pred, future, 0.1)), 0.07, rel_tol=1e-5)
+    # Weighted by frame: only the last of 4 frames off by 3 cm, weights 0.4 / 0.8 / 1.2 / 1.6
+    # (t / 4, mean 1): 1.6 x 0.03 over the 4 frames; equal weights give the plain loss.
+    pred = future.clone()
+    pred[:, 3, 0:66:3] += 0.03
+    ramp = torch.tensor([0.4, 0.8, 1.2, 1.6])
+    assert math.isclose(float(horizon_loss(pred, future, 0.1, ramp)), 1.6 * 0.03 / 4,
+                        rel_tol=1e-5)
+    assert math.isclose(float(horizon_loss(pred, future, 0.1, torch.ones(4))),
+                        float(horizon_loss(pred, future, 0.1)), rel_tol=1e-6)
 
 
 def test_the_ramp_blend_hands_over_from_the_rollout_to_the_direct_forecast():

@@ -29,7 +29,7 @@ from model.hoi import (
     TRANSLATION_FEATURES,
     canonical_window,
 )
-from model.nets.horizon import HorizonConfig, HorizonRegressor, object_inputs
+from model.nets.horizon import HorizonConfig, HorizonRegressor, object_inputs, ramp_weights
 from model.training.data import SPEED, TrainingData
 from model.training.folds import blocked_folds
 
@@ -45,18 +45,27 @@ class HorizonTrainConfig:
     warmup: int = 200
     ema_decay: float = 0.999
     rotation_weight: float = 0.1
+    # Each future frame t's error weighted by t / frames (the ramp blend's share of the
+    # direct forecast, ``model.nets.horizon.ramp_weights``), normalised to mean 1, so the
+    # frames the blend takes from it count most. False (served): every frame alike.
+    ramp_loss: bool = False
     seed: int = 0
 
 
-def horizon_loss(pred: torch.Tensor, future: torch.Tensor, rotation_weight: float
-                 ) -> torch.Tensor:
+def horizon_loss(pred: torch.Tensor, future: torch.Tensor, rotation_weight: float,
+                 frame_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Mean joint distance + mean object-translation distance (m) + ``rotation_weight`` x the
-    mean absolute error of the object's 6D rotation; features as ``Motion.to_features``."""
+    mean absolute error of the object's 6D rotation; features as ``Motion.to_features``.
+    ``frame_weights`` (T,), mean 1: each future frame's share of the means (None: equal)."""
     joints = (pred[..., :HUMAN_DIMS] - future[..., :HUMAN_DIMS]).unflatten(-1, (-1, 3))
     trans = pred[..., TRANSLATION_FEATURES] - future[..., TRANSLATION_FEATURES]
     rot = pred[..., ROTATION_FEATURES] - future[..., ROTATION_FEATURES]
-    return joints.norm(dim=-1).mean() + trans.norm(dim=-1).mean() \
-        + rotation_weight * rot.abs().mean()
+    if frame_weights is None:  # (the served recipe's loss exactly as it was written)
+        return joints.norm(dim=-1).mean() + trans.norm(dim=-1).mean() \
+            + rotation_weight * rot.abs().mean()
+    per_frame = joints.norm(dim=-1).mean(-1) + trans.norm(dim=-1) \
+        + rotation_weight * rot.abs().mean(-1)  # (B, T)
+    return (per_frame * frame_weights).mean()
 
 
 def train_horizon(data_root: Path, split: dict[str, list[str]],
@@ -74,12 +83,17 @@ def train_horizon(data_root: Path, split: dict[str, list[str]],
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / cfg.warmup)
                                               * 0.5 * (1 + math.cos(math.pi * i / cfg.steps)))
     long = net_config.frames > FUTURE  # longer than one window: the long windows
+    weights = None
+    if cfg.ramp_loss:
+        ramp = ramp_weights(0, net_config.frames, net_config.frames)
+        weights = ramp / ramp.mean()
     for i in range(cfg.steps):
         m, pts = data.world_batch(cfg.batch, long=long)
         c = canonical_window(m)
         x = c.to_features()
         objects = object_inputs(c.frame_slice(0, PAST), pts, net_config.object_inputs)
-        loss = horizon_loss(net(x[:, :PAST], objects), x[:, PAST:], cfg.rotation_weight)
+        loss = horizon_loss(net(x[:, :PAST], objects), x[:, PAST:], cfg.rotation_weight,
+                            weights)
         opt.zero_grad()
         loss.backward()
         opt.step()
