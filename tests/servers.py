@@ -77,18 +77,36 @@ def in_flight(url: str) -> float:
     return float(line.split()[-1])
 
 
-_COMPILED: set[Path] = set()
+# What ``body_kernels.warm`` leaves behind, printed by the process that ran it: how many
+# compiled loops the module holds and the names of those without a float32 signature.
+WARM_CHECK = (
+    "import numba\nfrom model import body_kernels as k\nk.warm()\n"
+    "loops = [v for v in vars(k).values() if hasattr(v, 'signatures')]\n"
+    "cold = [f.__name__ for f in loops if not any(numba.float32[:, :, ::1] in s"
+    " or numba.float32[:, ::1] in s or numba.float32[::1] in s for s in f.signatures)]\n"
+    "print(len(loops), cold)\n")
+# Per checkout: WARM_CHECK's output when its compile found the cache empty, else None.
+_COMPILED: dict[Path, str | None] = {}
 
 
-def compile_geometry_loops(root: Path = ROOT) -> None:
+def compile_geometry_loops(root: Path = ROOT) -> str | None:
     """Fill numba's cache for the checkout at ``root`` once per test session (a process of
     its own, as the service's ``body_kernels.warm``), so that the first service a fresh clone
     starts reads its loops from the cache (about 1 s) instead of compiling them inside its
-    readiness wait (20-50 s on 2 busy cores)."""
+    readiness wait (20-50 s on 2 busy cores).
+
+    Returns what the compiling process printed (``WARM_CHECK``) when the cache held none of
+    the loops, so every loop was compiled there (``tests/test_body.py`` checks it), else None.
+    """
     if root not in _COMPILED:
-        code = "from model import body_kernels; body_kernels.warm()"
-        subprocess.run([sys.executable, "-c", code], cwd=root, check=True, timeout=600)
-        _COMPILED.add(root)
+        cached = os.environ.get("NUMBA_CACHE_DIR")
+        index = (Path(cached).glob("**/body_kernels.*.nbi") if cached
+                 else (root / "model" / "__pycache__").glob("body_kernels.*.nbi"))
+        cold = next(index, None) is None
+        out = subprocess.run([sys.executable, "-c", WARM_CHECK], cwd=root, check=True,
+                             timeout=600, capture_output=True, text=True).stdout
+        _COMPILED[root] = out if cold else None
+    return _COMPILED[root]
 
 
 class Service:

@@ -429,20 +429,21 @@ def test_the_nearest_point_distance_below_a_ceiling_is_the_distance_clipped(comp
 
 def test_warm_compiles_every_loop_for_float32(tmp_path):
     """In a fresh process, ``body_kernels.warm`` leaves every compiled loop with a float32
-    signature, so the service's first request compiles nothing. With an empty numba cache
-    (its own ``NUMBA_CACHE_DIR``): loops read from a cache leave the helpers that only other
-    loops call without signatures of their own (the callers' code holds them)."""
+    signature, so the service's first request compiles nothing. With an empty numba cache:
+    loops read from a cache leave the helpers that only other loops call without signatures
+    of their own (the callers' code holds them). The session's own compile of the loops
+    (``tests.servers.compile_geometry_loops``) is that process where it found the cache empty
+    (a fresh clone: CI); otherwise a process with an empty cache of its own runs it."""
     import os
     import subprocess
     import sys
 
-    code = ("import numba\nfrom model import body_kernels as k\nk.warm()\n"
-            "loops = [v for v in vars(k).values() if hasattr(v, 'signatures')]\n"
-            "cold = [f.__name__ for f in loops if not any("
-            "numba.float32[:, :, ::1] in s or numba.float32[:, ::1] in s or numba.float32[::1] in s"
-            " for s in f.signatures)]\n"
-            "print(len(loops), cold)\n")
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300, check=True, env=env).stdout.split(maxsplit=1)
-    assert int(out[0]) >= 5 and out[1].strip() == "[]", out
+    from tests.servers import WARM_CHECK, compile_geometry_loops
+
+    out = compile_geometry_loops()
+    if out is None:
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+        out = subprocess.run([sys.executable, "-c", WARM_CHECK], capture_output=True,
+                             text=True, timeout=300, check=True, env=env).stdout
+    count, cold = out.split(maxsplit=1)
+    assert int(count) >= 5 and cold.strip() == "[]", out
