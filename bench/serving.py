@@ -60,7 +60,7 @@ def encoder_every_step(pred: Predictor):
     @torch.no_grad()
     def run(window):
         job = next(window)
-        job.memory = None  # ``sampling.step`` encodes the condition again when None
+        job.cache = False  # ``sampling.step`` encodes the condition at every step
         while job.result is None:
             sampling.step(pred.net, [job])
         return finish_window(window, job.result)

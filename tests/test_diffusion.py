@@ -314,6 +314,24 @@ def test_traced_decoder_gives_the_same_forecast(shipped):
     torch.testing.assert_close(b.object_translation, a.object_translation, atol=1e-4, rtol=0)
 
 
+@pytest.mark.parametrize("traced", [False, True])
+def test_conditions_encoded_together_are_each_encoded_alone(traced):
+    """``encode_many`` (the windows of concurrent requests, ``sampling.memories``) gives each
+    condition its own ``encode``, to rounding: windows of 1, 5 and 3 rows, of objects with
+    different point counts, eager and traced as served."""
+    pred = _predictor()
+    net = Predictor(pred.network, pred.normalizer, traced=traced).net
+    g = torch.Generator().manual_seed(3)
+    conds = [Condition(torch.randn(b, PAST, FEATURE_DIMS, generator=g),
+                       torch.randn(b, p, 3, generator=g))
+             for b, p in ((1, 64), (5, 48), (3, 64))]
+    with torch.no_grad():
+        together = net.encode_many(conds)
+        for c, m in zip(conds, together, strict=True):
+            torch.testing.assert_close(m, net.encode(c), atol=1e-5, rtol=1e-5)
+        assert not torch.equal(together[0][0], together[2][0])  # each row its own
+
+
 def test_an_objects_shape_embedding_is_computed_once_and_is_each_rows_own(monkeypatch):
     """The predictor keeps each object's shape embedding: every row's is the one the
     PointNet gives that row alone, the memory the encoder makes from it is the one it makes

@@ -87,6 +87,41 @@ def test_batched_steps_equal_unbatched(net):
             torch.testing.assert_close(results[k], alone, atol=1e-4, rtol=1e-4)
 
 
+def test_jobs_that_start_together_are_encoded_in_one_call_once(net, monkeypatch):
+    """Two windows' first step encodes both conditions in one ``encode_many`` call, their
+    later steps reuse it, and each gets the answer it gets alone; a job that does not cache
+    its encoding (the published procedure's) is encoded at every step."""
+    calls: list[int] = []
+    original = net.encode_many
+
+    def counting(conditions):
+        calls.append(len(conditions))
+        return original(conditions)
+
+    monkeypatch.setattr(net, "encode_many", counting)
+    monkeypatch.setattr(net, "encode", lambda c: pytest.fail("encoded alone"))
+    schedule = respace(cosine(), 4)
+    with torch.no_grad():
+        jobs = [sampling.start(net, schedule, _cond(k), SHAPE, torch.Generator().manual_seed(k))
+                for k in range(2)]
+        assert calls == [] and all(j.memory is None for j in jobs)  # nothing encoded yet
+        while jobs[0].result is None:
+            sampling.step(net, jobs)
+        assert calls == [2]
+        monkeypatch.undo()
+        for k, job in enumerate(jobs):
+            alone = sampling.sample(net, schedule, _cond(k), SHAPE,
+                                    torch.Generator().manual_seed(k)).x0
+            torch.testing.assert_close(job.result.x0, alone, atol=1e-5, rtol=1e-5)
+        encoded: list[int] = []
+        monkeypatch.setattr(net, "encode", lambda c: encoded.append(1) or original([c])[0])
+        job = sampling.start(net, schedule, _cond(0), SHAPE, torch.Generator().manual_seed(0),
+                             cache_encoder=False)
+        while job.result is None:
+            sampling.step(net, [job])
+        assert len(encoded) == 4 and job.memory is None
+
+
 def test_batcher_cancel_and_deadline(net):
     import time
 

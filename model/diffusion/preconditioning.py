@@ -12,6 +12,7 @@ network changes (its loss is still on x0).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -36,6 +37,10 @@ class Preconditioned:
 
     def encode(self, condition: Any) -> Any:
         return self.net.encode(condition)
+
+    def encode_many(self, conditions: Sequence[Any]) -> list[Any]:
+        many = getattr(self.net, "encode_many", None)
+        return many(conditions) if many is not None else [self.net.encode(c) for c in conditions]
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: Any) -> torch.Tensor:
         """x_t (B, T, D), t (B,) original timesteps -> x0 estimate (B, T, D)."""

@@ -4,8 +4,9 @@ The denoiser predicts x0. Each step: x0_hat = denoiser(x_t, t); an optional hook
 to a corrected x0 (the interaction correction plugs in here); then x_{t-1} is drawn from the
 DDPM posterior q(x_{t-1} | x_t, x0) on the (possibly respaced) schedule, or computed by
 deterministic DDIM (eta = 0). The denoiser's encoder output depends on the condition only,
-so it is computed once per call (``cache_encoder=False`` recomputes it each step, for
-benchmarks).
+so it is computed once per call, at its first step (``cache_encoder=False`` recomputes it
+each step, for benchmarks); the jobs that take their first step together are encoded in one
+call where the denoiser can (``BatchEncoder``).
 
 One driver for one or many processes: a ``Job`` is a reverse process in flight, and ``step``
 advances several jobs (e.g. of concurrent requests) through one network call and one pass
@@ -30,6 +31,13 @@ class Denoiser(Protocol):
     def encode(self, condition: Any) -> Any: ...
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: Any) -> torch.Tensor: ...
+
+
+class BatchEncoder(Protocol):
+    """A denoiser that encodes several conditions in one call: ``encode_many(cs)[k]`` is
+    ``encode(cs[k])`` (to rounding)."""
+
+    def encode_many(self, conditions: Sequence[Any]) -> list[Any]: ...
 
 
 @dataclass(frozen=True)
@@ -148,13 +156,15 @@ def reverse_process(
 @dataclass(eq=False)  # compared by identity: its fields hold tensors
 class Job:
     """One reverse process in flight: its steps (``reverse_process``), what conditions them
-    (the encoder output, computed once unless ``memory`` is None), its hook."""
+    (``memory``, the encoder's output: None until the first step encodes it, and at every
+    step where ``cache`` is False), its hook."""
 
     condition: Any
     memory: Any
     steps: Generator[Step, torch.Tensor, SampleOutput]
     hook: X0Hook | None
     rows: int
+    cache: bool = True
     pending: Step | None = None
     hook_steps: list[int] = field(default_factory=list)
     result: SampleOutput | None = None
@@ -176,10 +186,24 @@ def start(
     """A job ready for its first ``step`` (the arguments are ``sample``'s)."""
     steps = reverse_process(schedule, shape, generator, ddim=ddim, on_step=on_step,
                             temperature=temperature)
-    memory = denoiser.encode(condition) if cache_encoder else None
-    job = Job(condition, memory, steps, x0_hook, shape[0])
+    job = Job(condition, None, steps, x0_hook, shape[0], cache=cache_encoder)
     job.pending = next(steps)
     return job
+
+
+def memories(denoiser: Denoiser, jobs: Sequence[Job]) -> list[Any]:
+    """Each job's encoder output: its own where it has one, else its condition encoded (the
+    jobs without one in one ``encode_many`` call where the denoiser has it), kept by the
+    jobs that cache it."""
+    need = [j for j in jobs if j.memory is None]
+    many = getattr(denoiser, "encode_many", None)
+    fresh = (many([j.condition for j in need]) if many is not None and len(need) > 1
+             else [denoiser.encode(j.condition) for j in need])
+    made = dict(zip(map(id, need), fresh, strict=True))
+    for j in need:
+        if j.cache:
+            j.memory = made[id(j)]
+    return [j.memory if j.memory is not None else made[id(j)] for j in jobs]
 
 
 def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
@@ -190,8 +214,7 @@ def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
     x = torch.cat([p[0] for p in pending if p is not None])
     t = torch.cat([p[1] for p in pending if p is not None])
     with section("denoiser"):
-        memory = [j.memory if j.memory is not None else denoiser.encode(j.condition)
-                  for j in jobs]
+        memory = memories(denoiser, jobs)
         x0 = denoiser.decode(x, t, memory[0] if len(jobs) == 1 else torch.cat(memory))
     parts = torch.split(x0, [j.rows for j in jobs])
     infos = [p[2] for p in pending if p is not None]

@@ -11,6 +11,7 @@ per frame, P points, W width, E history frames.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -175,6 +176,11 @@ class InteractionDenoiser(nn.Module):
         return self.encode_past(self.past_inputs(cond), self.shape_of(cond),
                                 *self.extra_inputs(cond))
 
+    def encode_many(self, conditions: Sequence[Condition]) -> list[torch.Tensor]:
+        """Several windows' conditions encoded in one call: ``encode`` of each, to rounding
+        (``model.diffusion.sampling.memories``: the windows of concurrent requests)."""
+        return _encode_many(self, self.encode_past, conditions)
+
     def extra_inputs(self, cond: Condition) -> tuple[torch.Tensor, ...]:
         """The condition's extra tokens' inputs, checked: its history for a model with a
         history, then its plan for a model with a plan (``encode_past``'s ``extra``)."""
@@ -285,5 +291,17 @@ class TracedDenoiser:
         return self._encode_past(self.network.past_inputs(cond), self.network.shape_of(cond),
                                  *self.network.extra_inputs(cond))
 
+    def encode_many(self, conditions: Sequence[Condition]) -> list[torch.Tensor]:
+        return _encode_many(self.network, self._encode_past, conditions)
+
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         return self._decode(x_t, t, memory)
+
+
+def _encode_many(net: InteractionDenoiser, encode_past: Callable[..., torch.Tensor],
+                 conditions: Sequence[Condition]) -> list[torch.Tensor]:
+    """Each condition's encoder inputs (``encode``'s), joined along the rows, through
+    ``encode_past`` once, split back per condition."""
+    inputs = [(net.past_inputs(c), net.shape_of(c), *net.extra_inputs(c)) for c in conditions]
+    memory = encode_past(*(torch.cat(parts) for parts in zip(*inputs, strict=True)))
+    return list(memory.split([c.past.shape[0] for c in conditions]))
