@@ -54,7 +54,9 @@ def start_from(args, fold: int, run: Path) -> None:
     log.info("fold %d starts from %s", fold, source)
 
 
-def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
+def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None, Path | None]:
+    """The fold's diffusion model, its corrector (or None) and its direct forecaster (None
+    where neither the blend nor the model's plan reads one), each trained unless it exists."""
     ship = run / "diffusion.pt"
     if not ship.exists():
         start_from(args, fold, run)
@@ -70,12 +72,13 @@ def train_fold(args, fold: int, run: Path) -> tuple[Path, Path | None]:
                 ship=corr, folds=args.folds, fold=fold, crossval=None,
                 overrides=[f"steps={args.corrector_steps}", "batch=16",
                            f"eval_every={args.corrector_steps}"]))
-    if (args.blend or has_plan(ship)) and not (run / "horizon.pt").exists():
+    direct = run / "horizon.pt" if args.blend or has_plan(ship) else None
+    if direct is not None and not direct.exists():
         run_training(argparse.Namespace(
-            what="horizon", data=args.data, run=None, ship=run / "horizon.pt",
+            what="horizon", data=args.data, run=None, ship=direct,
             folds=args.folds, fold=fold, crossval=None, figures=None,
             overrides=args.direct_train))
-    return ship, corr
+    return ship, corr, direct
 
 
 def has_plan(ship: Path) -> bool:
@@ -96,15 +99,15 @@ def sampler_of(args) -> Sampler:
     return Sampler.parse(args.sampler, args.temperature, args.hold, args.pace, args.blend)
 
 
-def evaluate_fold(args, fold: int, ship: Path, corr: Path | None) -> dict:
+def evaluate_fold(args, fold: int, ship: Path, corr: Path | None, direct: Path | None
+                  ) -> dict:
     """``evaluate`` on the held-out fold, refusing models that saw any of its takes."""
     rows = evaluate(args.data, ship, f"fold:{fold}", args.horizon, args.samples, args.steps,
                     args.seed, corr, tuple(variants_of(args)), args.stride, args.long_stride,
                     args.folds, require_held_out=True,
                     guidance=GuidanceConfig.parse(args.guidance), sampler=sampler_of(args),
                     corrector_max_t=args.corrector_max_t,
-                    direct=ship.parent / "horizon.pt" if args.blend or has_plan(ship)
-                    else None)
+                    direct=direct)
     return {"held_out": data_split(args.data, args.folds, fold)["val"], "rows": rows}
 
 
@@ -225,8 +228,7 @@ def fold_result(args, fold: int) -> dict:
     cached = run / f"eval-{args.steps}-c{args.corrector_steps}{asked}.json"
     if cached.exists():  # read back: the fold's model is not needed
         return json.loads(cached.read_text())
-    ship, corr = train_fold(args, fold, run)
-    result = evaluate_fold(args, fold, ship, corr)
+    result = evaluate_fold(args, fold, *train_fold(args, fold, run))
     cached.write_text(json.dumps(result, indent=1))
     return result
 
