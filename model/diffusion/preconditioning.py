@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from model.diffusion.sampling import encode_all
 from model.diffusion.schedule import Schedule
 
 OUTPUTS = ("x0", "v")
@@ -39,8 +40,7 @@ class Preconditioned:
         return self.net.encode(condition)
 
     def encode_many(self, conditions: Sequence[Any]) -> list[Any]:
-        many = getattr(self.net, "encode_many", None)
-        return many(conditions) if many is not None else [self.net.encode(c) for c in conditions]
+        return encode_all(self.net, conditions)
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: Any) -> torch.Tensor:
         """x_t (B, T, D), t (B,) original timesteps -> x0 estimate (B, T, D)."""

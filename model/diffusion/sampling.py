@@ -6,7 +6,7 @@ DDPM posterior q(x_{t-1} | x_t, x0) on the (possibly respaced) schedule, or comp
 deterministic DDIM (eta = 0). The denoiser's encoder output depends on the condition only,
 so it is computed once per call, at its first step (``cache_encoder=False`` recomputes it
 each step, for benchmarks); the jobs that take their first step together are encoded in one
-call where the denoiser can (``BatchEncoder``).
+call where the denoiser can (``encode_all``).
 
 One driver for one or many processes: a ``Job`` is a reverse process in flight, and ``step``
 advances several jobs (e.g. of concurrent requests) through one network call and one pass
@@ -31,13 +31,6 @@ class Denoiser(Protocol):
     def encode(self, condition: Any) -> Any: ...
 
     def decode(self, x_t: torch.Tensor, t: torch.Tensor, memory: Any) -> torch.Tensor: ...
-
-
-class BatchEncoder(Protocol):
-    """A denoiser that encodes several conditions in one call: ``encode_many(cs)[k]`` is
-    ``encode(cs[k])`` (to rounding)."""
-
-    def encode_many(self, conditions: Sequence[Any]) -> list[Any]: ...
 
 
 @dataclass(frozen=True)
@@ -191,19 +184,26 @@ def start(
     return job
 
 
+def encode_all(denoiser: Denoiser, conditions: Sequence[Any]) -> list[Any]:
+    """``denoiser.encode`` of each condition: several in one ``encode_many`` call where the
+    denoiser has one (its ``encode_many(cs)[k]`` is ``encode(cs[k])`` to rounding)."""
+    many = getattr(denoiser, "encode_many", None)
+    if many is not None and len(conditions) > 1:
+        return many(conditions)
+    return [denoiser.encode(c) for c in conditions]
+
+
 def memories(denoiser: Denoiser, jobs: Sequence[Job]) -> list[Any]:
     """Each job's encoder output: its own where it has one, else its condition encoded (the
-    jobs without one in one ``encode_many`` call where the denoiser has it), kept by the
-    jobs that cache it."""
-    need = [j for j in jobs if j.memory is None]
-    many = getattr(denoiser, "encode_many", None)
-    fresh = (many([j.condition for j in need]) if many is not None and len(need) > 1
-             else [denoiser.encode(j.condition) for j in need])
-    made = dict(zip(map(id, need), fresh, strict=True))
-    for j in need:
+    jobs without one together, ``encode_all``), kept by the jobs that cache it."""
+    fresh = iter(encode_all(denoiser, [j.condition for j in jobs if j.memory is None]))
+    out = []
+    for j in jobs:
+        memory = j.memory if j.memory is not None else next(fresh)
         if j.cache:
-            j.memory = made[id(j)]
-    return [j.memory if j.memory is not None else made[id(j)] for j in jobs]
+            j.memory = memory
+        out.append(memory)
+    return out
 
 
 def step(denoiser: Denoiser, jobs: Sequence[Job]) -> None:
